@@ -1,0 +1,233 @@
+"""Primitive fits in torch: plane (PCA), sphere and the paper's Eq. 1 cylinder fit (Newton's method).
+
+The cylinder fit minimises over (c, a, r, h)
+
+    sum_p [ (|(p - c)_perp| - r)^2 + max(0, |(p - c) . a| - h/2)^2 ] + lam |c - c_m|^2 + lam_h h^2
+
+the first term being the orthogonal distance of p to the side of Cyl(c, a, r, h), the second its
+distance beyond the caps, so that h becomes the axial extent of the region (the tiny lam_h picks the
+tightest such h). lam |c - c_m|^2 is the paper's centre-of-mass regulariser. The axis lives on the sphere:
+each Newton step moves it in the tangent plane and renormalises. Iteration stops when the gradient
+norm is below `tol` (1e-5, as in the paper).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+from .errors import FitError
+
+
+@dataclass
+class PlaneFit:
+    point: torch.Tensor  # (3,) centroid
+    normal: torch.Tensor  # (3,) unit
+    rms: float  # RMS distance of the points to the plane
+
+
+@dataclass
+class CylinderFit:
+    center: torch.Tensor  # (3,) mid-point of the axis segment
+    axis: torch.Tensor  # (3,) unit
+    radius: float
+    height: float
+    rms: float  # RMS radial distance of the points to the side
+    iterations: int
+    converged: bool
+
+
+@dataclass
+class SphereFit:
+    center: torch.Tensor
+    radius: float
+    rms: float
+    iterations: int
+    converged: bool
+
+
+@dataclass
+class NewtonResult:
+    x: torch.Tensor
+    iterations: int
+    grad_norm: float
+    converged: bool
+
+
+def newton(
+    energy: Callable[[torch.Tensor], torch.Tensor],
+    x0: torch.Tensor,
+    *,
+    tol: float = 1e-5,
+    max_iter: int = 100,
+    retract: Callable[[torch.Tensor], tuple[Callable, torch.Tensor]] | None = None,
+) -> NewtonResult:
+    """Damped Newton's method with exact autograd Hessians; stops when |grad| < tol.
+
+    retract, if given, re-parameterises after each accepted step: it takes the new x and returns a
+    new (energy, x) pair (used to keep the cylinder axis on the unit sphere).
+    """
+    x = x0.detach().clone()
+    if max_iter == 0:  # closed-form start only
+        return NewtonResult(x, 0, float("nan"), False)
+    damping = 1e-8
+    g = torch.func.grad(energy)(x)
+    for it in range(max_iter + 1):
+        gnorm = float(g.norm())
+        if gnorm < tol:
+            return NewtonResult(x, it, gnorm, True)
+        if it == max_iter:
+            break
+        H = torch.func.hessian(energy)(x)
+        e0 = float(energy(x))
+        eye = torch.eye(len(x), dtype=x.dtype)
+        while True:
+            try:
+                step = torch.linalg.solve(H + damping * eye, g)
+            except RuntimeError:
+                step = None
+            if step is not None and torch.isfinite(step).all() and float(energy(x - step)) <= e0:
+                damping = max(damping / 10, 1e-12)
+                break
+            damping *= 10
+            if damping > 1e8:
+                return NewtonResult(x, it, gnorm, False)
+        x = x - step
+        if retract is not None:
+            energy, x = retract(x)
+        g = torch.func.grad(energy)(x)
+    return NewtonResult(x, max_iter, float(g.norm()), False)
+
+
+def fit_plane(points: torch.Tensor) -> PlaneFit:
+    """Least-squares plane through points (N, 3)."""
+    _check(points, 3, "plane")
+    centre = points.mean(dim=0)
+    _, _, vh = torch.linalg.svd(points - centre, full_matrices=False)
+    normal = vh[-1]
+    rms = float(((points - centre) @ normal).pow(2).mean().sqrt())
+    return PlaneFit(centre, normal, rms)
+
+
+def fit_sphere(points: torch.Tensor, *, tol: float = 1e-5, max_iter: int = 50) -> SphereFit:
+    """Sphere through points (N, 3): algebraic start, then Newton on the squared orthogonal distance."""
+    _check(points, 4, "sphere")
+    A = torch.cat([2 * points, torch.ones_like(points[:, :1])], dim=1)
+    sol = torch.linalg.lstsq(A, points.pow(2).sum(dim=1, keepdim=True)).solution.squeeze(1)
+    c0 = sol[:3]
+    r0 = torch.sqrt(torch.clamp(sol[3] + c0.pow(2).sum(), min=1e-18))
+
+    def energy(x):
+        return ((points - x[:3]).norm(dim=1) - x[3]).pow(2).sum()
+
+    res = newton(energy, torch.cat([c0, r0[None]]), tol=tol, max_iter=max_iter)
+    c, r = res.x[:3], float(res.x[3])
+    rms = float(((points - c).norm(dim=1) - r).pow(2).mean().sqrt())
+    return SphereFit(c, abs(r), rms, res.iterations, res.converged)
+
+
+def fit_cylinder(
+    points: torch.Tensor,
+    normals: torch.Tensor | None = None,
+    *,
+    center_prior: torch.Tensor | None = None,
+    lam: float = 1e-4,
+    lam_h: float = 1e-6,
+    tol: float = 1e-5,
+    max_iter: int = 100,
+) -> CylinderFit:
+    """Fit Cyl(c, a, r, h) to points (N, 3) by the paper's Eq. 1 and Newton's method.
+
+    normals (N, 3), when given, initialise the axis robustly: the side's normals are all
+    perpendicular to it, so it is the direction of least normal variance. Without normals each
+    principal direction of the points is tried. center_prior is c_m of Eq. 1 (the object's centre of
+    mass); by default the points' centroid.
+    """
+    _check(points, 5, "cylinder")
+    points = points.to(torch.float64)
+    c_m = points.mean(dim=0) if center_prior is None else center_prior.to(points)
+    if normals is not None:
+        _, vecs = torch.linalg.eigh(normals.to(points).T @ normals.to(points))
+        axes = [vecs[:, 0]]
+    else:
+        _, _, vh = torch.linalg.svd(points - points.mean(dim=0), full_matrices=False)
+        axes = list(vh)
+    fits = [_newton_cylinder(points, axis, c_m, lam, lam_h, tol, max_iter) for axis in axes]
+    return min(fits, key=lambda f: f[1]())[0] if len(fits) > 1 else fits[0][0]
+
+
+def _newton_cylinder(points, axis0, c_m, lam, lam_h, tol, max_iter):
+    centre0, radius0, height0 = _circle_start(points, axis0)
+
+    def make(a0):
+        basis = _tangent_basis(a0)
+
+        def energy(x):
+            c, a = x[:3], a0 + basis @ x[3:5]
+            a = a / a.norm()
+            d = points - c
+            z = d @ a
+            rho = (d - z[:, None] * a).norm(dim=1)
+            side = (rho - x[5]).pow(2).sum()
+            caps = torch.relu(z.abs() - x[6] / 2).pow(2).sum()
+            return side + caps + lam * (c - c_m).pow(2).sum() + lam_h * x[6].pow(2)
+
+        return energy, basis
+
+    energy, basis = make(axis0)
+    state = {"a0": axis0, "basis": basis}
+
+    def retract(x):
+        a = state["a0"] + state["basis"] @ x[3:5]
+        a = a / a.norm()
+        new_energy, state["basis"] = make(a)
+        state["a0"] = a
+        return new_energy, torch.cat([x[:3], x.new_zeros(2), x[5:]])
+
+    x0 = torch.cat([centre0, points.new_zeros(2), radius0[None], height0[None]])
+    res = newton(energy, x0, tol=tol, max_iter=max_iter, retract=retract)
+    energy_value = lambda: float(make(state["a0"])[0](res.x))  # noqa: E731 (only needed to rank starts)
+    a = state["a0"]
+    c = res.x[:3]
+    d = points - c
+    z = d @ a
+    rho = (d - z[:, None] * a).norm(dim=1)
+    r = float(res.x[5])
+    rms = float((rho - r).pow(2).mean().sqrt())
+    # Report the centre at the middle of the axial extent and the exact extent as height.
+    lo, hi = float(z.min()), float(z.max())
+    fit = CylinderFit(c + a * (lo + hi) / 2, a, abs(r), hi - lo, rms, res.iterations, res.converged)
+    return fit, energy_value
+
+
+def _circle_start(points, axis):
+    """Centre, radius and height of an algebraic circle fit in the plane perpendicular to `axis`."""
+    u = _tangent_basis(axis)
+    xy = points @ u
+    A = torch.cat([2 * xy, torch.ones_like(xy[:, :1])], dim=1)
+    sol = torch.linalg.lstsq(A, xy.pow(2).sum(dim=1, keepdim=True)).solution.squeeze(1)
+    r = torch.sqrt(torch.clamp(sol[2] + sol[:2].pow(2).sum(), min=1e-18))
+    z = points @ axis
+    centre = u @ sol[:2] + axis * (z.max() + z.min()) / 2
+    return centre, r, z.max() - z.min()
+
+
+def _tangent_basis(a: torch.Tensor) -> torch.Tensor:
+    """A (3, 2) orthonormal basis of the plane perpendicular to the unit vector a."""
+    helper = torch.zeros_like(a)
+    helper[int(torch.argmin(a.abs()))] = 1.0
+    u = torch.linalg.cross(a, helper)
+    u = u / u.norm()
+    v = torch.linalg.cross(a, u)
+    return torch.stack([u, v], dim=1)
+
+
+def _check(points: torch.Tensor, minimum: int, what: str) -> None:
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise FitError(f"{what} fit needs points of shape (N, 3), got {tuple(points.shape)}")
+    if points.shape[0] < minimum:
+        raise FitError(f"{what} fit needs at least {minimum} points, got {points.shape[0]}")
+    if not torch.isfinite(points).all():
+        raise FitError(f"{what} fit got NaN or infinite points")

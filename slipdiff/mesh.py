@@ -1,0 +1,338 @@
+"""Mesh preparation: load any common format, repair to a closed 2-manifold, normalise to the unit box.
+
+`prepare` is the one entry point. It returns a `Mesh` whose vertices live in the *unit frame* (the
+bounding box centred at the origin, its largest side 1, as the paper normalises) together with the
+`scale` and `offset` that map every result back to the input's own units:
+``p_input = p_unit * scale + offset``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+
+from .errors import MeshError
+
+FORMATS = (".obj", ".stl", ".ply", ".off", ".glb", ".gltf")
+DEFAULT_MAX_FACES = 200_000
+# A hole is filled without further checks when its perimeter is at most this share of the bbox diagonal.
+SMALL_HOLE = 0.1
+
+
+@dataclass
+class Mesh:
+    """A closed triangle mesh in the unit frame, with the map back to the input's units.
+
+    vertices: (N, 3) float64, unit frame.  faces: (F, 3) int64, outward winding.
+    scale, offset: ``p_input = p_unit * scale + offset``.  units: the input's length unit when known
+    ("m" for built-in objects), else None.  labels: semantic region name -> vertex ids, for objects
+    whose generator knows them.  repairs: what `prepare` changed, in words.
+    """
+
+    vertices: torch.Tensor
+    faces: torch.Tensor
+    scale: float = 1.0
+    offset: torch.Tensor = field(default_factory=lambda: torch.zeros(3, dtype=torch.float64))
+    units: str | None = None
+    name: str = "mesh"
+    category: str | None = None
+    labels: dict[str, torch.Tensor] = field(default_factory=dict)
+    repairs: list[str] = field(default_factory=list)
+
+    @property
+    def num_vertices(self) -> int:
+        return int(self.vertices.shape[0])
+
+    @property
+    def num_faces(self) -> int:
+        return int(self.faces.shape[0])
+
+    def to_input_units(self, points: torch.Tensor) -> torch.Tensor:
+        """Map points (..., 3) from the unit frame to the input's frame and units."""
+        return points * self.scale + self.offset.to(points)
+
+    def to_trimesh(self, vertices: torch.Tensor | None = None, input_units: bool = False) -> trimesh.Trimesh:
+        """This mesh (or the same connectivity with other `vertices`) as a `trimesh.Trimesh`."""
+        v = self.vertices if vertices is None else vertices
+        if input_units:
+            v = self.to_input_units(v)
+        return trimesh.Trimesh(v.detach().cpu().numpy(), self.faces.cpu().numpy(), process=False)
+
+    @property
+    def watertight(self) -> bool:
+        return bool(self.to_trimesh().is_watertight)
+
+
+def prepare(
+    source,
+    *,
+    name: str | None = None,
+    max_faces: int = DEFAULT_MAX_FACES,
+    target_faces: int | None = None,
+    max_edge: float | None = None,
+    max_hole: float = SMALL_HOLE,
+) -> Mesh:
+    """Load `source` and make it a closed, consistently wound mesh in the unit frame.
+
+    source: a path (OBJ, STL, PLY, OFF, GLB/GLTF), a `trimesh.Trimesh`, or a ``(vertices, faces)`` pair.
+    max_faces: larger inputs (dense scans) are decimated to this many faces.
+    target_faces: decimate to this many faces regardless.
+    max_edge: split edges longer than this (unit-frame length), so that long CAD triangles get
+        interior vertices for deformation.
+    max_hole: holes whose perimeter is at most this share of the bbox diagonal are filled; larger
+        ones only where another part of the mesh covers the cap (a can and its lid).
+    Raises `MeshError` naming the problem when the input cannot be made a closed solid.
+    """
+    tm, label = _load(source)
+    repairs: list[str] = []
+    tm = _clean(tm, repairs)
+    tm = _close(tm, repairs, max_hole)
+    limit = target_faces or (max_faces if len(tm.faces) > max_faces else None)
+    if limit:
+        tm = _decimate(tm, limit, repairs)
+    lo, hi = tm.bounds
+    offset = (lo + hi) / 2.0
+    scale = float((hi - lo).max())
+    unit = trimesh.Trimesh((tm.vertices - offset) / scale, tm.faces, process=False)
+    if max_edge:
+        unit = _refine(unit, max_edge, repairs)
+    return Mesh(
+        vertices=torch.tensor(np.array(unit.vertices), dtype=torch.float64),
+        faces=torch.tensor(np.array(unit.faces), dtype=torch.int64),
+        scale=scale,
+        offset=torch.as_tensor(offset, dtype=torch.float64),
+        name=name or label,
+        repairs=repairs,
+    )
+
+
+def with_vertices(mesh: Mesh, vertices: torch.Tensor) -> Mesh:
+    """The same mesh (connectivity, frame, labels) with other unit-frame vertices."""
+    return replace(mesh, vertices=vertices)
+
+
+def _load(source) -> tuple[trimesh.Trimesh, str]:
+    if isinstance(source, trimesh.Trimesh):
+        return source.copy(), "mesh"
+    if isinstance(source, (tuple, list)) and len(source) == 2:
+        v, f = (np.asarray(x) for x in source)
+        if v.ndim != 2 or v.shape[-1] != 3 or f.ndim != 2 or f.shape[-1] != 3:
+            raise MeshError(f"vertices must be (N, 3) and faces (F, 3); got {v.shape} and {f.shape}")
+        if f.size and (f.min() < 0 or f.max() >= len(v)):
+            raise MeshError("faces index vertices that do not exist; check the face array")
+        return trimesh.Trimesh(v.astype(np.float64), f.astype(np.int64), process=False), "mesh"
+    path = Path(os.fspath(source))
+    if not path.exists():
+        raise MeshError(f"{path}: no such file; give a mesh file ({', '.join(FORMATS)}) or a built-in object name")
+    if path.suffix.lower() not in FORMATS:
+        raise MeshError(f"{path}: unsupported format {path.suffix!r}; use one of {', '.join(FORMATS)}")
+    if path.stat().st_size == 0:
+        raise MeshError(f"{path}: the file is empty")
+    try:
+        loaded = trimesh.load(str(path), force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many kinds for unreadable bytes
+        raise MeshError(f"{path}: not a readable {path.suffix[1:].upper()} mesh ({type(exc).__name__}: {exc})") from None
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise MeshError(f"{path}: the file holds no triangles")
+    return loaded, path.stem
+
+
+def _clean(tm: trimesh.Trimesh, repairs: list[str]) -> trimesh.Trimesh:
+    """Check the numbers, merge duplicate vertices (texture seams too), drop bad faces."""
+    v = np.asarray(tm.vertices, dtype=np.float64)
+    if len(tm.faces) == 0:
+        raise MeshError("the mesh has no faces")
+    bad = ~np.isfinite(v).all(axis=1)
+    if bad.any():
+        raise MeshError(f"{int(bad.sum())} vertices have NaN or infinite coordinates; fix or remove them in the source file")
+    tm = trimesh.Trimesh(v, np.asarray(tm.faces, dtype=np.int64), process=False)
+    n = len(tm.vertices)
+    # Merge by position only: split seams of textured OBJ files become shared vertices.
+    # Positions are compared at a millionth of the bbox diagonal, so float32 round-off (STL) merges too.
+    digits = int(np.ceil(-np.log10(max(float(np.linalg.norm(tm.extents)), 1e-300) * 1e-6)))
+    tm.merge_vertices(merge_tex=True, merge_norm=True, digits_vertex=digits)
+    if len(tm.vertices) < n:
+        repairs.append(f"merged {n - len(tm.vertices)} duplicate vertices")
+    for what, mask in (("degenerate", trimesh.Trimesh.nondegenerate_faces), ("duplicate", trimesh.Trimesh.unique_faces)):
+        keep = mask(tm)
+        dropped = int((~keep).sum())
+        if dropped:
+            tm.update_faces(keep)
+            repairs.append(f"removed {dropped} {what} faces")
+    tm.remove_unreferenced_vertices()
+    if len(tm.faces) == 0:
+        raise MeshError("every face is degenerate (zero area); the mesh has no surface")
+    return tm
+
+
+def _close(tm: trimesh.Trimesh, repairs: list[str], max_hole: float) -> trimesh.Trimesh:
+    """Fix winding, fill holes, union overlapping parts; raise when no closed solid comes out."""
+    edges = tm.edges_sorted
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    nonmanifold = int((counts > 2).sum())
+    if nonmanifold:
+        raise MeshError(
+            f"{nonmanifold} non-manifold edges (shared by more than two faces); "
+            "separate the touching parts or remesh the model before using it"
+        )
+    parts = tm.split(only_watertight=False)
+    diag = float(np.linalg.norm(tm.extents))
+    closed = []
+    for part in parts:
+        trimesh.repair.fix_winding(part)
+        closed.append(part)
+    filled = []
+    for i, part in enumerate(closed):
+        others = [p for j, p in enumerate(closed) if j != i]
+        filled.append(_fill_holes(part, others, diag * max_hole, repairs))
+    if len(filled) > 1:
+        merged = _union(filled)
+        repairs.append(f"joined {len(filled)} parts by boolean union")
+    else:
+        merged = filled[0]
+    trimesh.repair.fix_normals(merged)
+    if not merged.is_watertight:
+        raise MeshError("repair did not give a closed mesh; remesh the model (e.g. in MeshLab) and try again")
+    if merged.volume <= 1e-12 * diag**3:
+        raise MeshError("the mesh encloses no volume (flat or single-sheet); give a solid object")
+    return merged
+
+
+def _boundary_loops(part: trimesh.Trimesh) -> list[np.ndarray]:
+    """Ordered vertex loops along open edges, oriented like the faces that own them."""
+    directed = part.edges  # (3F, 2) in face winding
+    key = np.sort(directed, axis=1)
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    open_edges = directed[counts[inverse.ravel()] == 1]
+    if len(open_edges) == 0:
+        return []
+    nxt: dict[int, int] = {}
+    for a, b in open_edges:
+        if a in nxt:
+            raise MeshError("the mesh has a boundary that touches itself (a pinched hole); remesh the model")
+        nxt[int(a)] = int(b)
+    loops, seen = [], set()
+    for start in list(nxt):
+        if start in seen:
+            continue
+        loop, v = [], start
+        while v not in seen:
+            seen.add(v)
+            loop.append(v)
+            if v not in nxt:
+                raise MeshError("the mesh has an open boundary that does not close into a loop; remesh the model")
+            v = nxt[v]
+        loops.append(np.array(loop))
+    return loops
+
+
+def _fill_holes(part, others, small: float, repairs: list[str]) -> trimesh.Trimesh:
+    """Cap each boundary loop with a fan, where the cap restores the shape rather than changes it.
+
+    A loop is capped when it is small, when the faces around it are tangent to the cap (a hole in a
+    flat or gently curved wall), or when another part closes it (an open can and its lid). An open
+    cup's rim is none of these, so it is refused instead of being filled into a solid cylinder.
+    """
+    loops = _boundary_loops(part)
+    if not loops:
+        return part
+    verts = [np.asarray(part.vertices)]
+    faces = [np.asarray(part.faces)]
+    n = len(part.vertices)
+    edge_face = {tuple(e): f for e, f in zip(part.edges.tolist(), np.repeat(np.arange(len(part.faces)), 3))}
+    other_loops = [lp for o in others for lp in (o.vertices[l] for l in _boundary_loops(o))]
+    for loop in loops:
+        pts = part.vertices[loop]
+        nxt = np.roll(pts, -1, axis=0)
+        perimeter = float(np.linalg.norm(pts - nxt, axis=1).sum())
+        centre = pts.mean(axis=0)
+        if perimeter > small and not (
+            _tangent(part, loop, edge_face, pts, nxt) or _covered(centre, others, other_loops, small)
+        ):
+            raise MeshError(
+                f"the mesh is open: a hole of {len(loop)} edges and perimeter {perimeter:.4g} is too large to "
+                "close without changing the shape; close it in a modelling tool, or give a solid (thick-walled) model"
+            )
+        # Fan around the hole's centroid, wound against the boundary so the cap faces outwards.
+        verts.append(centre[None])
+        faces.append(np.column_stack([np.roll(loop, -1), loop, np.full(len(loop), n)]))
+        n += 1
+    repairs.append(f"filled {len(loops)} holes ({sum(len(l) for l in loops)} boundary edges)")
+    out = trimesh.Trimesh(np.vstack(verts), np.vstack(faces), process=False)
+    trimesh.repair.fix_winding(out)
+    return out
+
+
+def _tangent(part, loop, edge_face, pts, nxt, min_cos: float = 0.9) -> bool:
+    """Whether the faces along a loop lie (nearly) in the loop's own plane."""
+    cap_normal = np.cross(pts, nxt).sum(axis=0)  # Newell's method
+    norm = np.linalg.norm(cap_normal)
+    if norm == 0:
+        return False
+    owners = [edge_face[(int(a), int(b))] for a, b in zip(loop, np.roll(loop, -1))]
+    cos = np.abs(part.face_normals[owners] @ (cap_normal / norm))
+    return bool(cos.min() > min_cos)
+
+
+def _covered(point: np.ndarray, others, other_loops, tol: float) -> bool:
+    """Whether another part closes a hole: its cap lies inside that part, or the part meets the hole's rim."""
+    import igl
+
+    for loop in other_loops:
+        if np.linalg.norm(loop.mean(axis=0) - point) < 0.1 * tol:
+            return True
+    for other in others:
+        w = igl.winding_number(
+            np.ascontiguousarray(other.vertices, dtype=np.float64),
+            np.ascontiguousarray(other.faces, dtype=np.int64),
+            point[None].astype(np.float64),
+        )
+        if abs(float(np.asarray(w).ravel()[0])) > 0.4:
+            return True
+    return False
+
+
+def _to_manifold(tm: trimesh.Trimesh):
+    import manifold3d
+
+    m = manifold3d.Manifold(
+        manifold3d.Mesh64(vert_properties=np.asarray(tm.vertices, np.float64), tri_verts=np.asarray(tm.faces, np.uint32))
+    )
+    if m.status() != manifold3d.Error.NoError:
+        raise MeshError(f"the mesh is not a closed manifold after repair ({m.status().name}); remesh the model")
+    return m
+
+
+def _union(parts: list[trimesh.Trimesh]) -> trimesh.Trimesh:
+    import manifold3d
+
+    for p in parts:
+        trimesh.repair.fix_normals(p)
+    out = manifold3d.Manifold.batch_boolean([_to_manifold(p) for p in parts], manifold3d.OpType.Add).to_mesh64()
+    return trimesh.Trimesh(np.asarray(out.vert_properties)[:, :3], np.asarray(out.tri_verts, np.int64), process=False)
+
+
+def _decimate(tm: trimesh.Trimesh, faces: int, repairs: list[str]) -> trimesh.Trimesh:
+    before = len(tm.faces)
+    if faces >= before:
+        return tm
+    out = tm.simplify_quadric_decimation(face_count=faces)
+    if not out.is_watertight:
+        raise MeshError(f"decimation of {before} faces to {faces} broke the surface; pass a larger face budget")
+    repairs.append(f"decimated from {before} to {len(out.faces)} faces")
+    return out
+
+
+def _refine(tm: trimesh.Trimesh, max_edge: float, repairs: list[str]) -> trimesh.Trimesh:
+    """Split edges longer than `max_edge` (manifold3d keeps the surface closed and the shape exact)."""
+    before = len(tm.vertices)
+    out = _to_manifold(tm).refine_to_length(max_edge).to_mesh64()
+    refined = trimesh.Trimesh(np.asarray(out.vert_properties)[:, :3], np.asarray(out.tri_verts, np.int64), process=False)
+    if len(refined.vertices) > before:
+        repairs.append(f"split long edges: {before} -> {len(refined.vertices)} vertices")
+    return refined
