@@ -150,12 +150,12 @@ def _clean(tm: trimesh.Trimesh, repairs: list[str]) -> trimesh.Trimesh:
     bad = ~np.isfinite(v).all(axis=1)
     if bad.any():
         raise MeshError(f"{int(bad.sum())} vertices have NaN or infinite coordinates; fix or remove them in the source file")
-    tm = trimesh.Trimesh(v, np.asarray(tm.faces, dtype=np.int64), process=False)
-    n = len(tm.vertices)
-    # Merge by position only: split seams of textured OBJ files become shared vertices.
-    # Positions are compared at a millionth of the bbox diagonal, so float32 round-off (STL) merges too.
-    digits = int(np.ceil(-np.log10(max(float(np.linalg.norm(tm.extents)), 1e-300) * 1e-6)))
-    tm.merge_vertices(merge_tex=True, merge_norm=True, digits_vertex=digits)
+    n = len(v)
+    # Merge by position alone (split texture seams of OBJ files join too), within a millionth of the
+    # bbox diagonal so that float32 round-off (STL) merges as well.
+    v, faces = _merge_close(v, np.asarray(tm.faces, dtype=np.int64), 1e-6 * float(np.linalg.norm(np.ptp(v, axis=0))))
+    tm = trimesh.Trimesh(v, faces, process=False)
+    tm.remove_unreferenced_vertices()
     if len(tm.vertices) < n:
         repairs.append(f"merged {n - len(tm.vertices)} duplicate vertices")
     for what, mask in (("degenerate", trimesh.Trimesh.nondegenerate_faces), ("duplicate", trimesh.Trimesh.unique_faces)):
@@ -170,6 +170,22 @@ def _clean(tm: trimesh.Trimesh, repairs: list[str]) -> trimesh.Trimesh:
     return tm
 
 
+def _merge_close(v: np.ndarray, faces: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Join vertices closer than `tol` (KD-tree pairs, then connected groups) and re-index faces."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(v).query_pairs(max(tol, 1e-300), output_type="ndarray")
+    if len(pairs) == 0:
+        return v, faces
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(v), len(v)))
+    _, group = connected_components(graph, directed=False)
+    first = np.full(group.max() + 1, len(v))
+    np.minimum.at(first, group, np.arange(len(v)))
+    return v, first[group][faces]
+
+
 def _close(tm: trimesh.Trimesh, repairs: list[str], max_hole: float) -> trimesh.Trimesh:
     """Fix winding, fill holes, union overlapping parts; raise when no closed solid comes out."""
     edges = tm.edges_sorted
@@ -180,7 +196,9 @@ def _close(tm: trimesh.Trimesh, repairs: list[str], max_hole: float) -> trimesh.
             f"{nonmanifold} non-manifold edges (shared by more than two faces); "
             "separate the touching parts or remesh the model before using it"
         )
-    parts = tm.split(only_watertight=False)
+    # trimesh's split() quietly fills one-triangle holes; take components ourselves so every fill is reported
+    groups = trimesh.graph.connected_components(tm.face_adjacency, nodes=np.arange(len(tm.faces)), min_len=1)
+    parts = [tm.submesh([g], append=True, repair=False) for g in groups]
     diag = float(np.linalg.norm(tm.extents))
     closed = []
     for part in parts:
@@ -318,10 +336,14 @@ def _union(parts: list[trimesh.Trimesh]) -> trimesh.Trimesh:
 
 
 def _decimate(tm: trimesh.Trimesh, faces: int, repairs: list[str]) -> trimesh.Trimesh:
+    """Edge-collapse decimation (libigl's, which keeps a closed manifold closed)."""
+    import igl
+
     before = len(tm.faces)
     if faces >= before:
         return tm
-    out = tm.simplify_quadric_decimation(face_count=faces)
+    v, f, _, _ = igl.decimate(np.asarray(tm.vertices, np.float64), np.asarray(tm.faces, np.int64), int(faces))
+    out = trimesh.Trimesh(v, f, process=False)
     if not out.is_watertight:
         raise MeshError(f"decimation of {before} faces to {faces} broke the surface; pass a larger face budget")
     repairs.append(f"decimated from {before} to {len(out.faces)} faces")

@@ -216,3 +216,10 @@ def _generate(name: str) -> Mesh:
     points = mesh.to_input_units(mesh.vertices).numpy()
     mesh.labels = {k: torch.from_numpy(v.astype(np.int64)) for k, v in labels(points).items()}
     return mesh
+
+
+def load_object(source, **prepare_options) -> Mesh:
+    """A built-in object by name, or any mesh file / trimesh / (V, F) prepared with `prepare_options`."""
+    if isinstance(source, str) and source in BUILTINS:
+        return load_builtin(source)
+    return prepare(source, **prepare_options)

@@ -14,7 +14,7 @@ Guibas 2004): a plane slips in 3 directions, a cylinder in 2, a sphere in 3.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -224,6 +224,8 @@ def _region(mesh: Mesh, surf: _Surface, kind: str, faces: np.ndarray, fit) -> Re
     verts = np.unique(surf.faces[faces])
     dist, normal = _distance_and_normal(fit, surf.vertices[verts])
     inward = False
+    if kind == "plane" and float((surf.normals[faces] * surf.areas[faces, None]).sum(axis=0) @ fit.normal.numpy()) < 0:
+        fit = replace(fit, normal=-fit.normal)  # plane normals point out of the solid
     if kind != "plane":
         _, n_at = _distance_and_normal(fit, surf.centroids[faces])
         inward = bool(((surf.normals[faces] * n_at).sum(axis=1) * surf.areas[faces]).sum() < 0)
@@ -295,3 +297,12 @@ def face_kinds(mesh: Mesh, regions: list[Region]) -> np.ndarray:
         kinds[r.faces.numpy()] = KINDS.index(r.kind)
     return kinds
 
+
+
+def mesh_summary(mesh: Mesh, regions: list[Region]) -> dict:
+    """What `slipdiff inspect --json` prints: the prepared mesh and its regions, in input units."""
+    return {"name": mesh.name, "category": mesh.category, "vertices": mesh.num_vertices, "faces": mesh.num_faces,
+            "watertight": mesh.watertight, "repairs": list(mesh.repairs), "scale": mesh.scale,
+            "offset": mesh.offset.tolist(), "units": mesh.units,
+            "labels": {k: int(len(v)) for k, v in mesh.labels.items()},
+            "regions": [region_summary(mesh, r) for r in regions]}

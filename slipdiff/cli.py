@@ -1,0 +1,103 @@
+"""The `slipdiff` command line: objects, inspect, generate."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from .errors import SlipdiffError
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.run(args)
+    except SlipdiffError as exc:
+        print(f"slipdiff: error: {exc}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:  # output piped into `head` and the like
+        sys.stderr.close()
+        return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="slipdiff", description="Geometry-aware demonstration augmentation for robot learning.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    o = sub.add_parser("objects", help="list the built-in canonical objects")
+    o.add_argument("--json", action="store_true", help="print a JSON list")
+    o.set_defaults(run=_objects)
+
+    i = sub.add_parser("inspect", help="prepare a mesh and show its slippable regions")
+    i.add_argument("mesh", metavar="MESH_OR_NAME", help="a mesh file (OBJ, STL, PLY, OFF, GLB) or a built-in name")
+    i.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    i.add_argument("--png", metavar="PATH", help="write a picture of the regions coloured by kind")
+    i.add_argument("--max-faces", type=int, default=200_000, help="decimate larger meshes to this many faces")
+    i.add_argument("--max-edge", type=float, help="split edges longer than this (unit-box length, e.g. 0.03)")
+    i.set_defaults(run=_inspect)
+
+    g = sub.add_parser("generate", help="run the main job on built-in objects (or the ones named)")
+    g.add_argument("--objects", nargs="+", metavar="NAME", help="built-in names or mesh files (default: all built-ins)")
+    g.add_argument("--out", default="out", help="output folder (default: out)")
+    g.set_defaults(run=_generate)
+    return p
+
+
+def _objects(args) -> int:
+    from .objects import BUILTINS, load_builtin
+
+    rows = []
+    for name, spec in BUILTINS.items():
+        mesh = load_builtin(name)
+        rows.append({"name": name, "category": spec.category, "vertices": mesh.num_vertices,
+                     "regions": sorted(mesh.labels), "description": spec.description})
+    if args.json:
+        print(json.dumps(rows, indent=2))
+    else:
+        print(f"{'name':<12} {'category':<10} {'vertices':>8}  regions")
+        for r in rows:
+            print(f"{r['name']:<12} {r['category']:<10} {r['vertices']:>8}  {', '.join(r['regions'])}")
+    return 0
+
+
+def _inspect(args) -> int:
+    from .objects import load_object
+    from .regions import detect_regions, mesh_summary
+
+    mesh = load_object(args.mesh, max_faces=args.max_faces, max_edge=args.max_edge)
+    regions = detect_regions(mesh)
+    summary = mesh_summary(mesh, regions)
+    if args.png:
+        from .render import regions_picture
+
+        summary["picture"] = str(regions_picture(mesh, regions, args.png))
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    print(f"{mesh.name}: {mesh.num_vertices} vertices, {mesh.num_faces} faces, watertight={summary['watertight']}, "
+          f"scale={mesh.scale:.4g} {mesh.units or 'input units'} per unit box")
+    print("repairs: " + ("; ".join(mesh.repairs) or "none"))
+    print(f"{'#':>3} {'kind':<9} {'name':<11} {'verts':>6} {'rms':>10} {'radius':>10} {'height':>10} {'newton':>6}")
+    for k, r in enumerate(summary["regions"]):
+        print(f"{k:>3} {r['kind']:<9} {r.get('name') or '':<11} {r['vertex_count']:>6} {r['rms']:>10.3g} "
+              f"{r.get('radius', float('nan')):>10.4g} {r.get('height', float('nan')):>10.4g} {r.get('newton_iterations', ''):>6}")
+    if args.png:
+        print(f"picture: {summary['picture']}")
+    return 0
+
+
+def _generate(args) -> int:
+    from .pipeline import generate
+
+    summary = generate(args.objects, args.out)
+    failed = {k: v["error"] for k, v in summary.items() if "error" in v}
+    for name, err in failed.items():
+        print(f"slipdiff: {name}: {err}", file=sys.stderr)
+    print(f"inspected {len(summary) - len(failed)} objects; report in {args.out}/report/")
+    return 1 if failed and len(failed) == len(summary) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

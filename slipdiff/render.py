@@ -1,0 +1,77 @@
+"""Pictures of meshes: shaded triangles coloured per face, one panel per mesh (matplotlib, headless)."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
+
+KIND_COLOURS = {"plane": "#4c72b0", "cylinder": "#dd8452", "sphere": "#55a868", "other": "#b0b0b0"}
+
+
+def draw(ax, vertices: np.ndarray, faces: np.ndarray, colours, title: str = "", view=(25, -60)) -> None:
+    """Draw one shaded mesh on a 3D axis; colours is one colour or one per face."""
+    tri = vertices[faces]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    base = np.broadcast_to(np.asarray(matplotlib.colors.to_rgba_array(colours))[:, :3], (len(faces), 3))
+    light = np.array([0.4, -0.5, 0.75]) / np.linalg.norm([0.4, -0.5, 0.75])
+    shade = 0.45 + 0.55 * np.abs(normals @ light)
+    ax.add_collection3d(Poly3DCollection(tri, facecolors=base * shade[:, None], edgecolors="none"))
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    centre, half = (lo + hi) / 2, (hi - lo).max() / 2
+    for setter, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), centre):
+        setter(c - half, c + half)
+    ax.set_box_aspect((1, 1, 1))
+    ax.view_init(*view)
+    ax.set_axis_off()
+    ax.set_title(title, fontsize=9)
+
+
+def save_panels(panels: list[dict], path, columns: int = 4, legend: dict | None = None, title: str = "") -> Path:
+    """Write a grid of mesh panels (dicts with vertices, faces, colours, title) to a PNG, atomically."""
+    rows = int(np.ceil(len(panels) / columns))
+    cols = min(columns, len(panels))
+    fig = plt.figure(figsize=(max(3.2 * cols, 4.8), 3.2 * rows + 0.4 * bool(title) + 0.3 * bool(legend)))
+    for i, panel in enumerate(panels):
+        ax = fig.add_subplot(rows, cols, i + 1, projection="3d")
+        draw(ax, panel["vertices"], panel["faces"], panel["colours"], panel.get("title", ""))
+    if legend:
+        handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in legend.values()]
+        fig.legend(handles, list(legend), loc="lower center", ncol=len(legend), frameon=False, fontsize=8)
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
+def _save(fig, path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def regions_picture(mesh, regions, path, title: str | None = None) -> Path:
+    """A picture of `mesh` with every face coloured by the kind of its slippable region."""
+    from .regions import KINDS, face_kinds
+
+    colours = np.array([KIND_COLOURS[k] for k in KINDS])[face_kinds(mesh, regions)]
+    counts = {k: sum(r.kind == k for r in regions) for k in KINDS}
+    panel = {"vertices": mesh.vertices.numpy(), "faces": mesh.faces.numpy(), "colours": colours,
+             "title": title or f"{mesh.name}: " + ", ".join(f"{n} {k}" for k, n in counts.items() if n)}
+    return save_panels([panel], path, columns=1, legend=KIND_COLOURS)

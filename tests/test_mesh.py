@@ -1,0 +1,142 @@
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from slipdiff import MeshError, prepare
+
+
+def _box(extents=(0.04, 0.02, 0.01)):
+    return trimesh.creation.box(extents=extents)
+
+
+def test_normalises_to_unit_box_and_maps_back_to_input_units():
+    box = _box()
+    box.apply_translation([1.0, 2.0, 3.0])
+    mesh = prepare(box)
+    lo, hi = mesh.vertices.min(0).values, mesh.vertices.max(0).values
+    assert torch.allclose((lo + hi) / 2, torch.zeros(3, dtype=torch.float64), atol=1e-12)
+    assert float((hi - lo).max()) == pytest.approx(1.0)
+    assert mesh.scale == pytest.approx(0.04)
+    back = mesh.to_input_units(mesh.vertices).numpy()
+    assert np.allclose(np.sort(back, axis=0), np.sort(box.vertices, axis=0))
+
+
+@pytest.mark.parametrize("ext", [".stl", ".ply", ".off", ".obj", ".glb"])
+def test_loads_every_format(tmp_path, ext):
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    path = tmp_path / f"ball{ext}"
+    sphere.export(path)
+    mesh = prepare(path)
+    assert mesh.watertight
+    assert mesh.num_vertices == len(sphere.vertices)
+    assert mesh.scale == pytest.approx(0.1, rel=1e-3)
+    assert mesh.name == "ball"
+
+
+def test_obj_split_along_texture_seams_is_merged(tmp_path):
+    box = _box()
+    # one vertex per face corner, each with its own UV: how textured OBJ exports arrive
+    lines = []
+    for k, face in enumerate(box.faces):
+        for j, v in enumerate(face):
+            lines.append("v {} {} {}".format(*box.vertices[v]))
+            lines.append(f"vt {(k % 4) / 4 + j * 0.01} {j / 3}")
+    lines += [f"f {3 * k + 1}/{3 * k + 1} {3 * k + 2}/{3 * k + 2} {3 * k + 3}/{3 * k + 3}" for k in range(len(box.faces))]
+    path = tmp_path / "seams.obj"
+    path.write_text("\n".join(lines) + "\n")
+    mesh = prepare(path)
+    assert mesh.watertight and mesh.num_vertices == 8
+    assert any("merged" in r for r in mesh.repairs)
+
+
+def test_repairs_degenerate_duplicate_faces_winding_and_small_holes():
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    faces = sphere.faces.copy()
+    faces[:10] = faces[:10, ::-1]  # flipped winding
+    faces = np.vstack([faces[1:], faces[5:7], [[0, 0, 1]]])  # a hole, duplicates, a degenerate face
+    mesh = prepare((sphere.vertices, faces))
+    assert mesh.watertight
+    assert mesh.to_trimesh().volume > 0
+    text = " ".join(mesh.repairs)
+    assert "degenerate" in text and "duplicate" in text and "filled 1 holes" in text
+
+
+def test_overlapping_parts_are_joined_and_disjoint_parts_kept():
+    a, b = _box((0.04, 0.04, 0.04)), _box((0.04, 0.04, 0.04))
+    b.apply_translation([0.02, 0, 0])
+    joined = prepare(trimesh.util.concatenate([a, b]))
+    assert joined.watertight
+    assert joined.to_trimesh().volume * joined.scale**3 == pytest.approx(0.06 * 0.04 * 0.04, rel=1e-6)
+    c = _box((0.04, 0.04, 0.04))
+    c.apply_translation([0.1, 0, 0])
+    apart = prepare(trimesh.util.concatenate([a, c]))
+    assert apart.watertight and len(apart.to_trimesh().split()) == 2
+
+
+def test_real_can_with_lid_and_cracks_prepares(shared_meshes):
+    mesh = prepare(shared_meshes / "container_can.stl")
+    assert mesh.watertight
+    assert mesh.scale == pytest.approx(0.08, rel=1e-3)
+
+
+def test_decimates_scans_above_the_face_limit():
+    scan = trimesh.creation.icosphere(subdivisions=8)  # 1.3M faces
+    assert len(scan.faces) > 1_000_000
+    mesh = prepare(scan)
+    assert mesh.num_faces <= 200_000 and mesh.watertight
+    assert any("decimated" in r for r in mesh.repairs)
+    assert mesh.to_trimesh().volume == pytest.approx(4 / 3 * np.pi * 0.5**3, rel=0.01)
+
+
+def test_refine_splits_long_edges_without_changing_the_shape():
+    box = _box((0.04, 0.04, 0.04))
+    mesh = prepare(box, max_edge=0.1)
+    edges = mesh.to_trimesh().edges_unique_length
+    assert mesh.num_vertices > 200 and edges.max() < 0.2  # from 8 vertices and edges of 1.0
+    assert mesh.watertight and mesh.to_trimesh().volume == pytest.approx(1.0)
+
+
+def _open_cup():
+    cup = trimesh.creation.cylinder(radius=0.04, height=0.1, sections=32)
+    top = cup.face_normals[:, 2] > 0.9
+    return trimesh.Trimesh(cup.vertices, cup.faces[~top])
+
+
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (lambda p: p.write_bytes(b""), "empty"),
+        (lambda p: p.write_bytes(bytes(range(256)) * 40), "not a readable|no triangles"),
+        (lambda p: p.write_text("v nan 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 3 4\nf 1 4 2\nf 2 4 3\n"), "NaN"),
+        (lambda p: p.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"), "too large to close|no volume"),
+        (lambda p: _open_cup().export(p), "open: a hole"),
+    ],
+    ids=["empty", "garbage", "nan", "single-triangle", "open-cup"],
+)
+def test_bad_files_raise_a_clear_error(tmp_path, make, message):
+    path = tmp_path / "bad.obj"
+    make(path)
+    with pytest.raises(MeshError, match=message):
+        prepare(path)
+
+
+def test_missing_and_unsupported_paths(tmp_path):
+    with pytest.raises(MeshError, match="no such file"):
+        prepare(tmp_path / "nope.stl")
+    (tmp_path / "x.txt").write_text("hello")
+    with pytest.raises(MeshError, match="unsupported format"):
+        prepare(tmp_path / "x.txt")
+
+
+def test_non_manifold_edges_are_named():
+    a = _box()
+    b = _box()
+    b.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+    tm = trimesh.util.concatenate([a, b])
+    tm.merge_vertices()
+    v, f = tm.vertices, tm.faces
+    # a third triangle on an existing edge
+    extra = np.array([[f[0][0], f[0][1], len(v)]])
+    with pytest.raises(MeshError, match="non-manifold"):
+        prepare((np.vstack([v, [[0.5, 0.5, 0.5]]]), np.vstack([f, extra])))
