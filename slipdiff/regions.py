@@ -24,6 +24,7 @@ from .fit import CylinderFit, PlaneFit, SphereFit, fit_cylinder, fit_plane, fit_
 from .mesh import Mesh
 
 KINDS = ("plane", "cylinder", "sphere", "other")
+MAX_RELATIVE_RMS = 0.01  # a cylinder or sphere region fits within 1 % of its radius (RMS)
 
 
 @dataclass
@@ -217,7 +218,13 @@ def _grow(surf, start, free, kind, tol, cos_tol):
     if fit is None:
         return None
     keep = _admissible(surf, region, fit, tol, cos_tol)
-    return (region[keep], fit) if keep.any() else None
+    if not keep.any():
+        return None
+    if kind != "plane":  # a bent tube or a torus is not a cylinder: demand a close fit relative to the radius
+        dist, _ = _distance_and_normal(fit, surf.vertices[np.unique(surf.faces[region[keep]])])
+        if np.sqrt((dist**2).mean()) > MAX_RELATIVE_RMS * fit.radius:
+            return None
+    return region[keep], fit
 
 
 def _region(mesh: Mesh, surf: _Surface, kind: str, faces: np.ndarray, fit) -> Region:

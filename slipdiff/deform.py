@@ -1,0 +1,359 @@
+"""The slippage-preserving deformation as a batched, differentiable torch op.
+
+Energy (minimised by local/global alternation, as ARAP and ShapeUp do):
+
+    sum_ij w_ij |(x_i - x_j) - R_i (p_i - p_j)|^2            as-rigid-as-possible, cotangent weights
+  + w   sum_k sum_{i in k} |x_i - pi_k(x)_i|^2               slippable regions stay planes, cylinders,
+                                                             spheres; preserved regions stay rigid copies
+  with x_h = t_h on the handles.
+
+Local step: per-vertex rotations R_i (rotation extraction of Mueller et al. 2016, warm-started,
+vectorised) and, per region, the closest primitive of its kind to the current positions: a plane whose
+normal turns with the region, a cylinder (axis turned with the region, centre and radius by a circle
+fit), a sphere, or the rigidly moved rest shape for preserved features. Global step: one sparse
+system whose matrix depends only on the canonical mesh, the handle set and the regions, so it is
+factorised once (sparse Cholesky, cholespy) and reused for every iteration and every variant.
+
+Everything between the handle targets and the output is torch: gradients flow to the targets (and so
+to the edit parameters) through the iterations, the linear solves using a custom backward that reuses
+the factorisation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from .errors import SlipdiffError
+
+MAX_RHS = 128  # cholespy solves at most this many right-hand sides at once
+
+
+@dataclass
+class SlipRegion:
+    """A region the local step keeps of its kind: 'plane', 'cylinder', 'sphere' or 'rigid'."""
+
+    kind: str
+    vertices: torch.Tensor  # (n,) vertex ids
+    direction: torch.Tensor | None = None  # rest plane normal or cylinder axis (3,)
+
+
+@dataclass
+class Constraints:
+    """What a deformation holds fixed: handle vertices (targets given per variant) and regions."""
+
+    handles: torch.Tensor  # (H,) vertex ids, sorted, unique
+    regions: list[SlipRegion] = field(default_factory=list)
+
+    def key(self) -> tuple:
+        """Variants with equal keys share one factorisation."""
+        return (tuple(self.handles.tolist()),
+                tuple((r.kind, tuple(r.vertices.tolist())) for r in self.regions))
+
+
+@dataclass
+class DeformResult:
+    vertices: torch.Tensor  # (B, N, 3) deformed, unit frame; vertex i corresponds to rest vertex i
+    rotations: torch.Tensor  # (B, N, 3, 3) local frame of the deformation at each vertex
+    iterations: torch.Tensor  # (B,) iterations until the step fell below tol
+    residual: torch.Tensor  # (B,) largest vertex move in the last iteration (unit frame)
+    converged: torch.Tensor  # (B,) bool
+
+
+class _Factor:
+    """Sparse Cholesky factorisation of a symmetric positive definite matrix (cholespy)."""
+
+    def __init__(self, matrix: sp.spmatrix, dtype: torch.dtype, device: torch.device):
+        from cholespy import CholeskySolverD, CholeskySolverF, MatrixType
+
+        coo = matrix.tocoo()
+        solver = CholeskySolverD if dtype == torch.float64 else CholeskySolverF
+        idx = dict(device=device)
+        try:
+            self._solver = solver(coo.shape[0], torch.as_tensor(coo.row, dtype=torch.int32, **idx),
+                                  torch.as_tensor(coo.col, dtype=torch.int32, **idx),
+                                  torch.as_tensor(coo.data, dtype=torch.float64 if dtype == torch.float64 else torch.float32, **idx),
+                                  MatrixType.COO)
+        except (ValueError, RuntimeError) as exc:
+            raise SlipdiffError(f"the deformation system is singular ({exc}); every part of the mesh needs a handle or a region") from None
+
+    def solve(self, b: torch.Tensor) -> torch.Tensor:
+        out = torch.empty_like(b)
+        for k in range(0, b.shape[1], MAX_RHS):
+            chunk = b[:, k:k + MAX_RHS].contiguous()
+            x = torch.empty_like(chunk)
+            self._solver.solve(chunk, x)
+            out[:, k:k + MAX_RHS] = x
+        return out
+
+
+class _Solve(torch.autograd.Function):
+    """x = A^-1 b with the backward A^-1 g (A symmetric), reusing the factorisation."""
+
+    @staticmethod
+    def forward(ctx, b, factor):
+        ctx.factor = factor
+        return factor.solve(b)
+
+    @staticmethod
+    def backward(ctx, grad):
+        return ctx.factor.solve(grad), None
+
+
+def cotangent_weights(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
+    """Symmetric cotangent edge weights w_ij = (cot a + cot b) / 2, clamped to be positive."""
+    n = len(vertices)
+    rows, cols, vals = [], [], []
+    for k in range(3):
+        i, j, o = faces[:, k], faces[:, (k + 1) % 3], faces[:, (k + 2) % 3]
+        u, v = vertices[i] - vertices[o], vertices[j] - vertices[o]
+        cot = (u * v).sum(1) / np.maximum(np.linalg.norm(np.cross(u, v), axis=1), 1e-30)
+        rows += [i, j]
+        cols += [j, i]
+        vals += [cot / 2, cot / 2]
+    w = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
+    w.data = np.maximum(w.data, 1e-3 * np.abs(w.data).mean())  # obtuse CAD triangles give negative cotangents
+    return w
+
+
+class SlippageSolver:
+    """Precomputed solver for one mesh and one constraint structure; `solve` runs B variants at once.
+
+    mode: 'slippage' (the regions of `constraints` are kept of their kind) or 'arap' (plain ARAP with
+    the same handles, the like-for-like baseline). region_weight: weight of the region terms relative
+    to the mean diagonal of the ARAP matrix.
+    """
+
+    def __init__(self, rest: torch.Tensor, faces: torch.Tensor, constraints: Constraints, *, mode: str = "slippage",
+                 region_weight: float = 10.0, dtype: torch.dtype = torch.float64, device=None):
+        if mode not in ("slippage", "arap"):
+            raise ValueError(f"mode must be 'slippage' or 'arap', not {mode!r}")
+        device = torch.device(device or rest.device)
+        self.dtype, self.device, self.mode = dtype, device, mode
+        p = rest.detach().cpu().numpy().astype(np.float64)
+        n = len(p)
+        w = cotangent_weights(p, faces.cpu().numpy())
+        lap = sp.diags(np.asarray(w.sum(axis=1)).ravel()) - w
+        self.regions = constraints.regions if mode == "slippage" else []
+        self.weight = region_weight * float(lap.diagonal().mean())
+        counts = np.zeros(n)
+        for r in self.regions:
+            np.add.at(counts, r.vertices.numpy(), 1.0)
+        system = (lap + sp.diags(self.weight * counts + 1e-9)).tocsr()
+        handles = constraints.handles.cpu().numpy()
+        free = np.setdiff1d(np.arange(n), handles)
+        if len(handles) == 0:
+            raise SlipdiffError("a deformation needs at least one handle vertex")
+        self.free = torch.as_tensor(free, device=device)
+        self.handles = constraints.handles.to(device)
+        self.factor = _Factor(system[free][:, free], dtype, device)
+        self.coupling = _sparse(system[free][:, handles], dtype, device)
+        # K_d[i, j] = w_ij (p_i - p_j)_d: covariances and the ARAP right-hand side are sparse products
+        wc = w.tocoo()
+        edge = p[wc.row] - p[wc.col]
+        self.K = [_sparse(sp.csr_matrix((wc.data * edge[:, d], (wc.row, wc.col)), shape=(n, n)), dtype, device) for d in range(3)]
+        self.spoke = torch.as_tensor(np.asarray(w @ p) - np.asarray(w.sum(axis=1)) * p, dtype=dtype, device=device)
+        self.spoke = -self.spoke  # s_i = sum_j w_ij (p_i - p_j)
+        self.rest = torch.as_tensor(p, dtype=dtype, device=device)
+        self.counts = torch.as_tensor(counts, dtype=dtype, device=device)
+        self._rest_fits = [_rest_frame(self.rest, r, dtype, device) for r in self.regions]
+        self._rest_fits = [dict(f, offset=self._offset(r, f)) for r, f in zip(self.regions, self._rest_fits)]
+        # all region memberships in one list, so region rotations are found in one batched call
+        sizes = [len(r.vertices) for r in self.regions]
+        ends = np.cumsum([0] + sizes)
+        self._slices = [slice(int(a), int(b)) for a, b in zip(ends[:-1], ends[1:])]
+        self._member_ids = torch.cat([r.vertices for r in self.regions]).to(device) if self.regions else None
+        self._member_region = torch.repeat_interleave(torch.arange(len(sizes)), torch.tensor(sizes, dtype=torch.long)).to(device)
+        self._region_size = torch.tensor(sizes, dtype=dtype, device=device)
+        self._member_rest = torch.cat([f["centred"] for f in self._rest_fits]) if self.regions else None
+
+    def _offset(self, region: SlipRegion, rest: dict) -> torch.Tensor:
+        """Rest deviation of each vertex from its region's primitive; carried along so rest is a fixed point."""
+        pts = self.rest[region.vertices.to(self.device)][None]
+        eye = torch.eye(3, dtype=self.dtype, device=self.device)[None]
+        return (pts - _PROJECT[region.kind](pts, eye, rest))[0]
+
+    def solve(self, targets: torch.Tensor, *, iterations: int = 50, tol: float = 1e-5) -> DeformResult:
+        """Deform to handle targets (B, H, 3) (unit frame); returns positions and local frames."""
+        targets = targets.to(self.device, self.dtype)
+        if targets.ndim == 2:
+            targets = targets[None]
+        B, n = targets.shape[0], len(self.rest)
+        x = self.rest.expand(B, n, 3).clone()
+        x[:, self.handles] = targets
+        q = torch.zeros(B, n, 4, dtype=self.dtype, device=self.device)
+        q[..., 0] = 1.0
+        done_at = torch.full((B,), iterations, dtype=torch.long)
+        residual = torch.zeros(B, dtype=self.dtype)
+        turns = None
+        for it in range(iterations):
+            q = _rotation_part(self._covariance(x), q, steps=3 if it else 8)
+            R = _quat_to_matrix(q)
+            proj, turns = self._projections(x, R, turns)
+            x_new = self._global(R, proj, targets)
+            step = (x_new - x).detach().norm(dim=-1).amax(dim=1).cpu()
+            x = x_new
+            newly = (step < tol) & (done_at == iterations)
+            done_at[newly] = it + 1
+            residual = step
+            if bool((done_at < iterations).all()):
+                break
+        return DeformResult(x, R, done_at, residual, done_at < iterations)
+
+    def _covariance(self, x: torch.Tensor) -> torch.Tensor:
+        """M_i = sum_j w_ij (x_i - x_j)(p_i - p_j)^T, shape (B, N, 3, 3)."""
+        B, n, _ = x.shape
+        flat = x.permute(1, 0, 2).reshape(n, 3 * B)
+        cols = [x * self.spoke[None, :, d, None] - torch.sparse.mm(K, flat).reshape(n, B, 3).permute(1, 0, 2)
+                for d, K in enumerate(self.K)]
+        return torch.stack(cols, dim=-1)
+
+    def _global(self, R: torch.Tensor, proj: torch.Tensor | None, targets: torch.Tensor) -> torch.Tensor:
+        B, n = R.shape[:2]
+        # b_i = 1/2 sum_j w_ij (R_i + R_j)(p_i - p_j)
+        b = 0.5 * (R @ self.spoke[None, :, :, None]).squeeze(-1)
+        for d, K in enumerate(self.K):
+            col = R[..., d].permute(1, 0, 2).reshape(n, 3 * B)
+            b = b + 0.5 * torch.sparse.mm(K, col).reshape(n, B, 3).permute(1, 0, 2)
+        if proj is not None:
+            b = b + self.weight * proj
+        b = b + 1e-9 * self.rest
+        rhs = b[:, self.free].permute(1, 0, 2).reshape(len(self.free), 3 * B)
+        rhs = rhs - torch.sparse.mm(self.coupling, targets.permute(1, 0, 2).reshape(len(self.handles), 3 * B))
+        sol = _Solve.apply(rhs, self.factor).reshape(len(self.free), B, 3).permute(1, 0, 2)
+        x = torch.empty(B, n, 3, dtype=self.dtype, device=self.device)
+        x = x.index_copy(1, self.free, sol).index_copy(1, self.handles, targets)
+        return x
+
+    def _projections(self, x: torch.Tensor, R: torch.Tensor, turns: torch.Tensor | None):
+        """Per-vertex sum over regions of closest-primitive positions (B, N, 3), and the region rotations."""
+        if not self.regions:
+            return None, None
+        B = x.shape[0]
+        k, ids = self._member_region, self._member_ids
+        pts = x[:, ids]
+        mean = torch.zeros(B, len(self.regions), 3, dtype=self.dtype, device=self.device).index_add(1, k, pts)
+        cur = pts - (mean / self._region_size[None, :, None])[:, k]
+        cov = torch.zeros(B, len(self.regions), 3, 3, dtype=self.dtype, device=self.device)
+        cov = cov.index_add(1, k, cur[..., :, None] * self._member_rest[None, :, None, :])
+        if turns is None:
+            guess = torch.zeros_like(cov).index_add(1, k, R[:, ids])
+            turns = _matrix_to_quat_guess(guess / self._region_size[None, :, None, None])
+        turns = _rotation_part(cov, turns, steps=6)
+        turn_m = _quat_to_matrix(turns)
+        total = torch.zeros_like(x)
+        for j, (region, rest) in enumerate(zip(self.regions, self._rest_fits)):
+            sl = self._slices[j]
+            target = _PROJECT[region.kind](pts[:, sl], turn_m[:, j], rest) + torch.einsum("bij,nj->bni", turn_m[:, j], rest["offset"])
+            total = total.index_add(1, ids[sl], target)
+        return total, turns
+
+
+def _sparse(m: sp.spmatrix, dtype, device) -> torch.Tensor:
+    m = m.tocsr()
+    return torch.sparse_csr_tensor(torch.as_tensor(m.indptr, dtype=torch.int64), torch.as_tensor(m.indices, dtype=torch.int64),
+                                   torch.as_tensor(m.data, dtype=dtype), size=m.shape, device=device)
+
+
+def _rest_frame(rest, region: SlipRegion, dtype, device) -> dict:
+    pts = rest[region.vertices.to(device)]
+    out = {"centred": pts - pts.mean(dim=0)}
+    if region.direction is not None:
+        a = region.direction.to(device, dtype)
+        out["direction"] = a
+        helper = torch.zeros_like(a)
+        helper[int(torch.argmin(a.abs()))] = 1.0
+        u = torch.linalg.cross(a, helper)
+        u = u / u.norm()
+        out["basis"] = torch.stack([u, torch.linalg.cross(a, u)], dim=1)
+    return out
+
+
+def _project_plane(pts, turn, rest):
+    n = turn @ rest["direction"]
+    n = n / n.norm(dim=-1, keepdim=True)
+    h = (pts * n[:, None]).sum(-1)
+    return pts - (h - h.mean(dim=1, keepdim=True))[..., None] * n[:, None]
+
+
+def _project_cylinder(pts, turn, rest):
+    a = turn @ rest["direction"]
+    a = a / a.norm(dim=-1, keepdim=True)
+    basis = turn @ rest["basis"]  # (B, 3, 2), perpendicular to a
+    origin = pts.mean(dim=1, keepdim=True)
+    d = pts - origin
+    along = (d * a[:, None]).sum(-1, keepdim=True)
+    xy = d @ basis
+    # algebraic circle fit in the plane perpendicular to a: |xy - c|^2 = r^2
+    A = torch.cat([2 * xy, torch.ones_like(along)], dim=-1)
+    sol = torch.linalg.solve(A.transpose(1, 2) @ A, A.transpose(1, 2) @ xy.pow(2).sum(-1, keepdim=True))
+    c = sol[:, :2, 0]
+    r = torch.sqrt(torch.clamp(sol[:, 2, 0] + c.pow(2).sum(-1), min=1e-18))
+    radial = xy - c[:, None]
+    radial = radial / radial.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return origin + ((c[:, None] + r[:, None, None] * radial) @ basis.transpose(1, 2)) + along * a[:, None]
+
+
+def _project_sphere(pts, turn, rest):
+    A = torch.cat([2 * pts, torch.ones_like(pts[..., :1])], dim=-1)
+    rhs = pts.pow(2).sum(-1, keepdim=True)
+    sol = torch.linalg.solve(A.transpose(1, 2) @ A, A.transpose(1, 2) @ rhs)
+    c = sol[:, :3, 0]
+    r = torch.sqrt(torch.clamp(sol[:, 3, 0] + c.pow(2).sum(-1), min=1e-18))
+    d = pts - c[:, None]
+    return c[:, None] + r[:, None, None] * d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
+def _project_rigid(pts, turn, rest):
+    return pts.mean(dim=1, keepdim=True) + torch.einsum("bij,nj->bni", turn, rest["centred"])
+
+
+_PROJECT = {"plane": _project_plane, "cylinder": _project_cylinder, "sphere": _project_sphere, "rigid": _project_rigid}
+
+
+def _quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    w, x, y, z = q.unbind(-1)
+    return torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], dim=-1).reshape(q.shape[:-1] + (3, 3))
+
+
+def _matrix_to_quat_guess(m: torch.Tensor) -> torch.Tensor:
+    """A unit quaternion near the rotation part of m (B, 3, 3); a start for `_rotation_part`."""
+    w = torch.sqrt(torch.clamp(1 + m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2], min=1e-6)) / 2
+    q = torch.stack([w, (m[..., 2, 1] - m[..., 1, 2]) / (4 * w), (m[..., 0, 2] - m[..., 2, 0]) / (4 * w),
+                     (m[..., 1, 0] - m[..., 0, 1]) / (4 * w)], dim=-1)
+    return q / q.norm(dim=-1, keepdim=True)
+
+
+def _rotation_part(A: torch.Tensor, q: torch.Tensor, steps: int) -> torch.Tensor:
+    """Rotation maximising tr(R^T A) for each 3x3 A (..., 3, 3), as unit quaternions (Mueller et al. 2016).
+
+    Each step turns R about omega = sum_k r_k x a_k / (|sum_k r_k . a_k| + eps); warm-started from q.
+    Always a proper rotation, smooth in A, and cheap: elementwise work only.
+    """
+    eps = 1e-9 * A.abs().amax(dim=(-1, -2), keepdim=True).squeeze(-1).clamp_min(1e-30)
+    for _ in range(steps):
+        R = _quat_to_matrix(q)
+        omega = torch.linalg.cross(R.transpose(-1, -2), A.transpose(-1, -2), dim=-1).sum(dim=-2)
+        omega = omega / ((R * A).sum(dim=(-1, -2))[..., None].abs() + eps)
+        angle = omega.norm(dim=-1, keepdim=True)
+        half = angle / 2
+        # sin(half)/angle, smooth at 0
+        scale = torch.where(angle > 1e-8, torch.sin(half) / angle.clamp_min(1e-8), 0.5 - angle * angle / 48)
+        dq = torch.cat([torch.cos(half), omega * scale], dim=-1)
+        q = _quat_mul(dq, q)
+        q = q / q.norm(dim=-1, keepdim=True)
+    return q
+
+
+def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], dim=-1)
