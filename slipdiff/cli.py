@@ -38,6 +38,20 @@ def _parser() -> argparse.ArgumentParser:
     i.add_argument("--max-edge", type=float, help="split edges longer than this (unit-box length, e.g. 0.03)")
     i.set_defaults(run=_inspect)
 
+    a = sub.add_parser("augment", help="make slippage-preserving shape variants of a mesh")
+    a.add_argument("mesh", metavar="MESH_OR_NAME", help="a mesh file or a built-in name")
+    a.add_argument("--variants", type=int, default=24, help="how many of the preset's 24 edit sets (default 24)")
+    a.add_argument("--out", required=True, help="output folder")
+    a.add_argument("--preset", metavar="CATEGORY", choices=["gear", "fastener", "bracket", "container"],
+                   help="the category whose preset to use (default: the built-in's category)")
+    a.add_argument("--edit", action="append", metavar="SPEC",
+                   help="one edit, e.g. radial:wall:1.2 or bulge:region=wall,amplitude=0.05; "
+                        "all --edit options form one variant (instead of the preset)")
+    a.add_argument("--seed", type=int, default=0, help="seed for choosing edit sets (default 0)")
+    a.add_argument("--iterations", type=int, default=60, help="solver iterations at most (default 60)")
+    a.add_argument("--max-edge", type=float, help="split edges longer than this (unit box) before deforming")
+    a.set_defaults(run=_augment)
+
     g = sub.add_parser("generate", help="run the main job on built-in objects (or the ones named)")
     g.add_argument("--objects", nargs="+", metavar="NAME", help="built-in names or mesh files (default: all built-ins)")
     g.add_argument("--out", default="out", help="output folder (default: out)")
@@ -85,6 +99,29 @@ def _inspect(args) -> int:
               f"{r.get('radius', float('nan')):>10.4g} {r.get('height', float('nan')):>10.4g} {r.get('newton_iterations', ''):>6}")
     if args.png:
         print(f"picture: {summary['picture']}")
+    return 0
+
+
+def _augment(args) -> int:
+    from .augment import augment, write_variants
+    from .edits import EditSet, parse_edit
+    from .objects import load_object
+
+    mesh = load_object(args.mesh, max_edge=args.max_edge)
+    category = args.preset or mesh.category
+    edit_sets = None
+    if args.edit:
+        edit_sets = [EditSet("custom", tuple(parse_edit(e) for e in args.edit))]
+    elif category is None:
+        print("slipdiff: error: this mesh has no category; pass --preset CATEGORY or --edit SPEC", file=sys.stderr)
+        return 2
+    aug = augment(mesh, edit_sets, category=category, variants=args.variants, seed=args.seed,
+                  iterations=args.iterations, progress=True)
+    written = write_variants(aug, args.out)
+    bad = [v.edit_set.name for v in aug.variants if not v.converged or v.figures.get("inverted_faces")]
+    print(f"wrote {written['variants']} variants of {mesh.name} to {args.out}/ (variants.json, variants.png)")
+    if bad:
+        print(f"{len(bad)} variants did not converge or have inverted faces (see variants.json): {', '.join(bad[:5])}")
     return 0
 
 

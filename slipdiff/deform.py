@@ -7,8 +7,9 @@ Energy (minimised by local/global alternation, as ARAP and ShapeUp do):
                                                              spheres; preserved regions stay rigid copies
   with x_h = t_h on the handles.
 
-Local step: per-vertex rotations R_i (rotation extraction of Mueller et al. 2016, warm-started,
-vectorised) and, per region, the closest primitive of its kind to the current positions: a plane whose
+Local step: per-vertex similarities s_i R_i (rotation extraction of Mueller et al. 2016,
+warm-started, vectorised; the scale in closed form, as in as-similar-as-possible deformation, so that
+a cap whose rim is shrunk shrinks with it instead of folding) and, per region, the closest primitive of its kind to the current positions: a plane whose
 normal turns with the region, a cylinder (axis turned with the region, centre and radius by a circle
 fit), a sphere, or the rigidly moved rest shape for preserved features. Global step: one sparse
 system whose matrix depends only on the canonical mesh, the handle set and the regions, so it is
@@ -21,6 +22,7 @@ the factorisation.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -122,8 +124,9 @@ def cotangent_weights(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
 class SlippageSolver:
     """Precomputed solver for one mesh and one constraint structure; `solve` runs B variants at once.
 
-    mode: 'slippage' (the regions of `constraints` are kept of their kind) or 'arap' (plain ARAP with
-    the same handles, the like-for-like baseline). region_weight: weight of the region terms relative
+    mode: 'slippage' (local similarities, and the regions of `constraints` kept of their kind) or
+    'arap' (plain ARAP with the same handles: local rotations, no region terms; the like-for-like
+    baseline). region_weight: weight of the region terms relative
     to the mean diagonal of the ARAP matrix.
     """
 
@@ -149,8 +152,16 @@ class SlippageSolver:
             raise SlipdiffError("a deformation needs at least one handle vertex")
         self.free = torch.as_tensor(free, device=device)
         self.handles = constraints.handles.to(device)
+        self.regions = self.regions if len(free) else []
+        if len(free) == 0:  # every vertex is a handle: the targets are the answer
+            self.factor = None
+            self.rest = torch.as_tensor(p, dtype=dtype, device=device)
+            return
         self.factor = _Factor(system[free][:, free], dtype, device)
         self.coupling = _sparse(system[free][:, handles], dtype, device)
+        if self.regions:  # the same system without region terms, for the predictor step
+            plain = (lap + sp.diags(np.full(n, 1e-9))).tocsr()
+            self.plain = (_Factor(plain[free][:, free], dtype, device), _sparse(plain[free][:, handles], dtype, device))
         # K_d[i, j] = w_ij (p_i - p_j)_d: covariances and the ARAP right-hand side are sparse products
         wc = w.tocoo()
         edge = p[wc.row] - p[wc.col]
@@ -158,6 +169,9 @@ class SlippageSolver:
         self.spoke = torch.as_tensor(np.asarray(w @ p) - np.asarray(w.sum(axis=1)) * p, dtype=dtype, device=device)
         self.spoke = -self.spoke  # s_i = sum_j w_ij (p_i - p_j)
         self.rest = torch.as_tensor(p, dtype=dtype, device=device)
+        # sum_j w_ij |p_i - p_j|^2, the denominator of the closed-form local scale
+        spread = np.bincount(wc.row, wc.data * np.square(edge).sum(axis=1), minlength=n)
+        self.spread = torch.as_tensor(spread, dtype=dtype, device=device)
         self.counts = torch.as_tensor(counts, dtype=dtype, device=device)
         self._rest_fits = [_rest_frame(self.rest, r, dtype, device) for r in self.regions]
         self._rest_fits = [dict(f, offset=self._offset(r, f)) for r, f in zip(self.regions, self._rest_fits)]
@@ -176,27 +190,47 @@ class SlippageSolver:
         eye = torch.eye(3, dtype=self.dtype, device=self.device)[None]
         return (pts - _PROJECT[region.kind](pts, eye, rest))[0]
 
-    def solve(self, targets: torch.Tensor, *, iterations: int = 50, tol: float = 1e-5) -> DeformResult:
-        """Deform to handle targets (B, H, 3) (unit frame); returns positions and local frames."""
+    def solve(self, targets: torch.Tensor, *, iterations: int = 50, tol: float = 1e-3) -> DeformResult:
+        """Deform to handle targets (B, H, 3) (unit frame); returns positions and local frames.
+
+        A variant has converged when an iteration moves no vertex by more than `tol` times the
+        largest displacement of any vertex from rest (and 1e-7 absolute).
+        """
         targets = targets.to(self.device, self.dtype)
         if targets.ndim == 2:
             targets = targets[None]
         B, n = targets.shape[0], len(self.rest)
         x = self.rest.expand(B, n, 3).clone()
         x[:, self.handles] = targets
+        if self.factor is None:
+            eye = torch.eye(3, dtype=self.dtype, device=self.device).expand(B, n, 3, 3)
+            return DeformResult(x, eye, torch.zeros(B, dtype=torch.long), torch.zeros(B, dtype=self.dtype),
+                                torch.ones(B, dtype=torch.bool))
         q = torch.zeros(B, n, 4, dtype=self.dtype, device=self.device)
         q[..., 0] = 1.0
         done_at = torch.full((B,), iterations, dtype=torch.long)
         residual = torch.zeros(B, dtype=self.dtype)
         turns = None
         for it in range(iterations):
-            q = _rotation_part(self._covariance(x), q, steps=3 if it else 8)
+            M = self._covariance(x)
+            q = _rotation_part(M, q, steps=3 if it else 8)
             R = _quat_to_matrix(q)
-            proj, turns = self._projections(x, R, turns)
-            x_new = self._global(R, proj, targets)
+            local = R
+            if self.mode == "slippage":  # similarity: s_i = tr(R_i^T M_i) / sum_j w_ij |e_ij|^2
+                scale = ((R * M).sum(dim=(-1, -2)) / self.spread.clamp_min(1e-30)).clamp(0.2, 5.0)
+                local = scale[..., None, None] * R
+            if self.regions:
+                # predictor without region terms, then project its positions: projecting the old x
+                # would hold every region back from sliding along itself
+                pred = self._global(local, None, targets, *self.plain)
+                proj, turns = self._projections(pred, R, turns)
+                x_new = self._global(local, proj, targets, self.factor, self.coupling)
+            else:
+                x_new = self._global(local, None, targets, self.factor, self.coupling)
             step = (x_new - x).detach().norm(dim=-1).amax(dim=1).cpu()
+            reach = (x_new - self.rest).detach().norm(dim=-1).amax(dim=1).cpu()
             x = x_new
-            newly = (step < tol) & (done_at == iterations)
+            newly = (step < tol * reach + 1e-7) & (done_at == iterations)
             done_at[newly] = it + 1
             residual = step
             if bool((done_at < iterations).all()):
@@ -211,7 +245,8 @@ class SlippageSolver:
                 for d, K in enumerate(self.K)]
         return torch.stack(cols, dim=-1)
 
-    def _global(self, R: torch.Tensor, proj: torch.Tensor | None, targets: torch.Tensor) -> torch.Tensor:
+    def _global(self, R, proj, targets, factor, coupling) -> torch.Tensor:
+        """Solve for the free vertices given local transforms R (B, N, 3, 3) and region targets."""
         B, n = R.shape[:2]
         # b_i = 1/2 sum_j w_ij (R_i + R_j)(p_i - p_j)
         b = 0.5 * (R @ self.spoke[None, :, :, None]).squeeze(-1)
@@ -222,8 +257,8 @@ class SlippageSolver:
             b = b + self.weight * proj
         b = b + 1e-9 * self.rest
         rhs = b[:, self.free].permute(1, 0, 2).reshape(len(self.free), 3 * B)
-        rhs = rhs - torch.sparse.mm(self.coupling, targets.permute(1, 0, 2).reshape(len(self.handles), 3 * B))
-        sol = _Solve.apply(rhs, self.factor).reshape(len(self.free), B, 3).permute(1, 0, 2)
+        rhs = rhs - torch.sparse.mm(coupling, targets.permute(1, 0, 2).reshape(len(self.handles), 3 * B))
+        sol = _Solve.apply(rhs, factor).reshape(len(self.free), B, 3).permute(1, 0, 2)
         x = torch.empty(B, n, 3, dtype=self.dtype, device=self.device)
         x = x.index_copy(1, self.free, sol).index_copy(1, self.handles, targets)
         return x
@@ -254,6 +289,12 @@ class SlippageSolver:
 
 def _sparse(m: sp.spmatrix, dtype, device) -> torch.Tensor:
     m = m.tocsr()
+    with warnings.catch_warnings():  # torch flags CSR tensors as beta on every construction
+        warnings.simplefilter("ignore", UserWarning)
+        return _csr(m, dtype, device)
+
+
+def _csr(m, dtype, device) -> torch.Tensor:
     return torch.sparse_csr_tensor(torch.as_tensor(m.indptr, dtype=torch.int64), torch.as_tensor(m.indices, dtype=torch.int64),
                                    torch.as_tensor(m.data, dtype=dtype), size=m.shape, device=device)
 

@@ -16,8 +16,8 @@ from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
 KIND_COLOURS = {"plane": "#4c72b0", "cylinder": "#dd8452", "sphere": "#55a868", "other": "#b0b0b0"}
 
 
-def draw(ax, vertices: np.ndarray, faces: np.ndarray, colours, title: str = "", view=(25, -60)) -> None:
-    """Draw one shaded mesh on a 3D axis; colours is one colour or one per face."""
+def draw(ax, vertices: np.ndarray, faces: np.ndarray, colours, title: str = "", view=(25, -60), limits=None) -> None:
+    """Draw one shaded mesh on a 3D axis; colours is one colour or one per face; limits (lo, hi) fix the box."""
     tri = vertices[faces]
     normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
@@ -25,7 +25,7 @@ def draw(ax, vertices: np.ndarray, faces: np.ndarray, colours, title: str = "", 
     light = np.array([0.4, -0.5, 0.75]) / np.linalg.norm([0.4, -0.5, 0.75])
     shade = 0.45 + 0.55 * np.abs(normals @ light)
     ax.add_collection3d(Poly3DCollection(tri, facecolors=base * shade[:, None], edgecolors="none"))
-    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    lo, hi = limits if limits is not None else (vertices.min(axis=0), vertices.max(axis=0))
     centre, half = (lo + hi) / 2, (hi - lo).max() / 2
     for setter, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), centre):
         setter(c - half, c + half)
@@ -36,13 +36,17 @@ def draw(ax, vertices: np.ndarray, faces: np.ndarray, colours, title: str = "", 
 
 
 def save_panels(panels: list[dict], path, columns: int = 4, legend: dict | None = None, title: str = "") -> Path:
-    """Write a grid of mesh panels (dicts with vertices, faces, colours, title) to a PNG, atomically."""
+    """Write a grid of mesh panels (dicts with vertices, faces, colours, title) to a PNG, atomically.
+
+    All panels share one box, so sizes compare across panels (a wider variant looks wider).
+    """
+    limits = (np.min([p["vertices"].min(axis=0) for p in panels], axis=0), np.max([p["vertices"].max(axis=0) for p in panels], axis=0))
     rows = int(np.ceil(len(panels) / columns))
     cols = min(columns, len(panels))
     fig = plt.figure(figsize=(max(3.2 * cols, 4.8), 3.2 * rows + 0.4 * bool(title) + 0.3 * bool(legend)))
     for i, panel in enumerate(panels):
         ax = fig.add_subplot(rows, cols, i + 1, projection="3d")
-        draw(ax, panel["vertices"], panel["faces"], panel["colours"], panel.get("title", ""))
+        draw(ax, panel["vertices"], panel["faces"], panel["colours"], panel.get("title", ""), limits=limits)
     if legend:
         handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in legend.values()]
         fig.legend(handles, list(legend), loc="lower center", ncol=len(legend), frameon=False, fontsize=8)
@@ -57,7 +61,7 @@ def _save(fig, path) -> Path:
     fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent)
     os.close(fd)
     try:
-        fig.savefig(tmp, dpi=110)
+        fig.savefig(tmp, dpi=110, format="png")
         os.replace(tmp, path)
     finally:
         plt.close(fig)

@@ -1,0 +1,127 @@
+"""Shape variants of one mesh: edit sets compiled, solved in batches that share a factorisation, scored.
+
+`augment` is what `slipdiff augment` and the main job call; each `Variant` carries its vertices (same
+order and faces as the canonical mesh: vertex i of every variant corresponds to vertex i of the
+canonical), its local frames, its edit set and its quality figures.
+"""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass, field
+
+import torch
+from tqdm import tqdm
+
+from .deform import SlippageSolver
+from .edits import Compiled, EditSet, compile_edits, name_regions, object_frame
+from .mesh import Mesh
+from .presets import preset
+from .quality import quality
+from .regions import Region, detect_regions
+
+
+@dataclass
+class Variant:
+    edit_set: EditSet
+    vertices: torch.Tensor  # (N, 3) unit frame
+    rotations: torch.Tensor  # (N, 3, 3) local frames of the deformation
+    iterations: int
+    residual: float
+    converged: bool
+    figures: dict = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        return {**self.edit_set.to_dict(), "iterations": self.iterations, "residual": self.residual,
+                "converged": self.converged, **self.figures}
+
+
+@dataclass
+class Augmentation:
+    """Everything `augment` worked out for one mesh, reusable for more variants."""
+
+    mesh: Mesh
+    regions: list[Region]
+    groups: dict
+    frame: object
+    variants: list[Variant]
+
+
+def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str | None = None,
+            variants: int | None = None, seed: int = 0, iterations: int = 60, tol: float = 1e-3,
+            mode: str = "slippage", regions: list[Region] | None = None, score: bool = True,
+            progress: bool = False) -> Augmentation:
+    """Make variants of `mesh` from `edit_sets` (default: the category's preset).
+
+    variants: how many of the edit sets to make (a seeded sample when fewer than the preset has).
+    mode: 'slippage' or 'arap'. Variants whose edit sets share handles and regions are solved together.
+    """
+    regions = regions if regions is not None else detect_regions(mesh)
+    groups = name_regions(mesh, regions, category or mesh.category)
+    frame = object_frame(mesh, groups, regions)
+    if edit_sets is None:
+        edit_sets = preset(category or mesh.category or "", set(groups))
+    if variants is not None and variants < len(edit_sets):
+        edit_sets = random.Random(seed).sample(list(edit_sets), variants)
+    compiled = [compile_edits(mesh, regions, groups, frame, es) for es in edit_sets]
+    batches: dict[tuple, list[int]] = {}
+    for k, c in enumerate(compiled):
+        batches.setdefault(c.constraints.key(), []).append(k)
+    out: list[Variant | None] = [None] * len(compiled)
+    bar = tqdm(total=len(compiled), desc=f"deform {mesh.name}", disable=not progress)
+    for members in batches.values():
+        first = compiled[members[0]]
+        solver = SlippageSolver(mesh.vertices, mesh.faces, first.constraints, mode=mode)
+        result = solver.solve(torch.stack([compiled[k].targets for k in members]), iterations=iterations, tol=tol)
+        for b, k in enumerate(members):
+            v = Variant(compiled[k].edit_set, result.vertices[b], result.rotations[b], int(result.iterations[b]),
+                        float(result.residual[b]), bool(result.converged[b]))
+            if score:
+                v.figures = quality(mesh, regions, groups, compiled[k], v.vertices)
+            out[k] = v
+            bar.update(1)
+    bar.close()
+    return Augmentation(mesh, regions, groups, frame, out)
+
+
+def compile_all(aug: Augmentation) -> list[Compiled]:
+    """The compiled edit sets of an augmentation's variants (for baselines on the same edits)."""
+    return [compile_edits(aug.mesh, aug.regions, aug.groups, aug.frame, v.edit_set) for v in aug.variants]
+
+
+def write_variants(aug: Augmentation, out) -> dict:
+    """Write canonical.ply, variant_NNN.ply (input units, canonical vertex order and faces),
+    variants.json and variants.png into `out`; every file is written atomically."""
+    import json
+    import os
+    import tempfile
+    from pathlib import Path
+
+    from .render import save_panels
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    def atomic(path: Path, write):
+        fd, tmp = tempfile.mkstemp(suffix=path.suffix, dir=out)
+        os.close(fd)
+        try:
+            write(tmp)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+    mesh = aug.mesh
+    atomic(out / "canonical.ply", lambda p: mesh.to_trimesh(input_units=True).export(p, file_type="ply"))
+    entries = []
+    for k, v in enumerate(aug.variants):
+        name = f"variant_{k:03d}.ply"
+        atomic(out / name, lambda p, v=v: mesh.to_trimesh(v.vertices, input_units=True).export(p, file_type="ply"))
+        entries.append({"file": name, **v.summary()})
+    atomic(out / "variants.json", lambda p: Path(p).write_text(json.dumps(entries, indent=2)))
+    panels = [{"vertices": mesh.vertices.numpy(), "faces": mesh.faces.numpy(), "colours": "#b0b0b0", "title": "canonical"}]
+    panels += [{"vertices": v.vertices.detach().numpy(), "faces": mesh.faces.numpy(), "colours": "#4c72b0",
+                "title": v.edit_set.name[:34]} for v in aug.variants]
+    atomic(out / "variants.png", lambda p: save_panels(panels, p, columns=5, title=f"{mesh.name}: {len(aug.variants)} variants"))
+    return {"canonical": str(out / "canonical.ply"), "variants": len(entries), "json": str(out / "variants.json")}

@@ -1,0 +1,483 @@
+"""The edit vocabulary: plain-data edits addressed to named regions, compiled to handles and targets.
+
+An edit owns the vertices of a named region group ("wall", or a union "teeth+body") and maps their
+rest positions to targets (torch arithmetic, so a tensor parameter carries gradients to the
+targets). Edits on the same vertices compose in order (radial then height is the paper's combined edit); two edits of one kind on a
+shared vertex (a shifted tooth on a scaled body) map it once, by the first. `Preserve` keeps a feature as
+it is: `rigid` (it may move, never change shape: wall thickness, hole diameter, thread pitch) or
+`fixed` (v* = v, the paper's zero displacement); a preserved feature wins over an edit on the
+vertices they share, with a one-ring margin so the solver has room to blend.
+
+Names come from a built-in object's semantic labels, or, on any other mesh, from `name_regions`,
+which assigns the same names to detected regions by category rules; so presets apply to both.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+
+import torch
+
+from .deform import Constraints, SlipRegion
+from .errors import SlipdiffError
+from .fit import CylinderFit, PlaneFit
+from .mesh import Mesh
+from .regions import Region
+
+
+class EditError(SlipdiffError):
+    """An edit that cannot be applied: unknown region, inverting parameters, conflicting handles."""
+
+
+@dataclass(frozen=True)
+class Radial:
+    """Scale the radius of a region about its cylinder axis (r' = scale * r), the paper's radial edit.
+
+    shift_of: instead of scaling, move every vertex outward by (scale - 1) times that group's radius,
+    which keeps widths: an inner wall given shift_of='wall' keeps the wall thickness.
+    """
+
+    region: str
+    scale: float
+    shift_of: str | None = None
+
+
+@dataclass(frozen=True)
+class Height:
+    """Stretch a region along the object's axis from its support end (h' = scale * h)."""
+
+    region: str
+    scale: float
+
+
+@dataclass(frozen=True)
+class Offset:
+    """Move a region along the object's axis by `distance` times the object's height (depth edits)."""
+
+    region: str
+    distance: float
+
+
+@dataclass(frozen=True)
+class Stretch:
+    """Stretch a region along a direction ('long' or 'short' principal direction, or 'axis') about the centre."""
+
+    region: str
+    scale: float
+    direction: str = "long"
+
+
+@dataclass(frozen=True)
+class Bulge:
+    """A smooth radial bump on a cylindrical region: amplitude (fraction of the radius of `reference`,
+    default the region itself) times a Gaussian of the axial position (centre, width in [0, 1])."""
+
+    region: str
+    amplitude: float
+    center: float = 0.5
+    width: float = 0.15
+    reference: str | None = None
+
+
+@dataclass(frozen=True)
+class Preserve:
+    """Keep a feature as it is: mode 'rigid' (shape kept, may move) or 'fixed' (stays in place)."""
+
+    region: str
+    mode: str = "rigid"
+
+
+EDIT_TYPES = {cls.__name__.lower(): cls for cls in (Radial, Height, Offset, Stretch, Bulge, Preserve)}
+Edit = Radial | Height | Offset | Stretch | Bulge | Preserve
+
+
+@dataclass(frozen=True)
+class EditSet:
+    """One variant's edits, with a name; saved and reloaded exactly through `to_dict` / `from_dict`."""
+
+    name: str
+    edits: tuple = field(default_factory=tuple)
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "edits": [{"type": type(e).__name__.lower(), **asdict(e)} for e in self.edits]}
+
+    @staticmethod
+    def from_dict(data: dict) -> "EditSet":
+        return EditSet(data["name"], tuple(edit_from_dict(e) for e in data["edits"]))
+
+
+def edit_from_dict(data: dict) -> Edit:
+    data = dict(data)
+    kind = data.pop("type", None)
+    if kind not in EDIT_TYPES:
+        raise EditError(f"unknown edit type {kind!r}; choose one of {', '.join(EDIT_TYPES)}")
+    cls = EDIT_TYPES[kind]
+    allowed = {f.name for f in fields(cls)}
+    extra = set(data) - allowed
+    if extra:
+        raise EditError(f"{kind} edit has no parameter {', '.join(sorted(extra))}; it takes {', '.join(sorted(allowed))}")
+    try:
+        return cls(**data)
+    except TypeError as exc:
+        raise EditError(f"{kind} edit: {exc}") from None
+
+
+def parse_edit(spec: str) -> Edit:
+    """Parse 'type:region:value' or 'type:key=value,key=value' (CLI --edit), e.g. 'radial:wall:1.2'."""
+    kind, _, rest = spec.partition(":")
+    if kind not in EDIT_TYPES:
+        raise EditError(f"--edit {spec!r}: unknown edit type {kind!r}; choose one of {', '.join(EDIT_TYPES)}")
+    cls = EDIT_TYPES[kind]
+    names = [f.name for f in fields(cls)]
+    values: dict = {}
+    if "=" in rest:
+        for item in rest.split(","):
+            key, _, val = item.partition("=")
+            values[key.strip()] = val.strip()
+    else:
+        values = dict(zip(names, rest.split(":")))
+    types = {f.name: f.type for f in fields(cls)}
+    for key, val in values.items():
+        if key in types and "float" in str(types[key]):
+            try:
+                values[key] = float(val)
+            except ValueError:
+                raise EditError(f"--edit {spec!r}: {key} must be a number, got {val!r}") from None
+    return edit_from_dict({"type": kind, **values})
+
+
+@dataclass
+class ObjectFrame:
+    """The object's main axis (unit, pointing away from its support), support point and axial size."""
+
+    axis: torch.Tensor
+    origin: torch.Tensor
+    height: float
+    extent_radius: dict = field(default_factory=dict)  # group name -> largest distance from the axis
+
+
+@dataclass
+class Compiled:
+    """An edit set turned into solver input: the constraint structure and this variant's targets."""
+
+    edit_set: EditSet
+    constraints: Constraints
+    targets: torch.Tensor  # (H, 3) unit frame
+    preserved: dict[str, torch.Tensor]  # preserved group name -> vertex ids (for quality figures)
+
+
+def name_regions(mesh: Mesh, regions: list[Region], category: str | None) -> dict[str, list[Region]]:
+    """Named region groups: from semantic labels where the mesh has them, else by category rules."""
+    if mesh.labels:
+        groups: dict[str, list[Region]] = {}
+        for r in regions:
+            if r.name:
+                groups.setdefault(r.name, []).append(r)
+        return groups
+    return _ROLE_RULES.get(category or "", lambda m, rs: {})(mesh, regions)
+
+
+def object_frame(mesh: Mesh, groups: dict[str, list[Region]], regions: list[Region]) -> ObjectFrame:
+    """Axis of the main cylinder (wall, shank, bore, ...), pointing away from the support plane."""
+    cylinders = [r for r in regions if r.kind == "cylinder"]
+    support = next((r for name in ("bottom", "base") for r in groups.get(name, []) if r.kind == "plane"), None)
+    primary = next((max(cyl, key=lambda r: r.area) for name in ("wall", "shank", "thread", "bore")
+                    if (cyl := [r for r in groups.get(name, []) if r.kind == "cylinder"])), None)
+    if primary is not None:
+        axis = primary.fit.axis.clone()
+    elif support is not None:
+        axis = -support.fit.normal.clone()
+    elif cylinders:
+        axis = max(cylinders, key=lambda r: r.area).fit.axis.clone()
+    else:
+        axis = max((r for r in regions if r.kind == "plane"), key=lambda r: r.area).fit.normal.clone()
+    if support is not None and float(support.fit.normal @ axis) > 0:
+        axis = -axis
+    elif support is None:
+        z = mesh.vertices @ axis
+        if float(z.max() - z.mean()) < float(z.mean() - z.min()):  # heavier end down
+            axis = -axis
+    z = mesh.vertices @ axis
+    centre = primary.fit.center if primary is not None else mesh.vertices.mean(dim=0)
+    origin = centre + axis * (z.min() - centre @ axis)  # on the axis, at the support end
+    radial = {}
+    for name, group in groups.items():
+        d = mesh.vertices[torch.cat([r.vertices for r in group])] - origin
+        radial[name] = float((d - (d @ axis)[:, None] * axis).norm(dim=1).max())
+    return ObjectFrame(axis, origin, float(z.max() - z.min()), radial)
+
+
+def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Region]], frame: ObjectFrame,
+                  edit_set: EditSet) -> Compiled:
+    """Handles, targets and slippable regions for one edit set; raises EditError before any solve."""
+    p = mesh.vertices
+    n = len(p)
+    targets = p.clone()
+    owned = torch.zeros(n, dtype=torch.bool)
+    fixed = torch.zeros(n, dtype=torch.bool)
+    rigid: dict[str, torch.Tensor] = {}
+    bulged: set[int] = set()
+    done: dict[type, torch.Tensor] = {}
+    for edit in edit_set.edits:
+        group = _group(groups, edit.region, edit)
+        ids = torch.unique(torch.cat([r.vertices for r in group]))
+        if isinstance(edit, Preserve):
+            if edit.mode not in ("rigid", "fixed"):
+                raise EditError(f"{edit}: mode must be 'rigid' or 'fixed'")
+            if edit.mode == "fixed":
+                fixed[ids] = True
+            else:
+                rigid[edit.region] = ids
+            continue
+        _check(edit, group, groups, frame)
+        # each vertex once per kind of edit: where two radial edits meet (teeth on a body) the first
+        # wins; edits of different kinds compose (radial, then height)
+        mapped = done.setdefault(type(edit), torch.zeros(n, dtype=torch.bool))
+        for region, vid in _parts(group, ids):
+            vid = vid[~mapped[vid]]
+            targets[vid] = _apply(edit, region, group, groups, frame, targets[vid], p)
+            mapped[vid] = True
+        if isinstance(edit, Bulge):
+            bulged.update(id(r) for r in group)
+        owned[ids] = True
+    # A preserved feature that an edit touches moves with it, unchanged: it translates by the mean
+    # displacement the edits give the vertices they share (a hole in a widened plate, a mug's handle).
+    carried = torch.zeros(n, dtype=torch.bool)
+    for ids in rigid.values():
+        shared = ids[owned[ids]]
+        if len(shared):
+            targets[ids] = p[ids] + (targets[shared] - p[shared]).mean(dim=0)
+            carried[ids] = True
+    keep = torch.zeros(n, dtype=torch.bool)
+    for ids in rigid.values():
+        keep[ids] = True
+    keep |= fixed
+    if bool((keep & owned).any()):
+        owned &= ~_grow_ring(mesh, keep)  # preserved features win, with a one-ring margin
+    handles_mask = owned | fixed | carried
+    targets[fixed] = p[fixed]
+    if rigid:
+        both = [k for k, ids in rigid.items() if bool(fixed[ids].any())]
+        if both:
+            raise EditError(f"{edit_set.name}: region(s) {', '.join(both)} are preserved both rigid and fixed; choose one")
+    handles = torch.nonzero(handles_mask).squeeze(1)
+    if len(handles) == 0:
+        raise EditError(f"{edit_set.name}: the edits leave no handle vertex; add an edit or a fixed region")
+    slip = []
+    for r in regions:
+        if r.kind == "other" or id(r) in bulged or bool(handles_mask[r.vertices].all()):
+            continue
+        if any(bool(torch.isin(r.vertices, ids).float().mean() > 0.5) for ids in rigid.values()):
+            continue  # inside a preserved feature: the rigid term keeps it
+        if bool(handles_mask[r.vertices].all()):
+            continue
+        direction = r.fit.axis if isinstance(r.fit, CylinderFit) else r.fit.normal if isinstance(r.fit, PlaneFit) else None
+        slip.append(SlipRegion(r.kind, r.vertices, direction))
+    slip += [SlipRegion("rigid", ids) for ids in rigid.values() if not bool(carried[ids].all())]
+    return Compiled(edit_set, Constraints(handles, slip), targets[handles], dict(rigid))
+
+
+def _group(groups, name, edit) -> list[Region]:
+    """The regions an edit addresses: a name, or names joined by '+' (one map over their union)."""
+    out: list[Region] = []
+    for part in name.split("+"):
+        if part not in groups or not groups[part]:
+            raise EditError(f"{type(edit).__name__}({name!r}): no region named {part!r} on this mesh; "
+                            f"named regions: {', '.join(sorted(groups)) or 'none'}")
+        out += [r for r in groups[part] if all(r is not o for o in out)]
+    return out
+
+
+def _parts(group: list[Region], ids: torch.Tensor):
+    """How an edit walks a group: cylinder by cylinder when the group is only cylinders (holes, a
+    wall, a bore, each about its own axis), else the whole group at once about one axis."""
+    if all(isinstance(r.fit, CylinderFit) for r in group):
+        return [(r, r.vertices) for r in sorted(group, key=lambda r: -r.area)]
+    return [(None, ids)]
+
+
+def _cylinder_of(region: Region | None, group: list[Region], frame: ObjectFrame):
+    """(centre, axis, radius) a radial edit uses: the cylinder itself, the group's dominant cylinder
+    (over half its area), or the object's axis."""
+    if region is not None and isinstance(region.fit, CylinderFit):
+        return region.fit.center, region.fit.axis, region.fit.radius
+    cyl = [r for r in group if isinstance(r.fit, CylinderFit)]
+    if cyl:
+        big = max(cyl, key=lambda r: r.area)
+        if big.area > 0.5 * sum(r.area for r in group):
+            return big.fit.center, big.fit.axis, big.fit.radius
+    return frame.origin, frame.axis, None
+
+
+def _radius_of(groups, name, frame) -> float:
+    """Radius of a group's largest cylinder, else its largest distance from the object's axis."""
+    group = groups.get(name) or []
+    if not group:
+        raise EditError(f"no region named {name!r} to take a radius from; named regions: {', '.join(sorted(groups))}")
+    cyl = [r for r in group if isinstance(r.fit, CylinderFit)]
+    if cyl:
+        return max(cyl, key=lambda r: r.area).fit.radius
+    return float(frame.extent_radius[name])
+
+
+def _check(edit, group, groups, frame) -> None:
+    """Refuse parameters that would invert or collapse a region, naming the edit."""
+    if isinstance(edit, (Radial, Height, Stretch)) and not float(edit.scale) > 0:
+        raise EditError(f"{edit}: scale must be > 0 (a radius, height or width <= 0 inverts the shape)")
+    if isinstance(edit, Radial) and edit.shift_of:
+        r_ref = _radius_of(groups, edit.shift_of, frame)
+        for region, _ in _parts(group, None):
+            c, a, r = _cylinder_of(region, group, frame)
+            if r is not None and r + (float(edit.scale) - 1) * r_ref <= 0:
+                raise EditError(f"{edit}: shifting {edit.region} by {(float(edit.scale) - 1) * r_ref:.3g} collapses its radius {r:.3g}")
+    if isinstance(edit, Offset) and abs(float(edit.distance)) >= 0.5:
+        raise EditError(f"{edit}: |distance| must be below 0.5 of the object's height")
+    if isinstance(edit, Stretch) and edit.direction not in ("long", "short", "axis"):
+        raise EditError(f"{edit}: direction must be 'long', 'short' or 'axis'")
+    if isinstance(edit, Bulge):
+        if not (0 < edit.width <= 1 and 0 <= edit.center <= 1):
+            raise EditError(f"{edit}: center must be in [0, 1] and width in (0, 1]")
+        wall = _wall_thickness(group, groups)
+        r_ref = _radius_of(groups, edit.reference or edit.region, frame)
+        if wall is not None and -float(edit.amplitude) * r_ref >= wall:
+            raise EditError(f"{edit}: an inward bulge of {-float(edit.amplitude) * r_ref:.3g} is larger than the wall ({wall:.3g})")
+        if float(edit.amplitude) <= -1:
+            raise EditError(f"{edit}: amplitude <= -1 collapses the region")
+
+
+def _wall_thickness(group, groups) -> float | None:
+    """Radial distance from the group's cylinder to the nearest coaxial inward cylinder, if any."""
+    outer = [r for r in group if isinstance(r.fit, CylinderFit) and not r.inward]
+    inner = [r for rs in groups.values() for r in rs if isinstance(r.fit, CylinderFit) and r.inward]
+    gaps = [o.fit.radius - i.fit.radius for o in outer for i in inner
+            if abs(float(o.fit.axis @ i.fit.axis)) > 0.99 and i.fit.radius < o.fit.radius]
+    return min(gaps) if gaps else None
+
+
+def _apply(edit, region, group, groups, frame, x: torch.Tensor, rest: torch.Tensor) -> torch.Tensor:
+    """Map the current targets x (n, 3) of one region of the group by `edit`."""
+    a, origin = frame.axis.to(x), frame.origin.to(x)
+    if isinstance(edit, Height):
+        return x + (edit.scale - 1) * ((x - origin) @ a)[:, None] * a
+    if isinstance(edit, Offset):
+        return x + edit.distance * frame.height * a
+    if isinstance(edit, Stretch):
+        d = a if edit.direction == "axis" else _principal(rest[torch.unique(torch.cat([r.vertices for r in group]))], a, edit.direction)
+        return x + (edit.scale - 1) * (x @ d)[:, None] * d
+    c, axis, _ = _cylinder_of(region, group, frame)
+    c, axis = c.to(x), axis.to(x)
+    d = x - c
+    along = (d @ axis)[:, None] * axis
+    radial = d - along
+    unit = radial / radial.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    if isinstance(edit, Radial):
+        if edit.shift_of:
+            return x + (edit.scale - 1) * _radius_of(groups, edit.shift_of, frame) * unit
+        return c + along + edit.scale * radial
+    # Bulge: Gaussian of the normalised axial position within the region
+    z = d @ axis
+    t = (z - z.min()) / (z.max() - z.min()).clamp_min(1e-12)
+    r_ref = _radius_of(groups, edit.reference or edit.region, frame)
+    bump = edit.amplitude * r_ref * torch.exp(-0.5 * ((t - edit.center) / edit.width) ** 2)
+    return x + bump[:, None] * unit
+
+
+def _principal(points: torch.Tensor, axis: torch.Tensor, which: str) -> torch.Tensor:
+    """Largest ('long') or smallest ('short') principal direction of points, perpendicular to axis."""
+    d = points - points.mean(dim=0)
+    d = d - (d @ axis)[:, None] * axis
+    _, vecs = torch.linalg.eigh(d.T @ d)
+    return vecs[:, 2] if which == "long" else vecs[:, 1]
+
+
+def _grow_ring(mesh: Mesh, mask: torch.Tensor) -> torch.Tensor:
+    """mask plus its one-ring neighbours."""
+    f = mesh.faces
+    touched = mask[f].any(dim=1)
+    out = mask.clone()
+    out[f[touched].reshape(-1)] = True
+    return out
+
+
+def _axis_rules(mesh, regions):
+    cyl = sorted((r for r in regions if r.kind == "cylinder"), key=lambda r: -r.area)
+    planes = sorted((r for r in regions if r.kind == "plane"), key=lambda r: -r.area)
+    return cyl, planes
+
+
+def _perpendicular_planes(planes, axis, tol=0.99):
+    return [p for p in planes if abs(float(p.fit.normal @ axis)) > tol]
+
+
+def _container_roles(mesh, regions):
+    cyl, planes = _axis_rules(mesh, regions)
+    outer = [r for r in cyl if not r.inward]
+    if not outer:
+        return {}
+    wall = outer[0]
+    a = wall.fit.axis
+    groups = {"wall": [wall]}
+    inner = [r for r in cyl if r.inward and abs(float(r.fit.axis @ a)) > 0.99]
+    if inner:
+        groups["inner_wall"] = [inner[0]]
+    ends = _perpendicular_planes(planes, a)
+    if ends:
+        z = [float(p.fit.point @ a) for p in ends]
+        lo, hi = min(z), max(z)
+        groups["bottom"] = [p for p, zz in zip(ends, z) if zz == lo]
+        groups["rim"] = [p for p, zz in zip(ends, z) if zz == hi and zz != lo]
+        if inner:
+            mid = [p for p, zz in zip(ends, z) if lo < zz < hi]
+            if mid:
+                groups["inner_bottom"] = [max(mid, key=lambda p: p.area)]
+    return {k: v for k, v in groups.items() if v}
+
+
+def _gear_roles(mesh, regions):
+    cyl, planes = _axis_rules(mesh, regions)
+    bores = [r for r in cyl if r.inward]
+    if not bores:
+        return {}
+    bore = bores[0]
+    body = _perpendicular_planes(planes, bore.fit.axis)[:2]
+    teeth = [r for r in regions if r is not bore and all(r is not b for b in body)]
+    return {"bore": [bore], "body": body, "teeth": teeth}
+
+
+def _fastener_roles(mesh, regions):
+    cyl, planes = _axis_rules(mesh, regions)
+    groups = {}
+    bores = [r for r in cyl if r.inward]
+    if bores:  # a nut
+        bore = bores[0]
+        groups["bore"] = [bore]
+        groups["flats"] = [p for p in planes if abs(float(p.fit.normal @ bore.fit.axis)) < 0.01]
+        return groups
+    if cyl:  # a screw: shank, thread (unexplained surface around the axis), head (the far end)
+        shank = cyl[0]
+        groups["shank"] = [shank]
+        a = shank.fit.axis
+        others = [r for r in regions if r.kind == "other"]
+        if others:
+            groups["thread"] = others
+        caps = _perpendicular_planes(planes, a)
+        if caps:
+            z = [float(p.fit.point @ a) for p in caps]
+            far = max(z) if abs(max(z) - float(shank.fit.center @ a)) > abs(min(z) - float(shank.fit.center @ a)) else min(z)
+            groups["head"] = [p for p in planes if abs(float(p.fit.normal @ a)) < 0.99 or float(p.fit.point @ a) == far]
+    return groups
+
+
+def _bracket_roles(mesh, regions):
+    cyl, planes = _axis_rules(mesh, regions)
+    groups = {"holes": [r for r in cyl if r.inward]}
+    if planes:
+        base = planes[0]
+        groups["base"] = [base]
+        flange = [p for p in planes[1:] if abs(float(p.fit.normal @ base.fit.normal)) < 0.1]
+        if flange:
+            groups["flange"] = [flange[0]]
+    return {k: v for k, v in groups.items() if v}
+
+
+_ROLE_RULES = {"container": _container_roles, "gear": _gear_roles, "fastener": _fastener_roles, "bracket": _bracket_roles}

@@ -1,0 +1,116 @@
+"""Per-category presets: 24 edit sets each, reproducing the behaviours of the paper's Fig. 3.
+
+A preset picks its family from the named regions a mesh has (a cup or a plate, a screw or a nut), so
+it applies to any mesh of the category whose regions `name_regions` can name, not only to built-ins.
+"""
+
+from __future__ import annotations
+
+from .edits import Bulge, EditSet, EditError, Height, Offset, Preserve, Radial, Stretch
+
+CATEGORIES = ("gear", "fastener", "bracket", "container")
+
+
+def preset(category: str, names: set[str]) -> list[EditSet]:
+    """The 24 edit sets of `category` for a mesh whose named regions are `names`."""
+    families = _FAMILIES.get(category)
+    if families is None:
+        raise EditError(f"no preset for category {category!r}; choose one of {', '.join(CATEGORIES)}")
+    for needed, build in families:
+        if needed <= names:
+            return build(names)
+    wanted = " or ".join("{" + ", ".join(sorted(n)) + "}" for n, _ in families)
+    raise EditError(f"the {category} preset needs regions named {wanted}; this mesh has {', '.join(sorted(names)) or 'none'}")
+
+
+def _cup(names):
+    keep = (Preserve("handle"),) if "handle" in names else ()
+    sets = []
+    for s in (0.85, 0.92, 1.08, 1.15):
+        sets.append(EditSet(f"radius x{s} wall thickness kept", (Radial("wall", s), Radial("inner_wall", s, shift_of="wall")) + keep))
+        sets.append(EditSet(f"radius x{s} wall thickness scaled", (Radial("wall", s), Radial("inner_wall", s)) + keep))
+    # a taller or shorter cup moves the handle's two roots apart: the handle bends with the wall
+    for s in (0.8, 0.9, 1.1, 1.2):
+        sets.append(EditSet(f"height x{s}", (Height("wall+inner_wall", s),)))
+    for r, h in ((0.9, 1.15), (1.1, 0.85), (1.12, 1.12), (0.88, 0.88)):
+        sets.append(EditSet(f"radius x{r} height x{h}", (Radial("wall", r), Radial("inner_wall", r, shift_of="wall"),
+                                                        Height("wall+inner_wall", h))))
+    for a in (-0.05, 0.04, 0.07, 0.1):
+        sets.append(EditSet(f"bulge {a:+}", (Bulge("wall", a), Bulge("inner_wall", a, reference="wall")) + keep))
+    depth = ("inner_bottom",) if "inner_bottom" in names else ()
+    for d in (-0.04, -0.02, 0.02, 0.04):
+        edits = (Offset("inner_bottom", d),) if depth else (Height("inner_wall", 1 - d),)
+        sets.append(EditSet(f"depth {-d:+} of height", edits + keep))
+    return sets
+
+
+def _plate(names):
+    sets = []
+    widen = (0.85, 0.9, 0.95, 1.05, 1.1, 1.15, 1.2, 1.25)
+    for s in widen:
+        sets.append(EditSet(f"widen x{s}, rim kept", (Radial("rim", s, shift_of="rim"), Radial("well", s), Radial("base", s))))
+    for d in (0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.08, 0.1):
+        sets.append(EditSet(f"deepen {d} of height", (Offset("well", -d), Offset("base", -d), Preserve("rim", "fixed"))))
+    for s, d in zip(widen, (0.02, 0.04, 0.06, 0.08, 0.02, 0.04, 0.06, 0.08)):
+        sets.append(EditSet(f"widen x{s} deepen {d}", (Radial("rim", s, shift_of="rim"), Radial("well", s), Radial("base", s),
+                                                      Offset("well", -d), Offset("base", -d))))
+    return sets
+
+
+def _gear(names):
+    sets = []
+    widen = (0.88, 0.94, 1.06, 1.12, 1.18, 1.25)
+    for s in widen:
+        sets.append(EditSet(f"widen x{s} teeth scaled", (Radial("teeth+body", s), Preserve("bore"))))
+        sets.append(EditSet(f"widen x{s} teeth kept", (Radial("body", s), Radial("teeth", s, shift_of="body"), Preserve("bore"))))
+    for h in (0.7, 0.8, 0.9, 1.1, 1.25, 1.4):
+        sets.append(EditSet(f"face width x{h}", (Height("teeth+body+bore", h),)))
+    for s, h in zip(widen, (1.2, 0.85, 1.15, 0.9, 1.1, 0.8)):
+        sets.append(EditSet(f"widen x{s} face width x{h}", (Radial("teeth+body", s), Preserve("bore"),
+                                                           Height("teeth+body+bore", h))))
+    return sets
+
+
+def _screw(names):
+    sets = []
+    for s in (0.85, 0.9, 0.95, 1.05, 1.1, 1.2):
+        sets.append(EditSet(f"head x{s}", (Radial("head", s), Preserve("thread"), Preserve("shank"))))
+    for s in (0.85, 0.9, 0.95, 1.05, 1.1, 1.15):
+        sets.append(EditSet(f"thread and shank x{s}", (Radial("thread+shank", s), Preserve("head"))))
+    for s in (0.85, 0.9, 0.95, 1.05, 1.1, 1.15):
+        sets.append(EditSet(f"thread x{s}, shank kept (countersunk)", (Radial("thread", s), Preserve("shank"), Preserve("head"))))
+    for d in (-0.1, -0.06, -0.03, 0.03, 0.06, 0.1):
+        sets.append(EditSet(f"length {d:+} of height, pitch kept", (Offset("head", d), Preserve("thread"))))
+    return sets
+
+
+def _nut(names):
+    sets = []
+    for s in (0.9, 0.95, 1.05, 1.1, 1.15, 1.2, 1.25, 1.3):
+        sets.append(EditSet(f"flats x{s}, bore kept", (Radial("flats", s), Preserve("bore"))))
+    for s in (0.8, 0.85, 0.9, 0.95, 1.05, 1.1, 1.15, 1.2):
+        sets.append(EditSet(f"bore x{s}, flats kept", (Radial("bore", s), Preserve("flats", "fixed"))))
+    for h in (0.7, 0.8, 0.9, 0.95, 1.05, 1.1, 1.2, 1.3):
+        sets.append(EditSet(f"height x{h}", (Height("flats+bore", h),)))
+    return sets
+
+
+def _bracket(names):
+    sets = []
+    for s in (0.8, 0.85, 0.9, 0.95, 1.05, 1.1, 1.2, 1.3):
+        edits = (Stretch("base+flange", s),) if "flange" in names else (Stretch("base", s),)
+        sets.append(EditSet(f"base wider x{s}, holes kept", edits + (Preserve("holes"),)))
+    for s in (0.7, 0.8, 0.85, 0.9, 1.1, 1.15, 1.2, 1.3):
+        sets.append(EditSet(f"holes x{s}, base kept", (Radial("holes", s),)))
+    for h in (0.8, 0.85, 0.9, 0.95, 1.05, 1.1, 1.2, 1.3):
+        region = "flange" if "flange" in names else "base"
+        sets.append(EditSet(f"{region} taller x{h}, holes kept", (Height(region, h), Preserve("holes"))))
+    return sets
+
+
+_FAMILIES = {
+    "container": [({"wall", "inner_wall"}, _cup), ({"rim", "well", "base"}, _plate)],
+    "gear": [({"teeth", "body", "bore"}, _gear)],
+    "fastener": [({"head", "shank", "thread"}, _screw), ({"bore", "flats"}, _nut)],
+    "bracket": [({"base", "holes"}, _bracket)],
+}

@@ -1,0 +1,183 @@
+"""Quality figures of a deformed variant, and the baselines they are compared with.
+
+Figures (unit-frame lengths): handle_error, slippage_residual (refit of every plane, cylinder and
+sphere region that was edited, preserved or left free: RMS over radius or extent, the largest),
+preserved_error (largest relative change of a preserved attribute: radius of a preserved cylinder
+or sphere, shape of a preserved feature after rigid alignment, wall thickness kept by a shift edit),
+inverted_faces, self_intersections, watertight, triangle quality ratio.
+
+Baselines on the same edits: uniform scaling and axis-aligned scaling fitted to the handle targets
+by least squares, and libigl's ARAP with the same handles and targets.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .edits import Compiled, ObjectFrame, Radial
+from .fit import CylinderFit, SphereFit, fit_cylinder, fit_plane, fit_sphere
+from .mesh import Mesh
+from .regions import Region
+
+
+def quality(mesh: Mesh, regions: list[Region], groups: dict, compiled: Compiled, vertices: torch.Tensor) -> dict:
+    """All figures for one variant (vertices (N, 3), unit frame)."""
+    v = vertices.detach().to(torch.float64).cpu()
+    p = mesh.vertices
+    h = compiled.constraints.handles
+    return {
+        "handle_error": float((v[h] - compiled.targets.detach()).norm(dim=1).max()),
+        "slippage_residual": slippage_residual(regions, compiled, v),
+        "preserved_error": preserved_error(groups, compiled, p, v),
+        "inverted_faces": inverted_faces(mesh, v),
+        "self_intersections": self_intersections(mesh, v),
+        "watertight": bool(mesh.to_trimesh(v).is_watertight),
+        "triangle_quality_ratio": triangle_quality(mesh.faces, v) / triangle_quality(mesh.faces, p),
+    }
+
+
+def _relative_rms(kind: str, pts: torch.Tensor) -> float:
+    if kind == "plane":
+        fit = fit_plane(pts)
+        size = float((pts - pts.mean(0)).norm(dim=1).max()) * 2
+        return fit.rms / max(size, 1e-12)
+    fit = fit_cylinder(pts, max_iter=8) if kind == "cylinder" else fit_sphere(pts, max_iter=8)
+    return fit.rms / max(fit.radius, 1e-12)
+
+
+def slippage_residual(regions: list[Region], compiled: Compiled, v: torch.Tensor) -> float:
+    """Largest relative RMS refit residual over the primitive regions the variant should keep."""
+    bulged = {id(r) for r in regions if r.kind != "other"} - {id(r) for r in regions if _kept(r, compiled)}
+    worst = 0.0
+    total = sum(r.area for r in regions)
+    for r in regions:
+        if r.kind == "other" or id(r) in bulged or len(r.vertices) < 6 or r.area < 0.002 * total:
+            continue
+        worst = max(worst, _relative_rms(r.kind, v[r.vertices]))
+    return worst
+
+
+def _kept(region: Region, compiled: Compiled) -> bool:
+    """Whether a primitive region is meant to stay of its kind (everything but bulged regions)."""
+    from .edits import Bulge
+
+    bulge_names = {e.region for e in compiled.edit_set.edits if isinstance(e, Bulge)}
+    return region.name not in bulge_names
+
+
+def preserved_error(groups: dict, compiled: Compiled, p: torch.Tensor, v: torch.Tensor) -> float:
+    """Largest relative change of a preserved attribute (0 when the edit set preserves nothing)."""
+    worst = 0.0
+    for name, ids in compiled.preserved.items():
+        for r in groups.get(name, []):
+            if isinstance(r.fit, (CylinderFit, SphereFit)) and len(r.vertices) >= 6:
+                refit = fit_cylinder(v[r.vertices], max_iter=20) if isinstance(r.fit, CylinderFit) else fit_sphere(v[r.vertices], max_iter=20)
+                worst = max(worst, abs(refit.radius / r.fit.radius - 1))
+        worst = max(worst, _shape_change(p[ids], v[ids]))
+    for edit in compiled.edit_set.edits:  # wall thickness kept by a shift edit
+        if isinstance(edit, Radial) and edit.shift_of and edit.shift_of in groups:
+            before = _thickness(groups[edit.shift_of], groups[edit.region], p)
+            after = _thickness(groups[edit.shift_of], groups[edit.region], v)
+            if before:
+                worst = max(worst, abs(after / before - 1))
+    return worst
+
+
+def _thickness(outer, inner, x) -> float | None:
+    o = [r for r in outer if isinstance(r.fit, CylinderFit)]
+    i = [r for r in inner if isinstance(r.fit, CylinderFit)]
+    if not o or not i:
+        return None
+    ro = fit_cylinder(x[max(o, key=lambda r: r.area).vertices], max_iter=20).radius
+    ri = fit_cylinder(x[max(i, key=lambda r: r.area).vertices], max_iter=20).radius
+    return abs(ro - ri)
+
+
+def _shape_change(rest: torch.Tensor, cur: torch.Tensor) -> float:
+    """RMS distance after the best rigid alignment, over the feature's diameter."""
+    a, b = rest - rest.mean(0), cur - cur.mean(0)
+    u, _, vh = torch.linalg.svd(b.T @ a)
+    d = torch.diag(torch.tensor([1.0, 1.0, float(torch.det(u @ vh))], dtype=a.dtype))
+    rot = u @ d @ vh
+    rms = float((b - a @ rot.T).pow(2).sum(1).mean().sqrt())
+    return rms / max(float(a.norm(dim=1).max()) * 2, 1e-12)
+
+
+def face_normals(faces: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    t = v[faces]
+    return torch.linalg.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0], dim=1)
+
+
+def inverted_faces(mesh: Mesh, v: torch.Tensor) -> int:
+    """Faces whose normal turned by more than 90 degrees, or that collapsed to zero area."""
+    n0, n1 = face_normals(mesh.faces, mesh.vertices), face_normals(mesh.faces, v)
+    area0 = n0.norm(dim=1)
+    return int(((n0 * n1).sum(1) <= 1e-12 * area0.pow(2)).sum())
+
+
+def self_intersections(mesh: Mesh, v: torch.Tensor) -> int:
+    """Faces that lie inside the solid: the winding number just outside a face is about 0 for a surface
+    that does not cross itself, and near 1 where the face has pushed into another part."""
+    import igl
+
+    n = face_normals(mesh.faces, v)
+    length = n.norm(dim=1, keepdim=True)
+    centres = v[mesh.faces].mean(dim=1)
+    scale = float((v.max(0).values - v.min(0).values).max())
+    probes = centres + 1e-4 * scale * n / length.clamp_min(1e-30)
+    w = igl.fast_winding_number(np.ascontiguousarray(v.numpy()), np.ascontiguousarray(mesh.faces.numpy()),
+                                np.ascontiguousarray(probes.numpy()))
+    return int((np.abs(w) > 0.5).sum())
+
+
+def triangle_quality(faces: torch.Tensor, v: torch.Tensor) -> float:
+    """Mean triangle quality 4 sqrt(3) area / sum of squared edges (1 for equilateral)."""
+    t = v[faces]
+    e = torch.stack([t[:, 1] - t[:, 0], t[:, 2] - t[:, 1], t[:, 0] - t[:, 2]], dim=1)
+    area = face_normals(faces, v).norm(dim=1) / 2
+    q = 4 * np.sqrt(3) * area / e.pow(2).sum(dim=(1, 2)).clamp_min(1e-30)
+    return float(q.mean())
+
+
+def uniform_scaling(mesh: Mesh, compiled: Compiled, frame: ObjectFrame) -> torch.Tensor:
+    """Baseline: one scale about the support point, fitted to the handle targets by least squares."""
+    p, t = mesh.vertices[compiled.constraints.handles] - frame.origin, compiled.targets - frame.origin
+    s = float((p * t).sum() / (p * p).sum().clamp_min(1e-30))
+    return frame.origin + s * (mesh.vertices - frame.origin)
+
+
+def axis_scaling(mesh: Mesh, compiled: Compiled, frame: ObjectFrame) -> torch.Tensor:
+    """Baseline: separate scales along the object's axis and across it, fitted by least squares."""
+    a = frame.axis
+    p, t = mesh.vertices[compiled.constraints.handles] - frame.origin, compiled.targets - frame.origin
+    pa, ta = (p @ a)[:, None] * a, (t @ a)[:, None] * a
+    pr, tr = p - pa, t - ta
+    s_axis = float((pa * ta).sum() / (pa * pa).sum().clamp_min(1e-30))
+    s_across = float((pr * tr).sum() / (pr * pr).sum().clamp_min(1e-30))
+    d = mesh.vertices - frame.origin
+    along = (d @ a)[:, None] * a
+    return frame.origin + s_axis * along + s_across * (d - along)
+
+
+def libigl_arap(mesh: Mesh, compiled: Compiled, iterations: int) -> torch.Tensor:
+    """Baseline: libigl's ARAP with the same handles and targets."""
+    data = arap_precompute(mesh, compiled, iterations)
+    return torch.from_numpy(arap_solve(data, compiled.targets, mesh))
+
+
+def arap_precompute(mesh: Mesh, compiled: Compiled, iterations: int):
+    import igl
+
+    data = igl.ARAPData()
+    data.max_iter = iterations
+    v = np.ascontiguousarray(mesh.vertices.numpy())
+    igl.arap_precomputation(v, np.ascontiguousarray(mesh.faces.numpy()), 3,
+                            np.ascontiguousarray(compiled.constraints.handles.numpy().astype(np.int32)), data)
+    return data
+
+
+def arap_solve(data, targets: torch.Tensor, mesh: Mesh) -> np.ndarray:
+    import igl
+
+    return igl.arap_solve(np.ascontiguousarray(targets.detach().numpy()), data, np.ascontiguousarray(mesh.vertices.numpy()))
