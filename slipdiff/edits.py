@@ -320,17 +320,22 @@ def _radius_of(groups, name, frame) -> float:
     return float(frame.extent_radius[name])
 
 
+def _num(x) -> float:
+    """A parameter's value, also when it is a tensor that carries gradients."""
+    return float(x.detach()) if isinstance(x, torch.Tensor) else float(x)
+
+
 def _check(edit, group, groups, frame) -> None:
     """Refuse parameters that would invert or collapse a region, naming the edit."""
-    if isinstance(edit, (Radial, Height, Stretch)) and not float(edit.scale) > 0:
+    if isinstance(edit, (Radial, Height, Stretch)) and not _num(edit.scale) > 0:
         raise EditError(f"{edit}: scale must be > 0 (a radius, height or width <= 0 inverts the shape)")
     if isinstance(edit, Radial) and edit.shift_of:
         r_ref = _radius_of(groups, edit.shift_of, frame)
         for region, _ in _parts(group, None):
             c, a, r = _cylinder_of(region, group, frame)
-            if r is not None and r + (float(edit.scale) - 1) * r_ref <= 0:
-                raise EditError(f"{edit}: shifting {edit.region} by {(float(edit.scale) - 1) * r_ref:.3g} collapses its radius {r:.3g}")
-    if isinstance(edit, Offset) and abs(float(edit.distance)) >= 0.5:
+            if r is not None and r + (_num(edit.scale) - 1) * r_ref <= 0:
+                raise EditError(f"{edit}: shifting {edit.region} by {(_num(edit.scale) - 1) * r_ref:.3g} collapses its radius {r:.3g}")
+    if isinstance(edit, Offset) and abs(_num(edit.distance)) >= 0.5:
         raise EditError(f"{edit}: |distance| must be below 0.5 of the object's height")
     if isinstance(edit, Stretch) and edit.direction not in ("long", "short", "axis"):
         raise EditError(f"{edit}: direction must be 'long', 'short' or 'axis'")
@@ -339,9 +344,9 @@ def _check(edit, group, groups, frame) -> None:
             raise EditError(f"{edit}: center must be in [0, 1] and width in (0, 1]")
         wall = _wall_thickness(group, groups)
         r_ref = _radius_of(groups, edit.reference or edit.region, frame)
-        if wall is not None and -float(edit.amplitude) * r_ref >= wall:
-            raise EditError(f"{edit}: an inward bulge of {-float(edit.amplitude) * r_ref:.3g} is larger than the wall ({wall:.3g})")
-        if float(edit.amplitude) <= -1:
+        if wall is not None and -_num(edit.amplitude) * r_ref >= wall:
+            raise EditError(f"{edit}: an inward bulge of {-_num(edit.amplitude) * r_ref:.3g} is larger than the wall ({wall:.3g})")
+        if _num(edit.amplitude) <= -1:
             raise EditError(f"{edit}: amplitude <= -1 collapses the region")
 
 

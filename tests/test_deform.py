@@ -1,0 +1,105 @@
+"""The slippage-preserving solver: fixed point, batching, differentiability, reporting."""
+
+import pytest
+import torch
+import trimesh
+
+from slipdiff import detect_regions, load_builtin
+from slipdiff.deform import Constraints, SlipRegion, SlippageSolver
+from slipdiff.edits import EditSet, Preserve, Radial, compile_edits, name_regions, object_frame
+from slipdiff.fit import fit_cylinder
+
+
+@pytest.fixture(scope="module")
+def nut():
+    mesh = load_builtin("hex_nut")
+    regions = detect_regions(mesh)
+    groups = name_regions(mesh, regions, "fastener")
+    return mesh, regions, groups, object_frame(mesh, groups, regions)
+
+
+def _compile(nut, *edits):
+    mesh, regions, groups, frame = nut
+    return compile_edits(mesh, regions, groups, frame, EditSet("test", tuple(edits)))
+
+
+def test_identity_targets_leave_the_mesh_unchanged(nut):
+    mesh = nut[0]
+    c = _compile(nut, Radial("bore", 1.0), Preserve("flats", "fixed"))
+    result = SlippageSolver(mesh.vertices, mesh.faces, c.constraints).solve(c.targets)
+    assert torch.allclose(result.vertices[0], mesh.vertices, atol=1e-10)
+    assert bool(result.converged[0])
+
+
+def test_bore_enlarged_flats_kept(nut):
+    mesh, regions, groups, _ = nut
+    c = _compile(nut, Radial("bore", 1.15), Preserve("flats", "fixed"))
+    result = SlippageSolver(mesh.vertices, mesh.faces, c.constraints).solve(c.targets, iterations=60)
+    v = result.vertices[0]
+    bore = groups["bore"][0]
+    assert fit_cylinder(v[bore.vertices]).radius == pytest.approx(1.15 * bore.fit.radius, rel=1e-3)
+    flats = torch.cat([r.vertices for r in groups["flats"]])
+    assert torch.allclose(v[flats], mesh.vertices[flats])
+    assert bool(result.converged[0])
+
+
+def test_batch_equals_one_by_one(nut):
+    mesh = nut[0]
+    a = _compile(nut, Radial("bore", 0.9), Preserve("flats", "fixed"))
+    b = _compile(nut, Radial("bore", 1.2), Preserve("flats", "fixed"))
+    assert a.constraints.key() == b.constraints.key()
+    solver = SlippageSolver(mesh.vertices, mesh.faces, a.constraints)
+    both = solver.solve(torch.stack([a.targets, b.targets]), iterations=10, tol=0)
+    one = solver.solve(b.targets, iterations=10, tol=0)
+    assert torch.allclose(both.vertices[1], one.vertices[0], atol=1e-12)
+
+
+def test_too_few_iterations_are_reported_not_converged(nut):
+    mesh = nut[0]
+    c = _compile(nut, Radial("bore", 1.25), Preserve("flats", "fixed"))
+    result = SlippageSolver(mesh.vertices, mesh.faces, c.constraints).solve(c.targets, iterations=2)
+    assert not bool(result.converged[0]) and int(result.iterations[0]) == 2 and float(result.residual[0]) > 0
+
+
+def test_float32_matches_float64(nut):
+    mesh = nut[0]
+    c = _compile(nut, Radial("bore", 1.1), Preserve("flats", "fixed"))
+    r64 = SlippageSolver(mesh.vertices, mesh.faces, c.constraints).solve(c.targets, iterations=10, tol=0)
+    r32 = SlippageSolver(mesh.vertices, mesh.faces, c.constraints, dtype=torch.float32).solve(c.targets, iterations=10, tol=0)
+    assert r32.vertices.dtype == torch.float32
+    assert torch.allclose(r32.vertices.double(), r64.vertices, atol=1e-4)
+
+
+def test_gradcheck_on_a_small_mesh():
+    ball = trimesh.creation.icosphere(subdivisions=1, radius=0.5)
+    rest = torch.tensor(ball.vertices, dtype=torch.float64)
+    faces = torch.tensor(ball.faces, dtype=torch.int64)
+    handles = torch.tensor([0, 3, 7, 11, 20])
+    top = torch.nonzero(rest[:, 2] > 0.2).squeeze(1)
+    constraints = Constraints(handles, [SlipRegion("sphere", torch.arange(len(rest))), SlipRegion("rigid", top)])
+    solver = SlippageSolver(rest, faces, constraints)
+    gen = torch.Generator().manual_seed(0)
+    base = rest[handles] + 0.05 * torch.randn(len(handles), 3, dtype=torch.float64, generator=gen)
+    weights = torch.randn(len(rest), 3, dtype=torch.float64, generator=gen)
+
+    def f(t):
+        return (solver.solve(t, iterations=3, tol=0).vertices[0] * weights).sum()
+
+    assert torch.autograd.gradcheck(f, (base.clone().requires_grad_(),), eps=1e-6, atol=1e-5)
+
+
+def test_gradient_of_an_edit_parameter_matches_finite_differences(nut):
+    mesh = nut[0]
+    probe = torch.arange(0, mesh.num_vertices, 7)
+
+    def loss(scale):
+        c = _compile(nut, Radial("bore", scale), Preserve("flats", "fixed"))
+        solver = SlippageSolver(mesh.vertices, mesh.faces, c.constraints)
+        return solver.solve(c.targets, iterations=8, tol=0).vertices[0, probe].norm(dim=1).sum()
+
+    s = torch.tensor(1.1, dtype=torch.float64, requires_grad=True)
+    (grad,) = torch.autograd.grad(loss(s), s)
+    h = 1e-5
+    fd = (loss(torch.tensor(1.1 + h, dtype=torch.float64)) - loss(torch.tensor(1.1 - h, dtype=torch.float64))) / (2 * h)
+    assert float(grad) == pytest.approx(float(fd), rel=1e-4)
+    assert abs(float(grad)) > 1e-3

@@ -1,0 +1,126 @@
+"""Edits: plain data, errors before any solve, presets on built-ins and real meshes, the CLI."""
+
+import json
+
+import pytest
+import trimesh
+
+from slipdiff import BUILTINS, detect_regions, load_builtin, prepare
+from slipdiff.augment import augment
+from slipdiff.cli import main
+from slipdiff.edits import (Bulge, EditError, EditSet, Height, Preserve, Radial, compile_edits, name_regions,
+                            object_frame, parse_edit)
+from slipdiff.fit import fit_cylinder
+from slipdiff.presets import preset
+
+
+@pytest.fixture(scope="module")
+def mug():
+    mesh = load_builtin("mug")
+    regions = detect_regions(mesh)
+    groups = name_regions(mesh, regions, "container")
+    return mesh, regions, groups, object_frame(mesh, groups, regions)
+
+
+def _compile(ctx, *edits):
+    return compile_edits(*ctx, EditSet("t", tuple(edits)))
+
+
+def test_edit_sets_round_trip_through_json():
+    es = EditSet("combined", (Radial("wall", 1.1), Height("wall+inner_wall", 0.9), Bulge("wall", 0.05), Preserve("handle")))
+    assert EditSet.from_dict(json.loads(json.dumps(es.to_dict()))) == es
+
+
+def test_parse_edit_specs():
+    assert parse_edit("radial:wall:1.2") == Radial("wall", 1.2)
+    assert parse_edit("bulge:region=wall,amplitude=0.05,center=0.3") == Bulge("wall", 0.05, center=0.3)
+    with pytest.raises(EditError, match="unknown edit type"):
+        parse_edit("twist:wall:2")
+    with pytest.raises(EditError, match="must be a number"):
+        parse_edit("radial:wall:big")
+
+
+@pytest.mark.parametrize("edit, message", [
+    (Radial("wall", -0.1), "scale must be > 0"),
+    (Height("wall", 0.0), "scale must be > 0"),
+    (Bulge("wall", -0.2), "larger than the wall"),
+    (Radial("spout", 1.1), "no region named 'spout'"),
+    (Radial("inner_wall", 0.05, shift_of="wall"), "collapses its radius"),
+])
+def test_bad_edits_are_refused_before_any_solve(mug, edit, message):
+    with pytest.raises(EditError, match=message):
+        _compile(mug, edit)
+
+
+def test_conflicting_preserves_are_refused(mug):
+    with pytest.raises(EditError, match="both rigid and fixed"):
+        _compile(mug, Radial("wall", 1.1), Preserve("handle", "rigid"), Preserve("handle", "fixed"))
+
+
+def test_radial_edit_targets_follow_the_paper_formula(mug):
+    mesh, _, groups, _ = mug
+    c = _compile(mug, Radial("wall", 1.2))
+    wall = groups["wall"][0]
+    pts = c.targets
+    d = pts - wall.fit.center
+    radial = d - (d @ wall.fit.axis)[:, None] * wall.fit.axis
+    assert float(radial.norm(dim=1).min()) == pytest.approx(1.2 * wall.fit.radius, rel=1e-3)
+
+
+def test_thickness_kept_on_the_mug(mug):
+    mesh, regions, groups, _ = mug
+    edits = (Radial("wall", 1.1), Radial("inner_wall", 1.1, shift_of="wall"), Preserve("handle"))
+    aug = augment(mesh, [EditSet("wider", edits)], regions=regions)
+    v = aug.variants[0]
+    outer = fit_cylinder(v.vertices[groups["wall"][0].vertices]).radius
+    inner = fit_cylinder(v.vertices[groups["inner_wall"][0].vertices]).radius
+    before = groups["wall"][0].fit.radius - groups["inner_wall"][0].fit.radius
+    assert outer - inner == pytest.approx(before, rel=0.01)
+    assert outer == pytest.approx(1.1 * groups["wall"][0].fit.radius, rel=1e-3)
+    f = v.figures
+    assert v.converged and f["watertight"] and f["inverted_faces"] == 0 and f["self_intersections"] == 0
+    assert f["slippage_residual"] < 0.01 and f["preserved_error"] < 0.01
+
+
+@pytest.mark.parametrize("name", list(BUILTINS))
+def test_every_builtin_preset_has_24_edit_sets_that_compile(name):
+    mesh = load_builtin(name)
+    regions = detect_regions(mesh)
+    groups = name_regions(mesh, regions, mesh.category)
+    frame = object_frame(mesh, groups, regions)
+    sets = preset(mesh.category, set(groups))
+    assert len(sets) == 24 and len({s.name for s in sets}) == 24
+    for es in sets:
+        c = compile_edits(mesh, regions, groups, frame, es)
+        assert len(c.constraints.handles) > 0
+
+
+@pytest.mark.parametrize("file, category", [("container_cup.stl", "container"), ("fastener_hex_nut.ply", "fastener"),
+                                            ("gear_gearwheel.stl", "gear"), ("bracket_anchor.off", "bracket")])
+def test_presets_apply_to_real_meshes_through_detected_regions(shared_meshes, file, category):
+    mesh = prepare(shared_meshes / file)
+    regions = detect_regions(mesh)
+    groups = name_regions(mesh, regions, category)
+    sets = preset(category, set(groups))
+    frame = object_frame(mesh, groups, regions)
+    assert len(sets) == 24
+    assert all(len(compile_edits(mesh, regions, groups, frame, es).constraints.handles) for es in sets)
+
+
+def test_augment_cli_writes_variants_with_the_canonical_connectivity(tmp_path, capsys):
+    out = tmp_path / "nut"
+    assert main(["augment", "hex_nut", "--variants", "3", "--out", str(out)]) == 0
+    canonical = trimesh.load(out / "canonical.ply", process=False)
+    entries = json.loads((out / "variants.json").read_text())
+    assert len(entries) == 3
+    for e in entries:
+        assert {"handle_error", "slippage_residual", "preserved_error", "inverted_faces", "watertight", "edits"} <= set(e)
+        variant = trimesh.load(out / e["file"], process=False)
+        assert (variant.faces == canonical.faces).all() and len(variant.vertices) == len(canonical.vertices)
+    assert (out / "variants.png").stat().st_size > 10_000
+
+
+def test_augment_cli_bad_edit_is_one_line(tmp_path, capsys):
+    code = main(["augment", "mug", "--out", str(tmp_path / "x"), "--edit", "radial:wall:-1"])
+    err = capsys.readouterr().err
+    assert code == 2 and "scale must be > 0" in err and err.count("\n") == 1
