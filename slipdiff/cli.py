@@ -55,6 +55,8 @@ def _parser() -> argparse.ArgumentParser:
     g = sub.add_parser("generate", help="run the main job on built-in objects (or the ones named)")
     g.add_argument("--objects", nargs="+", metavar="NAME", help="built-in names or mesh files (default: all built-ins)")
     g.add_argument("--out", default="out", help="output folder (default: out)")
+    g.add_argument("--variants", type=int, default=4, help="shape variants per object from its preset (default 4)")
+    g.add_argument("--seed", type=int, default=0, help="seed for choosing the preset's edit sets")
     g.set_defaults(run=_generate)
     return p
 
@@ -128,11 +130,13 @@ def _augment(args) -> int:
 def _generate(args) -> int:
     from .pipeline import generate
 
-    summary = generate(args.objects, args.out)
+    summary = generate(args.objects, args.out, variants=args.variants, seed=args.seed)
     failed = {k: v["error"] for k, v in summary.items() if "error" in v}
     for name, err in failed.items():
         print(f"slipdiff: {name}: {err}", file=sys.stderr)
-    print(f"inspected {len(summary) - len(failed)} objects; report in {args.out}/report/")
+    made = sum(len(v.get("variants", [])) for v in summary.values())
+    print(f"inspected {len(summary) - len(failed)} objects, made {made} variants; report in {args.out}/report/, "
+          f"variants in {args.out}/variants/")
     return 1 if failed and len(failed) == len(summary) else 0
 
 

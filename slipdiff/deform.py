@@ -213,7 +213,7 @@ class SlippageSolver:
         turns = None
         for it in range(iterations):
             M = self._covariance(x)
-            q = _rotation_part(M, q, steps=3 if it else 8)
+            q = _rotation_part(M, q, steps=1 if it else 8)  # warm-started: one step per iteration
             R = _quat_to_matrix(q)
             local = R
             if self.mode == "slippage":  # similarity: s_i = tr(R_i^T M_i) / sum_j w_ij |e_ij|^2
@@ -356,12 +356,8 @@ _PROJECT = {"plane": _project_plane, "cylinder": _project_cylinder, "sphere": _p
 
 
 def _quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], dim=-1).reshape(q.shape[:-1] + (3, 3))
+    r = _quat_entries(*q.unbind(-1))
+    return torch.stack([torch.stack(row, dim=-1) for row in r], dim=-2)
 
 
 def _matrix_to_quat_guess(m: torch.Tensor) -> torch.Tensor:
@@ -375,26 +371,35 @@ def _matrix_to_quat_guess(m: torch.Tensor) -> torch.Tensor:
 def _rotation_part(A: torch.Tensor, q: torch.Tensor, steps: int) -> torch.Tensor:
     """Rotation maximising tr(R^T A) for each 3x3 A (..., 3, 3), as unit quaternions (Mueller et al. 2016).
 
-    Each step turns R about omega = sum_k r_k x a_k / (|sum_k r_k . a_k| + eps); warm-started from q.
-    Always a proper rotation, smooth in A, and cheap: elementwise work only.
+    Each step turns R about omega = sum_k r_k x a_k / (|sum_k r_k . a_k| + eps) (r_k, a_k the columns);
+    warm-started from q. Always a proper rotation, smooth in A, and written on the nine entries as
+    separate tensors, so each step is a few dozen elementwise operations over all vertices at once.
     """
-    eps = 1e-9 * A.abs().amax(dim=(-1, -2), keepdim=True).squeeze(-1).clamp_min(1e-30)
+    a = [[A[..., i, j] for j in range(3)] for i in range(3)]
+    eps = 1e-9 * A.abs().amax(dim=(-1, -2)).clamp_min(1e-30)
+    w, x, y, z = q.unbind(-1)
     for _ in range(steps):
-        R = _quat_to_matrix(q)
-        omega = torch.linalg.cross(R.transpose(-1, -2), A.transpose(-1, -2), dim=-1).sum(dim=-2)
-        omega = omega / ((R * A).sum(dim=(-1, -2))[..., None].abs() + eps)
-        angle = omega.norm(dim=-1, keepdim=True)
+        r = _quat_entries(w, x, y, z)
+        ox = sum(r[1][k] * a[2][k] - r[2][k] * a[1][k] for k in range(3))
+        oy = sum(r[2][k] * a[0][k] - r[0][k] * a[2][k] for k in range(3))
+        oz = sum(r[0][k] * a[1][k] - r[1][k] * a[0][k] for k in range(3))
+        denom = sum(r[i][k] * a[i][k] for i in range(3) for k in range(3)).abs() + eps
+        ox, oy, oz = ox / denom, oy / denom, oz / denom
+        angle = torch.sqrt(ox * ox + oy * oy + oz * oz + 1e-30)
         half = angle / 2
-        # sin(half)/angle, smooth at 0
-        scale = torch.where(angle > 1e-8, torch.sin(half) / angle.clamp_min(1e-8), 0.5 - angle * angle / 48)
-        dq = torch.cat([torch.cos(half), omega * scale], dim=-1)
-        q = _quat_mul(dq, q)
-        q = q / q.norm(dim=-1, keepdim=True)
-    return q
+        c = torch.cos(half)
+        sn = torch.sin(half) / angle  # sin(angle/2)/angle, smooth: angle >= 1e-15
+        dx, dy, dz = ox * sn, oy * sn, oz * sn
+        w, x, y, z = (c * w - dx * x - dy * y - dz * z, c * x + dx * w + dy * z - dz * y,
+                      c * y - dx * z + dy * w + dz * x, c * z + dx * y - dy * x + dz * w)
+        norm = torch.sqrt(w * w + x * x + y * y + z * z)
+        w, x, y, z = w / norm, x / norm, y / norm, z / norm
+    return torch.stack([w, x, y, z], dim=-1)
 
 
-def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], dim=-1)
+def _quat_entries(w, x, y, z):
+    """The rotation matrix of unit quaternions, entry by entry ([row][column] lists of tensors)."""
+    xx, yy, zz, xy, xz, yz, wx, wy, wz = x * x, y * y, z * z, x * y, x * z, y * z, w * x, w * y, w * z
+    return [[1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy)],
+            [2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx)],
+            [2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy)]]

@@ -67,3 +67,5 @@ def test_generate_writes_pictures_and_summary(tmp_path, capsys):
     assert summary["hex_nut"]["watertight"] and "error" in summary[str(tmp_path / "nope.stl")]
     assert (tmp_path / "run" / "report" / "objects" / "hex_nut.png").stat().st_size > 10_000
     assert (tmp_path / "run" / "report" / "objects" / "cube.png").exists()
+    assert len(summary["hex_nut"]["variants"]) == 4
+    assert len(list((tmp_path / "run" / "variants" / "hex_nut").glob("variant_*.ply"))) == 4

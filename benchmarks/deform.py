@@ -1,0 +1,126 @@
+"""Deformation speed and quality. Last line: one JSON object.
+
+Speed: the built-in mug (about 10k vertices), 24 radial variants sharing one handle set, a fixed
+number of iterations: our solver in ARAP mode against libigl's ARAP (same handles, targets,
+iterations), measured in the same run; also the full slippage solver. Time against vertex count on
+the mug at about 1k, 10k and 100k vertices. Quality: every preset of every built-in object and of
+the real meshes, with uniform scaling, axis-aligned scaling and libigl ARAP on the same edits.
+
+Run: python benchmarks/deform.py [--quick]   (--quick: speed only)
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from slipdiff import BUILTINS, detect_regions, load_builtin, prepare
+from slipdiff.augment import augment, compile_all
+from slipdiff.deform import SlippageSolver
+from slipdiff.edits import EditSet, Preserve, Radial, compile_edits, name_regions, object_frame
+from slipdiff.quality import arap_precompute, arap_solve, axis_scaling, quality, uniform_scaling
+
+warnings.filterwarnings("ignore")
+ITERATIONS = 20
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
+
+
+def radial_batch(mesh, variants=24):
+    regions = detect_regions(mesh)
+    groups = name_regions(mesh, regions, "container")
+    frame = object_frame(mesh, groups, regions)
+    scales = np.linspace(0.85, 1.15, variants)
+    sets = [EditSet(f"r{s:.3f}", (Radial("wall", float(s)), Radial("inner_wall", float(s), shift_of="wall"))) for s in scales]
+    return [compile_edits(mesh, regions, groups, frame, es) for es in sets]
+
+
+def time_ours(mesh, compiled, mode, dtype=torch.float64):
+    t = time.perf_counter()
+    solver = SlippageSolver(mesh.vertices, mesh.faces, compiled[0].constraints, mode=mode, dtype=dtype)
+    setup = time.perf_counter() - t
+    targets = torch.stack([c.targets for c in compiled])
+    t = time.perf_counter()
+    solver.solve(targets, iterations=ITERATIONS, tol=0)
+    return setup, time.perf_counter() - t
+
+
+def time_libigl(mesh, compiled):
+    t = time.perf_counter()
+    data = arap_precompute(mesh, compiled[0], ITERATIONS)
+    setup = time.perf_counter() - t
+    t = time.perf_counter()
+    for c in compiled:
+        arap_solve(data, c.targets, mesh)
+    return setup, time.perf_counter() - t
+
+
+def speed():
+    mug = load_builtin("mug")
+    compiled = radial_batch(mug)
+    time_ours(mug, compiled[:2], "arap")  # warm-up
+    ours_setup, ours = time_ours(mug, compiled, "arap")
+    slip_setup, slip = time_ours(mug, compiled, "slippage")
+    _, ours32 = time_ours(mug, compiled, "arap", torch.float32)
+    _, slip32 = time_ours(mug, compiled, "slippage", torch.float32)
+    igl_setup, igl = time_libigl(mug, compiled)
+    n = len(compiled)
+    scaling = []
+    tm = mug.to_trimesh()
+    for options in ({"target_faces": 2_000}, {}, {"max_edge": 0.0095}):
+        mesh = prepare(tm, **options)
+        c = radial_batch(mesh)
+        _, t = time_ours(mesh, c, "slippage")
+        scaling.append({"vertices": mesh.num_vertices, "s_per_variant": t / n})
+    slope = float(np.polyfit(np.log([s["vertices"] for s in scaling]), np.log([s["s_per_variant"] for s in scaling]), 1)[0])
+    return {"vertices": mug.num_vertices, "variants": n, "iterations": ITERATIONS,
+            "ours_s_per_variant": ours / n, "libigl_arap_s_per_variant": igl / n, "speedup": igl / ours,
+            "slippage_s_per_variant": slip / n, "float32": {"ours_s_per_variant": ours32 / n, "speedup": igl / ours32,
+                                                            "slippage_s_per_variant": slip32 / n},
+            "setup_s": {"ours": ours_setup, "slippage": slip_setup, "libigl": igl_setup},
+            "scaling": scaling, "loglog_slope": slope}
+
+
+def quality_table():
+    cases = [(name, load_builtin(name), BUILTINS[name].category) for name in BUILTINS]
+    for file, category in (("container_cup.stl", "container"), ("container_can.stl", "container"),
+                           ("fastener_hex_nut.ply", "fastener"), ("gear_gearwheel.stl", "gear"),
+                           ("bracket_anchor.off", "bracket"), ("bracket_joint.off", "bracket")):
+        cases.append((file, prepare(SHARED / file, max_edge=0.05), category))
+    rows = []
+    for name, mesh, category in cases:
+        aug = augment(mesh, category=category)
+        compiled = compile_all(aug)
+        methods = {"slipdiff": [v.figures for v in aug.variants], "uniform": [], "axis": [], "arap": []}
+        data = arap_precompute(mesh, compiled[0], 60)
+        for c in compiled:
+            methods["uniform"].append(quality(mesh, aug.regions, aug.groups, c, uniform_scaling(mesh, c, aug.frame)))
+            methods["axis"].append(quality(mesh, aug.regions, aug.groups, c, axis_scaling(mesh, c, aug.frame)))
+            d = arap_precompute(mesh, c, 60) if c.constraints.key() != compiled[0].constraints.key() else data
+            methods["arap"].append(quality(mesh, aug.regions, aug.groups, c, torch.from_numpy(arap_solve(d, c.targets, mesh))))
+        row = {"object": name, "variants": len(compiled), "converged": sum(v.converged for v in aug.variants)}
+        for method, figs in methods.items():
+            row[method] = {"handle_error_max": max(f["handle_error"] for f in figs),
+                           "slippage_residual_max": max(f["slippage_residual"] for f in figs),
+                           "preserved_error_max": max(f["preserved_error"] for f in figs),
+                           "variants_with_inverted_faces": sum(f["inverted_faces"] > 0 for f in figs),
+                           "variants_meeting_1pct": sum(f["slippage_residual"] <= 0.01 and f["preserved_error"] <= 0.01
+                                                        and f["inverted_faces"] == 0 for f in figs)}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    return rows
+
+
+if __name__ == "__main__":
+    result = speed()
+    print("speed:", json.dumps(result, indent=1), flush=True)
+    if "--quick" not in sys.argv:
+        result["quality"] = quality_table()
+    result["peak_memory_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps(result))
