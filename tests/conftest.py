@@ -12,3 +12,14 @@ def shared_meshes() -> Path:
     if not SHARED_MESHES.is_dir():
         pytest.fail(f"real meshes expected at {SHARED_MESHES} (../shared/meshes beside the checkout)")
     return SHARED_MESHES
+
+
+def edit_context(name: str):
+    """(mesh, regions, groups, frame) of a built-in object, what compile_edits takes."""
+    from slipdiff import detect_regions, load_builtin
+    from slipdiff.edits import name_regions, object_frame
+
+    mesh = load_builtin(name)
+    regions = detect_regions(mesh)
+    groups = name_regions(mesh, regions, mesh.category)
+    return mesh, regions, groups, object_frame(mesh, groups, regions)

@@ -3,19 +3,16 @@
 import pytest
 import torch
 import trimesh
+from conftest import edit_context
 
-from slipdiff import detect_regions, load_builtin
 from slipdiff.deform import Constraints, SlipRegion, SlippageSolver
-from slipdiff.edits import EditSet, Preserve, Radial, compile_edits, name_regions, object_frame
+from slipdiff.edits import EditSet, Preserve, Radial, compile_edits
 from slipdiff.fit import fit_cylinder
 
 
 @pytest.fixture(scope="module")
 def nut():
-    mesh = load_builtin("hex_nut")
-    regions = detect_regions(mesh)
-    groups = name_regions(mesh, regions, "fastener")
-    return mesh, regions, groups, object_frame(mesh, groups, regions)
+    return edit_context("hex_nut")
 
 
 def _compile(nut, *edits):

@@ -4,6 +4,7 @@ import json
 
 import pytest
 import trimesh
+from conftest import edit_context
 
 from slipdiff import BUILTINS, detect_regions, load_builtin, prepare
 from slipdiff.augment import augment
@@ -16,10 +17,7 @@ from slipdiff.presets import preset
 
 @pytest.fixture(scope="module")
 def mug():
-    mesh = load_builtin("mug")
-    regions = detect_regions(mesh)
-    groups = name_regions(mesh, regions, "container")
-    return mesh, regions, groups, object_frame(mesh, groups, regions)
+    return edit_context("mug")
 
 
 def _compile(ctx, *edits):
