@@ -6,7 +6,7 @@ targets). Edits on the same vertices compose in order (radial then height is the
 shared vertex (a shifted tooth on a scaled body) map it once, by the first. `Preserve` keeps a feature as
 it is: `rigid` (it may move, never change shape: wall thickness, hole diameter, thread pitch) or
 `fixed` (v* = v, the paper's zero displacement); a preserved feature wins over an edit on the
-vertices they share, with a one-ring margin so the solver has room to blend.
+vertices they share, with a margin of free vertices (MARGIN_RINGS) so the solver has room to blend.
 
 Names come from a built-in object's semantic labels, or, on any other mesh, from `name_regions`,
 which assigns the same names to detected regions by category rules; so presets apply to both.
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
 
+import numpy as np
 import torch
 
 from .deform import Constraints, SlipRegion
@@ -23,6 +24,9 @@ from .errors import SlipdiffError
 from .fit import CylinderFit, PlaneFit
 from .mesh import Mesh
 from .regions import Region
+
+
+MARGIN_RINGS = 1  # free vertices between a preserved feature and the handles of an edit around it
 
 
 class EditError(SlipdiffError):
@@ -35,11 +39,14 @@ class Radial:
 
     shift_of: instead of scaling, move every vertex outward by (scale - 1) times that group's radius,
     which keeps widths: an inner wall given shift_of='wall' keeps the wall thickness.
+    keep_radius: scale about that group's radius instead of the axis (r' = r_k + scale (r - r_k)), so
+    a gear body widens while its bore keeps its size.
     """
 
     region: str
     scale: float
     shift_of: str | None = None
+    keep_radius: str | None = None
 
 
 @dataclass(frozen=True)
@@ -233,7 +240,8 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
         # each vertex once per kind of edit: where two radial edits meet (teeth on a body) the first
         # wins; edits of different kinds compose (radial, then height)
         mapped = done.setdefault(type(edit), torch.zeros(n, dtype=torch.bool))
-        for region, vid in _parts(group, ids):
+        pieces = isinstance(edit, Radial) and bool(edit.shift_of)
+        for region, vid in _parts(group, ids[~mapped[ids]] if pieces else ids, mesh, rigid_pieces=pieces):
             vid = vid[~mapped[vid]]
             targets[vid] = _apply(edit, region, group, groups, frame, targets[vid], p)
             mapped[vid] = True
@@ -253,7 +261,7 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
         keep[ids] = True
     keep |= fixed
     if bool((keep & owned).any()):
-        owned &= ~_grow_ring(mesh, keep)  # preserved features win, with a one-ring margin
+        owned &= ~_grow_ring(mesh, keep, MARGIN_RINGS)  # preserved features win, with a margin to blend in
     handles_mask = owned | fixed | carried
     targets[fixed] = p[fixed]
     if rigid:
@@ -288,12 +296,31 @@ def _group(groups, name, edit) -> list[Region]:
     return out
 
 
-def _parts(group: list[Region], ids: torch.Tensor):
+def _parts(group: list[Region], ids: torch.Tensor | None, mesh: Mesh | None = None, rigid_pieces: bool = False):
     """How an edit walks a group: cylinder by cylinder when the group is only cylinders (holes, a
-    wall, a bore, each about its own axis), else the whole group at once about one axis."""
+    wall, a bore, each about its own axis); connected piece by piece for a radial shift of anything
+    else (each gear tooth, apart from where the body already moved it, goes out along its own
+    direction, unchanged); else all at once."""
     if all(isinstance(r.fit, CylinderFit) for r in group):
         return [(r, r.vertices) for r in sorted(group, key=lambda r: -r.area)]
+    if rigid_pieces and mesh is not None:
+        return [(None, piece) for piece in _pieces(mesh, ids)]
     return [(None, ids)]
+
+
+def _pieces(mesh: Mesh, ids: torch.Tensor) -> list[torch.Tensor]:
+    """Connected components of the vertex set `ids` along mesh edges."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    inside = torch.zeros(mesh.num_vertices, dtype=torch.bool)
+    inside[ids] = True
+    e = mesh.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    e = e[inside[e].all(dim=1)].numpy()
+    n = mesh.num_vertices
+    _, label = connected_components(sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)), directed=False)
+    label = torch.from_numpy(label)[ids]
+    return [ids[label == k] for k in torch.unique(label)]
 
 
 def _cylinder_of(region: Region | None, group: list[Region], frame: ObjectFrame):
@@ -376,9 +403,13 @@ def _apply(edit, region, group, groups, frame, x: torch.Tensor, rest: torch.Tens
     radial = d - along
     unit = radial / radial.norm(dim=1, keepdim=True).clamp_min(1e-12)
     if isinstance(edit, Radial):
+        r_keep = _radius_of(groups, edit.keep_radius, frame) if edit.keep_radius else 0.0
         if edit.shift_of:
-            return x + (edit.scale - 1) * _radius_of(groups, edit.shift_of, frame) * unit
-        return c + along + edit.scale * radial
+            if region is None:  # a piece moves as one, along the direction of its centre
+                mid = radial.mean(dim=0, keepdim=True)
+                unit = (mid / mid.norm().clamp_min(1e-12)).expand_as(radial)
+            return x + (edit.scale - 1) * (_radius_of(groups, edit.shift_of, frame) - r_keep) * unit
+        return c + along + (r_keep + edit.scale * (radial.norm(dim=1, keepdim=True) - r_keep)) * unit
     # Bulge: Gaussian of the normalised axial position within the region
     z = d @ axis
     t = (z - z.min()) / (z.max() - z.min()).clamp_min(1e-12)
@@ -395,12 +426,12 @@ def _principal(points: torch.Tensor, axis: torch.Tensor, which: str) -> torch.Te
     return vecs[:, 2] if which == "long" else vecs[:, 1]
 
 
-def _grow_ring(mesh: Mesh, mask: torch.Tensor) -> torch.Tensor:
-    """mask plus its one-ring neighbours."""
-    f = mesh.faces
-    touched = mask[f].any(dim=1)
+def _grow_ring(mesh: Mesh, mask: torch.Tensor, rings: int) -> torch.Tensor:
+    """mask plus its neighbours up to `rings` edges away."""
     out = mask.clone()
-    out[f[touched].reshape(-1)] = True
+    for _ in range(rings):
+        touched = out[mesh.faces].any(dim=1)
+        out[mesh.faces[touched].reshape(-1)] = True
     return out
 
 

@@ -28,8 +28,8 @@ def quality(mesh: Mesh, regions: list[Region], groups: dict, compiled: Compiled,
     h = compiled.constraints.handles
     return {
         "handle_error": float((v[h] - compiled.targets.detach()).norm(dim=1).max()),
-        "slippage_residual": slippage_residual(regions, compiled, v),
-        "preserved_error": preserved_error(groups, compiled, p, v),
+        "slippage_residual": slippage_residual(mesh, regions, compiled, v),
+        "preserved_error": preserved_error(mesh, groups, compiled, v),
         "inverted_faces": inverted_faces(mesh, v),
         "self_intersections": self_intersections(mesh, v),
         "watertight": bool(mesh.to_trimesh(v).is_watertight),
@@ -37,24 +37,27 @@ def quality(mesh: Mesh, regions: list[Region], groups: dict, compiled: Compiled,
     }
 
 
-def _relative_rms(kind: str, pts: torch.Tensor) -> float:
+def _relative_rms(kind: str, pts: torch.Tensor, normals: torch.Tensor) -> float:
     if kind == "plane":
         fit = fit_plane(pts)
         size = float((pts - pts.mean(0)).norm(dim=1).max()) * 2
         return fit.rms / max(size, 1e-12)
-    fit = fit_cylinder(pts, max_iter=8) if kind == "cylinder" else fit_sphere(pts, max_iter=8)
+    # the closed-form fit (axis from the normals, algebraic circle or sphere): cheap, and where it is
+    # not the optimum it only overstates the residual
+    fit = fit_cylinder(pts, normals, max_iter=0) if kind == "cylinder" else fit_sphere(pts, max_iter=0)
     return fit.rms / max(fit.radius, 1e-12)
 
 
-def slippage_residual(regions: list[Region], compiled: Compiled, v: torch.Tensor) -> float:
+def slippage_residual(mesh: Mesh, regions: list[Region], compiled: Compiled, v: torch.Tensor) -> float:
     """Largest relative RMS refit residual over the primitive regions the variant should keep."""
+    normals = face_normals(mesh.faces, v)  # area-weighted: they start each cylinder refit's axis
     bulged = {id(r) for r in regions if r.kind != "other"} - {id(r) for r in regions if _kept(r, compiled)}
     worst = 0.0
     total = sum(r.area for r in regions)
     for r in regions:
         if r.kind == "other" or id(r) in bulged or len(r.vertices) < 6 or r.area < 0.002 * total:
             continue
-        worst = max(worst, _relative_rms(r.kind, v[r.vertices]))
+        worst = max(worst, _relative_rms(r.kind, v[r.vertices], normals[r.faces]))
     return worst
 
 
@@ -66,32 +69,37 @@ def _kept(region: Region, compiled: Compiled) -> bool:
     return region.name not in bulge_names
 
 
-def preserved_error(groups: dict, compiled: Compiled, p: torch.Tensor, v: torch.Tensor) -> float:
+def preserved_error(mesh: Mesh, groups: dict, compiled: Compiled, v: torch.Tensor) -> float:
     """Largest relative change of a preserved attribute (0 when the edit set preserves nothing)."""
+    p = mesh.vertices
+    normals = {"rest": face_normals(mesh.faces, p), "now": face_normals(mesh.faces, v)}
     worst = 0.0
     for name, ids in compiled.preserved.items():
         for r in groups.get(name, []):
-            if isinstance(r.fit, (CylinderFit, SphereFit)) and len(r.vertices) >= 6:
-                refit = fit_cylinder(v[r.vertices], max_iter=20) if isinstance(r.fit, CylinderFit) else fit_sphere(v[r.vertices], max_iter=20)
-                worst = max(worst, abs(refit.radius / r.fit.radius - 1))
+            if isinstance(r.fit, CylinderFit) and len(r.vertices) >= 6:
+                worst = max(worst, abs(_radius(r, v, normals["now"]) / r.fit.radius - 1))
+            elif isinstance(r.fit, SphereFit) and len(r.vertices) >= 6:
+                worst = max(worst, abs(fit_sphere(v[r.vertices], max_iter=20).radius / r.fit.radius - 1))
         worst = max(worst, _shape_change(p[ids], v[ids]))
     for edit in compiled.edit_set.edits:  # wall thickness kept by a shift edit
         if isinstance(edit, Radial) and edit.shift_of and edit.shift_of in groups:
-            before = _thickness(groups[edit.shift_of], groups[edit.region], p)
-            after = _thickness(groups[edit.shift_of], groups[edit.region], v)
+            before = _thickness(groups[edit.shift_of], groups[edit.region], p, normals["rest"])
+            after = _thickness(groups[edit.shift_of], groups[edit.region], v, normals["now"])
             if before:
                 worst = max(worst, abs(after / before - 1))
     return worst
 
 
-def _thickness(outer, inner, x) -> float | None:
+def _radius(region: Region, x: torch.Tensor, normals: torch.Tensor) -> float:
+    return fit_cylinder(x[region.vertices], normals[region.faces], max_iter=20).radius
+
+
+def _thickness(outer, inner, x, normals) -> float | None:
     o = [r for r in outer if isinstance(r.fit, CylinderFit)]
     i = [r for r in inner if isinstance(r.fit, CylinderFit)]
     if not o or not i:
         return None
-    ro = fit_cylinder(x[max(o, key=lambda r: r.area).vertices], max_iter=20).radius
-    ri = fit_cylinder(x[max(i, key=lambda r: r.area).vertices], max_iter=20).radius
-    return abs(ro - ri)
+    return abs(_radius(max(o, key=lambda r: r.area), x, normals) - _radius(max(i, key=lambda r: r.area), x, normals))
 
 
 def _shape_change(rest: torch.Tensor, cur: torch.Tensor) -> float:
