@@ -2,7 +2,8 @@
 
 Speed: the built-in mug (about 10k vertices), 24 radial variants sharing one handle set, a fixed
 number of iterations: our solver in ARAP mode against libigl's ARAP (same handles, targets,
-iterations), measured in the same run; also the full slippage solver. Time against vertex count on
+iterations), measured in the same run; also the full slippage solver. `ours` is the solver with
+torch.compile (float64; its one-off compile is reported as setup); eager and float32 runs beside it. Time against vertex count on
 the mug at about 1k, 10k and 100k vertices. Quality: every preset of every built-in object and of
 the real meshes, with uniform scaling, axis-aligned scaling and libigl ARAP on the same edits.
 
@@ -41,11 +42,14 @@ def radial_batch(mesh, variants=24):
     return [compile_edits(mesh, regions, groups, frame, es) for es in sets]
 
 
-def time_ours(mesh, compiled, mode, dtype=torch.float64):
+def time_ours(mesh, compiled, mode, dtype=torch.float64, compile=False):
+    """(setup seconds, solve seconds) for all variants at once; a compiled solver is warmed up first."""
     t = time.perf_counter()
-    solver = SlippageSolver(mesh.vertices, mesh.faces, compiled[0].constraints, mode=mode, dtype=dtype)
-    setup = time.perf_counter() - t
+    solver = SlippageSolver(mesh.vertices, mesh.faces, compiled[0].constraints, mode=mode, dtype=dtype, compile=compile)
     targets = torch.stack([c.targets for c in compiled])
+    if compile:
+        solver.solve(targets, iterations=2, tol=0)  # the one-off compile
+    setup = time.perf_counter() - t
     t = time.perf_counter()
     solver.solve(targets, iterations=ITERATIONS, tol=0)
     return setup, time.perf_counter() - t
@@ -65,26 +69,29 @@ def speed():
     mug = load_builtin("mug")
     compiled = radial_batch(mug)
     time_ours(mug, compiled[:2], "arap")  # warm-up
-    ours_setup, ours = time_ours(mug, compiled, "arap")
-    slip_setup, slip = time_ours(mug, compiled, "slippage")
-    _, ours32 = time_ours(mug, compiled, "arap", torch.float32)
-    _, slip32 = time_ours(mug, compiled, "slippage", torch.float32)
-    igl_setup, igl = time_libigl(mug, compiled)
     n = len(compiled)
+    runs = {}
+    for label, mode, dtype, comp in (("arap_eager_f64", "arap", torch.float64, False), ("arap_compiled_f64", "arap", torch.float64, True),
+                                     ("arap_compiled_f32", "arap", torch.float32, True),
+                                     ("slippage_eager_f64", "slippage", torch.float64, False),
+                                     ("slippage_compiled_f64", "slippage", torch.float64, True)):
+        setup, solve = time_ours(mug, compiled, mode, dtype, comp)
+        runs[label] = {"s_per_variant": solve / n, "setup_s": setup}
+    igl_setup, igl = time_libigl(mug, compiled)
     scaling = []
     tm = mug.to_trimesh()
     for options in ({"target_faces": 2_000}, {}, {"max_edge": 0.0095}):
         mesh = prepare(tm, **options)
         c = radial_batch(mesh)
-        _, t = time_ours(mesh, c, "slippage")
+        _, t = time_ours(mesh, c, "slippage", compile=True)
         scaling.append({"vertices": mesh.num_vertices, "s_per_variant": t / n})
     slope = float(np.polyfit(np.log([s["vertices"] for s in scaling]), np.log([s["s_per_variant"] for s in scaling]), 1)[0])
+    ours = runs["arap_compiled_f64"]["s_per_variant"]
     return {"vertices": mug.num_vertices, "variants": n, "iterations": ITERATIONS,
-            "ours_s_per_variant": ours / n, "libigl_arap_s_per_variant": igl / n, "speedup": igl / ours,
-            "slippage_s_per_variant": slip / n, "float32": {"ours_s_per_variant": ours32 / n, "speedup": igl / ours32,
-                                                            "slippage_s_per_variant": slip32 / n},
-            "setup_s": {"ours": ours_setup, "slippage": slip_setup, "libigl": igl_setup},
-            "scaling": scaling, "loglog_slope": slope}
+            "ours_s_per_variant": ours, "libigl_arap_s_per_variant": igl / n, "speedup": igl / n / ours,
+            "slippage_s_per_variant": runs["slippage_compiled_f64"]["s_per_variant"],
+            "speedup_eager_f64": igl / n / runs["arap_eager_f64"]["s_per_variant"],
+            "runs": runs, "libigl_setup_s": igl_setup, "scaling": scaling, "loglog_slope": slope}
 
 
 def quality_table():
@@ -95,7 +102,7 @@ def quality_table():
         cases.append((file, prepare(SHARED / file, max_edge=0.05), category))
     rows = []
     for name, mesh, category in cases:
-        aug = augment(mesh, category=category)
+        aug = augment(mesh, category=category, compile=True)
         compiled = compile_all(aug)
         methods = {"slipdiff": [v.figures for v in aug.variants], "uniform": [], "axis": [], "arap": []}
         data = arap_precompute(mesh, compiled[0], 60)

@@ -50,11 +50,12 @@ class Augmentation:
 def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str | None = None,
             variants: int | None = None, seed: int = 0, iterations: int = 60, tol: float = 1e-3,
             mode: str = "slippage", regions: list[Region] | None = None, score: bool = True,
-            progress: bool = False) -> Augmentation:
+            compile: bool = False, progress: bool = False) -> Augmentation:
     """Make variants of `mesh` from `edit_sets` (default: the category's preset).
 
     variants: how many of the edit sets to make (a seeded sample when fewer than the preset has).
     mode: 'slippage' or 'arap'. Variants whose edit sets share handles and regions are solved together.
+    compile: torch.compile the solver's local step (pays off from a few dozen variants).
     """
     regions = regions if regions is not None else detect_regions(mesh)
     groups = name_regions(mesh, regions, category or mesh.category)
@@ -71,7 +72,7 @@ def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str
     bar = tqdm(total=len(compiled), desc=f"deform {mesh.name}", disable=not progress)
     for members in batches.values():
         first = compiled[members[0]]
-        solver = SlippageSolver(mesh.vertices, mesh.faces, first.constraints, mode=mode)
+        solver = SlippageSolver(mesh.vertices, mesh.faces, first.constraints, mode=mode, compile=compile)
         result = solver.solve(torch.stack([compiled[k].targets for k in members]), iterations=iterations, tol=tol)
         for b, k in enumerate(members):
             v = Variant(compiled[k].edit_set, result.vertices[b], result.rotations[b], int(result.iterations[b]),

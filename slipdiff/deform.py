@@ -126,16 +126,19 @@ class SlippageSolver:
 
     mode: 'slippage' (local similarities, and the regions of `constraints` kept of their kind) or
     'arap' (plain ARAP with the same handles: local rotations, no region terms; the like-for-like
-    baseline). region_weight: weight of the region terms relative
+    baseline). compile: run the local step through torch.compile. region_weight: weight of the region terms relative
     to the mean diagonal of the ARAP matrix.
     """
 
     def __init__(self, rest: torch.Tensor, faces: torch.Tensor, constraints: Constraints, *, mode: str = "slippage",
-                 region_weight: float = 10.0, dtype: torch.dtype = torch.float64, device=None):
+                 region_weight: float = 10.0, dtype: torch.dtype = torch.float64, device=None, compile: bool = False):
         if mode not in ("slippage", "arap"):
             raise ValueError(f"mode must be 'slippage' or 'arap', not {mode!r}")
         device = torch.device(device or rest.device)
         self.dtype, self.device, self.mode = dtype, device, mode
+        # torch.compile fuses the elementwise local step into one kernel (about 20x faster on CPU,
+        # after a one-off compile of some seconds); off by default so short runs start at once
+        self._local = torch.compile(_local_step, dynamic=False) if compile else _local_step
         p = rest.detach().cpu().numpy().astype(np.float64)
         n = len(p)
         w = cotangent_weights(p, faces.cpu().numpy())
@@ -200,90 +203,86 @@ class SlippageSolver:
         if targets.ndim == 2:
             targets = targets[None]
         B, n = targets.shape[0], len(self.rest)
-        x = self.rest.expand(B, n, 3).clone()
-        x[:, self.handles] = targets
+        # inside, vertex-major (N, B, 3): every sparse product then reads and writes without copies
+        t = targets.transpose(0, 1).contiguous()
+        x = self.rest[:, None].expand(n, B, 3).clone()
+        x[self.handles] = t
         if self.factor is None:
             eye = torch.eye(3, dtype=self.dtype, device=self.device).expand(B, n, 3, 3)
-            return DeformResult(x, eye, torch.zeros(B, dtype=torch.long), torch.zeros(B, dtype=self.dtype),
+            return DeformResult(x.transpose(0, 1), eye, torch.zeros(B, dtype=torch.long), torch.zeros(B, dtype=self.dtype),
                                 torch.ones(B, dtype=torch.bool))
-        q = torch.zeros(B, n, 4, dtype=self.dtype, device=self.device)
+        q = torch.zeros(n, B, 4, dtype=self.dtype, device=self.device)
         q[..., 0] = 1.0
         done_at = torch.full((B,), iterations, dtype=torch.long)
         residual = torch.zeros(B, dtype=self.dtype)
         turns = None
+        spread = self.spread[:, None]
         for it in range(iterations):
-            M = self._covariance(x)
-            q = _rotation_part(M, q, steps=1 if it else 8)  # warm-started: one step per iteration
-            R = _quat_to_matrix(q)
-            local = R
-            if self.mode == "slippage":  # similarity: s_i = tr(R_i^T M_i) / sum_j w_ij |e_ij|^2
-                scale = ((R * M).sum(dim=(-1, -2)) / self.spread.clamp_min(1e-30)).clamp(0.2, 5.0)
-                local = scale[..., None, None] * R
+            # warm-started: one rotation step per iteration after the first
+            q, R, local = self._local(self._covariance(x), q, spread, 1 if it else 8, self.mode == "slippage")
             if self.regions:
                 # predictor without region terms, then project its positions: projecting the old x
                 # would hold every region back from sliding along itself
-                pred = self._global(local, None, targets, *self.plain)
+                pred = self._global(local, None, t, *self.plain)
                 proj, turns = self._projections(pred, R, turns)
-                x_new = self._global(local, proj, targets, self.factor, self.coupling)
+                x_new = self._global(local, proj, t, self.factor, self.coupling)
             else:
-                x_new = self._global(local, None, targets, self.factor, self.coupling)
-            step = (x_new - x).detach().norm(dim=-1).amax(dim=1).cpu()
-            reach = (x_new - self.rest).detach().norm(dim=-1).amax(dim=1).cpu()
+                x_new = self._global(local, None, t, self.factor, self.coupling)
+            step = (x_new - x).detach().norm(dim=-1).amax(dim=0).cpu()
+            reach = (x_new - self.rest[:, None]).detach().norm(dim=-1).amax(dim=0).cpu()
             x = x_new
             newly = (step < tol * reach + 1e-7) & (done_at == iterations)
             done_at[newly] = it + 1
             residual = step
             if bool((done_at < iterations).all()):
                 break
-        return DeformResult(x, R, done_at, residual, done_at < iterations)
+        return DeformResult(x.transpose(0, 1), R.transpose(0, 1), done_at, residual, done_at < iterations)
 
     def _covariance(self, x: torch.Tensor) -> torch.Tensor:
-        """M_i = sum_j w_ij (x_i - x_j)(p_i - p_j)^T, shape (B, N, 3, 3)."""
-        B, n, _ = x.shape
-        flat = x.permute(1, 0, 2).reshape(n, 3 * B)
-        cols = [x * self.spoke[None, :, d, None] - torch.sparse.mm(K, flat).reshape(n, B, 3).permute(1, 0, 2)
-                for d, K in enumerate(self.K)]
+        """M_i = sum_j w_ij (x_i - x_j)(p_i - p_j)^T for x (N, B, 3); shape (N, B, 3, 3)."""
+        n, B, _ = x.shape
+        flat = x.reshape(n, 3 * B)
+        cols = [x * self.spoke[:, None, d, None] - torch.sparse.mm(K, flat).reshape(n, B, 3) for d, K in enumerate(self.K)]
         return torch.stack(cols, dim=-1)
 
-    def _global(self, R, proj, targets, factor, coupling) -> torch.Tensor:
-        """Solve for the free vertices given local transforms R (B, N, 3, 3) and region targets."""
-        B, n = R.shape[:2]
+    def _global(self, R, proj, t, factor, coupling) -> torch.Tensor:
+        """Solve for the free vertices given local transforms R (N, B, 3, 3), region targets (N, B, 3)
+        and handle targets t (H, B, 3)."""
+        n, B = R.shape[:2]
         # b_i = 1/2 sum_j w_ij (R_i + R_j)(p_i - p_j)
-        b = 0.5 * (R @ self.spoke[None, :, :, None]).squeeze(-1)
+        b = 0.5 * (R * self.spoke[:, None, None, :]).sum(dim=-1)
+        columns = R.permute(3, 0, 1, 2).contiguous()  # columns[d] = R[..., d], (N, B, 3)
         for d, K in enumerate(self.K):
-            col = R[..., d].permute(1, 0, 2).reshape(n, 3 * B)
-            b = b + 0.5 * torch.sparse.mm(K, col).reshape(n, B, 3).permute(1, 0, 2)
+            b = b + 0.5 * torch.sparse.mm(K, columns[d].reshape(n, 3 * B)).reshape(n, B, 3)
         if proj is not None:
             b = b + self.weight * proj
-        b = b + 1e-9 * self.rest
-        rhs = b[:, self.free].permute(1, 0, 2).reshape(len(self.free), 3 * B)
-        rhs = rhs - torch.sparse.mm(coupling, targets.permute(1, 0, 2).reshape(len(self.handles), 3 * B))
-        sol = _Solve.apply(rhs, factor).reshape(len(self.free), B, 3).permute(1, 0, 2)
-        x = torch.empty(B, n, 3, dtype=self.dtype, device=self.device)
-        x = x.index_copy(1, self.free, sol).index_copy(1, self.handles, targets)
-        return x
+        b = b + 1e-9 * self.rest[:, None]
+        rhs = b[self.free].reshape(len(self.free), 3 * B) - torch.sparse.mm(coupling, t.reshape(len(self.handles), 3 * B))
+        sol = _Solve.apply(rhs, factor).reshape(len(self.free), B, 3)
+        x = torch.empty(n, B, 3, dtype=self.dtype, device=self.device)
+        return x.index_copy(0, self.free, sol).index_copy(0, self.handles, t)
 
     def _projections(self, x: torch.Tensor, R: torch.Tensor, turns: torch.Tensor | None):
-        """Per-vertex sum over regions of closest-primitive positions (B, N, 3), and the region rotations."""
-        if not self.regions:
-            return None, None
-        B = x.shape[0]
+        """Per-vertex sum over regions of closest-primitive positions (N, B, 3), and the region rotations."""
+        B = x.shape[1]
         k, ids = self._member_region, self._member_ids
-        pts = x[:, ids]
-        mean = torch.zeros(B, len(self.regions), 3, dtype=self.dtype, device=self.device).index_add(1, k, pts)
-        cur = pts - (mean / self._region_size[None, :, None])[:, k]
-        cov = torch.zeros(B, len(self.regions), 3, 3, dtype=self.dtype, device=self.device)
-        cov = cov.index_add(1, k, cur[..., :, None] * self._member_rest[None, :, None, :])
+        pts = x[ids]
+        size = self._region_size[:, None, None]
+        mean = torch.zeros(len(self.regions), B, 3, dtype=self.dtype, device=self.device).index_add(0, k, pts)
+        cur = pts - (mean / size)[k]
+        cov = torch.zeros(len(self.regions), B, 3, 3, dtype=self.dtype, device=self.device)
+        cov = cov.index_add(0, k, cur[..., :, None] * self._member_rest[:, None, None, :])
         if turns is None:
-            guess = torch.zeros_like(cov).index_add(1, k, R[:, ids])
-            turns = _matrix_to_quat_guess(guess / self._region_size[None, :, None, None])
+            guess = torch.zeros_like(cov).index_add(0, k, R[ids])
+            turns = _matrix_to_quat_guess(guess / size[..., None])
         turns = _rotation_part(cov, turns, steps=6)
-        turn_m = _quat_to_matrix(turns)
+        turn_m = _quat_to_matrix(turns)  # (K, B, 3, 3)
         total = torch.zeros_like(x)
         for j, (region, rest) in enumerate(zip(self.regions, self._rest_fits)):
             sl = self._slices[j]
-            target = _PROJECT[region.kind](pts[:, sl], turn_m[:, j], rest) + torch.einsum("bij,nj->bni", turn_m[:, j], rest["offset"])
-            total = total.index_add(1, ids[sl], target)
+            near = pts[sl].transpose(0, 1)  # (B, n, 3), the layout the projections use
+            target = _PROJECT[region.kind](near, turn_m[j], rest) + torch.einsum("bij,nj->bni", turn_m[j], rest["offset"])
+            total = total.index_add(0, ids[sl], target.transpose(0, 1))
         return total, turns
 
 
@@ -366,6 +365,17 @@ def _matrix_to_quat_guess(m: torch.Tensor) -> torch.Tensor:
     q = torch.stack([w, (m[..., 2, 1] - m[..., 1, 2]) / (4 * w), (m[..., 0, 2] - m[..., 2, 0]) / (4 * w),
                      (m[..., 1, 0] - m[..., 0, 1]) / (4 * w)], dim=-1)
     return q / q.norm(dim=-1, keepdim=True)
+
+
+def _local_step(M: torch.Tensor, q: torch.Tensor, spread: torch.Tensor, steps: int, similarity: bool):
+    """Per-vertex rotations (warm-started quaternions q) and the local transforms the global step uses:
+    the rotation, or for similarity the rotation scaled by s_i = tr(R_i^T M_i) / sum_j w_ij |e_ij|^2."""
+    q = _rotation_part(M, q, steps)
+    R = _quat_to_matrix(q)
+    if not similarity:
+        return q, R, R
+    scale = ((R * M).sum(dim=(-1, -2)) / spread.clamp_min(1e-30)).clamp(0.2, 5.0)
+    return q, R, scale[..., None, None] * R
 
 
 def _rotation_part(A: torch.Tensor, q: torch.Tensor, steps: int) -> torch.Tensor:
