@@ -14,7 +14,7 @@ import torch
 from tqdm import tqdm
 
 from .deform import SlippageSolver
-from .edits import Compiled, EditSet, compile_edits, name_regions, object_frame
+from .edits import Compiled, EditError, EditSet, compile_edits, name_regions, object_frame
 from .mesh import Mesh
 from .presets import preset
 from .quality import quality
@@ -62,6 +62,9 @@ def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str
     frame = object_frame(mesh, groups, regions)
     if edit_sets is None:
         edit_sets = preset(category or mesh.category or "", set(groups))
+    if variants is not None and variants > len(edit_sets):
+        raise EditError(f"asked for {variants} variants, but there are {len(edit_sets)} edit sets; ask for at most "
+                        f"{len(edit_sets)} or pass more edit sets")
     if variants is not None and variants < len(edit_sets):
         edit_sets = random.Random(seed).sample(list(edit_sets), variants)
     compiled = [compile_edits(mesh, regions, groups, frame, es) for es in edit_sets]

@@ -117,7 +117,7 @@ def _augment(args) -> int:
     elif category is None:
         print("slipdiff: error: this mesh has no category; pass --preset CATEGORY or --edit SPEC", file=sys.stderr)
         return 2
-    aug = augment(mesh, edit_sets, category=category, variants=args.variants, seed=args.seed,
+    aug = augment(mesh, edit_sets, category=category, variants=None if args.edit else args.variants, seed=args.seed,
                   iterations=args.iterations, progress=True)
     written = write_variants(aug, args.out)
     bad = [v.edit_set.name for v in aug.variants if not v.converged or v.figures.get("inverted_faces")]

@@ -118,6 +118,11 @@ def test_augment_cli_writes_variants_with_the_canonical_connectivity(tmp_path, c
     assert (out / "variants.png").stat().st_size > 10_000
 
 
+def test_augment_refuses_more_variants_than_edit_sets(tmp_path, capsys):
+    assert main(["augment", "hex_nut", "--variants", "30", "--out", str(tmp_path / "n")]) == 2
+    assert "at most 24" in capsys.readouterr().err
+
+
 def test_augment_cli_bad_edit_is_one_line(tmp_path, capsys):
     code = main(["augment", "mug", "--out", str(tmp_path / "x"), "--edit", "radial:wall:-1"])
     err = capsys.readouterr().err
