@@ -80,7 +80,7 @@ def preserved_error(mesh: Mesh, groups: dict, compiled: Compiled, v: torch.Tenso
                 worst = max(worst, abs(_radius(r, v, normals["now"]) / r.fit.radius - 1))
             elif isinstance(r.fit, SphereFit) and len(r.vertices) >= 6:
                 worst = max(worst, abs(fit_sphere(v[r.vertices], max_iter=20).radius / r.fit.radius - 1))
-        worst = max(worst, _shape_change(p[ids], v[ids]))
+        worst = max(worst, shape_change(p[ids], v[ids]))
     for edit in compiled.edit_set.edits:  # wall thickness kept by a shift edit
         if isinstance(edit, Radial) and edit.shift_of and edit.shift_of in groups:
             before = _thickness(groups[edit.shift_of], groups[edit.region], p, normals["rest"])
@@ -102,7 +102,7 @@ def _thickness(outer, inner, x, normals) -> float | None:
     return abs(_radius(max(o, key=lambda r: r.area), x, normals) - _radius(max(i, key=lambda r: r.area), x, normals))
 
 
-def _shape_change(rest: torch.Tensor, cur: torch.Tensor) -> float:
+def shape_change(rest: torch.Tensor, cur: torch.Tensor) -> float:
     """RMS distance after the best rigid alignment, over the feature's diameter."""
     a, b = rest - rest.mean(0), cur - cur.mean(0)
     u, _, vh = torch.linalg.svd(b.T @ a)

@@ -3,6 +3,7 @@
 import json
 
 import pytest
+import torch
 import trimesh
 from conftest import edit_context
 
@@ -127,3 +128,23 @@ def test_augment_cli_bad_edit_is_one_line(tmp_path, capsys):
     code = main(["augment", "mug", "--out", str(tmp_path / "x"), "--edit", "radial:wall:-1"])
     err = capsys.readouterr().err
     assert code == 2 and "scale must be > 0" in err and err.count("\n") == 1
+
+
+def test_widened_mug_keeps_handle_and_wall_where_scaling_does_not(mug):
+    """The paper's Fig. 2, measured: axis-aligned scaling thickens the wall and distorts the handle."""
+    from slipdiff.augment import compile_all
+    from slipdiff.quality import axis_scaling, shape_change
+
+    mesh, regions, groups, _ = mug
+    edits = (Radial("wall", 1.2), Radial("inner_wall", 1.2, shift_of="wall"))
+    aug = augment(mesh, [EditSet("wider", edits)], regions=regions)
+    scaled = axis_scaling(mesh, compile_all(aug)[0], aug.frame)
+    ours = aug.variants[0].vertices
+    handle = torch.unique(torch.cat([r.vertices for r in groups["handle"]]))
+
+    def wall(v):
+        return fit_cylinder(v[groups["wall"][0].vertices]).radius - fit_cylinder(v[groups["inner_wall"][0].vertices]).radius
+
+    rest = wall(mesh.vertices)
+    assert wall(ours) == pytest.approx(rest, rel=0.01) and wall(scaled) == pytest.approx(1.2 * rest, rel=0.02)
+    assert shape_change(mesh.vertices[handle], ours[handle]) < 0.5 * shape_change(mesh.vertices[handle], scaled[handle])
