@@ -139,6 +139,7 @@ class SlippageSolver:
         # torch.compile fuses the elementwise local step into one kernel (about 20x faster on CPU,
         # after a one-off compile of some seconds); off by default so short runs start at once
         self._local = torch.compile(_local_step, dynamic=False) if compile else _local_step
+        self._assemble = torch.compile(_assemble_covariance, dynamic=False) if compile else _assemble_covariance
         p = rest.detach().cpu().numpy().astype(np.float64)
         n = len(p)
         w = cotangent_weights(p, faces.cpu().numpy())
@@ -168,7 +169,9 @@ class SlippageSolver:
         # K_d[i, j] = w_ij (p_i - p_j)_d: covariances and the ARAP right-hand side are sparse products
         wc = w.tocoo()
         edge = p[wc.row] - p[wc.col]
-        self.K = [_sparse(sp.csr_matrix((wc.data * edge[:, d], (wc.row, wc.col)), shape=(n, n)), dtype, device) for d in range(3)]
+        K = [sp.csr_matrix((wc.data * edge[:, d], (wc.row, wc.col)), shape=(n, n)) for d in range(3)]
+        self.K_rows = _sparse(sp.vstack(K), dtype, device)  # (3N, N): all K_d x in one product
+        self.K_cols = _sparse(sp.hstack(K), dtype, device)  # (N, 3N): sum_d K_d y_d in one product
         self.spoke = torch.as_tensor(np.asarray(w @ p) - np.asarray(w.sum(axis=1)) * p, dtype=dtype, device=device)
         self.spoke = -self.spoke  # s_i = sum_j w_ij (p_i - p_j)
         self.rest = torch.as_tensor(p, dtype=dtype, device=device)
@@ -219,17 +222,19 @@ class SlippageSolver:
         spread = self.spread[:, None]
         for it in range(iterations):
             # warm-started: one rotation step per iteration after the first
-            q, R, local = self._local(self._covariance(x), q, spread, 1 if it else 8, self.mode == "slippage")
+            q, R, columns, b0 = self._local(self._covariance(x), q, spread, self.spoke, 1 if it else 8,
+                                            self.mode == "slippage")
+            b = self._arap_rhs(columns, b0)
             if self.regions:
                 # predictor without region terms, then project its positions: projecting the old x
                 # would hold every region back from sliding along itself
-                pred = self._global(local, None, t, *self.plain)
+                pred = self._global(b, None, t, *self.plain)
                 proj, turns = self._projections(pred, R, turns)
-                x_new = self._global(local, proj, t, self.factor, self.coupling)
+                x_new = self._global(b, proj, t, self.factor, self.coupling)
             else:
-                x_new = self._global(local, None, t, self.factor, self.coupling)
-            step = (x_new - x).detach().norm(dim=-1).amax(dim=0).cpu()
-            reach = (x_new - self.rest[:, None]).detach().norm(dim=-1).amax(dim=0).cpu()
+                x_new = self._global(b, None, t, self.factor, self.coupling)
+            step = (x_new - x).detach().abs().amax(dim=(0, 2)).cpu()  # largest coordinate move
+            reach = (x_new - self.rest[:, None]).detach().abs().amax(dim=(0, 2)).cpu()
             x = x_new
             newly = (step < tol * reach + 1e-7) & (done_at == iterations)
             done_at[newly] = it + 1
@@ -241,22 +246,20 @@ class SlippageSolver:
     def _covariance(self, x: torch.Tensor) -> torch.Tensor:
         """M_i = sum_j w_ij (x_i - x_j)(p_i - p_j)^T for x (N, B, 3); shape (N, B, 3, 3)."""
         n, B, _ = x.shape
-        flat = x.reshape(n, 3 * B)
-        cols = [x * self.spoke[:, None, d, None] - torch.sparse.mm(K, flat).reshape(n, B, 3) for d, K in enumerate(self.K)]
-        return torch.stack(cols, dim=-1)
+        kx = torch.sparse.mm(self.K_rows, x.reshape(n, 3 * B)).reshape(3, n, B, 3)
+        return self._assemble(x, self.spoke, kx[0], kx[1], kx[2])
 
-    def _global(self, R, proj, t, factor, coupling) -> torch.Tensor:
-        """Solve for the free vertices given local transforms R (N, B, 3, 3), region targets (N, B, 3)
-        and handle targets t (H, B, 3)."""
-        n, B = R.shape[:2]
-        # b_i = 1/2 sum_j w_ij (R_i + R_j)(p_i - p_j)
-        b = 0.5 * (R * self.spoke[:, None, None, :]).sum(dim=-1)
-        columns = R.permute(3, 0, 1, 2).contiguous()  # columns[d] = R[..., d], (N, B, 3)
-        for d, K in enumerate(self.K):
-            b = b + 0.5 * torch.sparse.mm(K, columns[d].reshape(n, 3 * B)).reshape(n, B, 3)
+    def _arap_rhs(self, columns: torch.Tensor, b0: torch.Tensor) -> torch.Tensor:
+        """b_i = 1/2 sum_j w_ij (T_i + T_j)(p_i - p_j), from the local transforms' columns (3, N, B, 3)."""
+        n, B = b0.shape[:2]
+        return b0 + 1e-9 * self.rest[:, None] + 0.5 * torch.sparse.mm(self.K_cols, columns.reshape(3 * n, 3 * B)).reshape(n, B, 3)
+
+    def _global(self, b, proj, t, factor, coupling) -> torch.Tensor:
+        """Solve for the free vertices given the ARAP right-hand side b (N, B, 3), region targets
+        (N, B, 3) and handle targets t (H, B, 3)."""
+        n, B = b.shape[:2]
         if proj is not None:
             b = b + self.weight * proj
-        b = b + 1e-9 * self.rest[:, None]
         rhs = b[self.free].reshape(len(self.free), 3 * B) - torch.sparse.mm(coupling, t.reshape(len(self.handles), 3 * B))
         sol = _Solve.apply(rhs, factor).reshape(len(self.free), B, 3)
         x = torch.empty(n, B, 3, dtype=self.dtype, device=self.device)
@@ -367,15 +370,24 @@ def _matrix_to_quat_guess(m: torch.Tensor) -> torch.Tensor:
     return q / q.norm(dim=-1, keepdim=True)
 
 
-def _local_step(M: torch.Tensor, q: torch.Tensor, spread: torch.Tensor, steps: int, similarity: bool):
-    """Per-vertex rotations (warm-started quaternions q) and the local transforms the global step uses:
-    the rotation, or for similarity the rotation scaled by s_i = tr(R_i^T M_i) / sum_j w_ij |e_ij|^2."""
+def _local_step(M: torch.Tensor, q: torch.Tensor, spread: torch.Tensor, spoke: torch.Tensor, steps: int,
+                similarity: bool):
+    """Per-vertex rotations (warm-started quaternions q) and what the global step needs of the local
+    transforms T_i (the rotation, or for similarity the rotation scaled by
+    s_i = tr(R_i^T M_i) / sum_j w_ij |e_ij|^2): their columns (3, N, B, 3) and 1/2 T_i s_i (N, B, 3)."""
     q = _rotation_part(M, q, steps)
     R = _quat_to_matrix(q)
-    if not similarity:
-        return q, R, R
-    scale = ((R * M).sum(dim=(-1, -2)) / spread.clamp_min(1e-30)).clamp(0.2, 5.0)
-    return q, R, scale[..., None, None] * R
+    T = R
+    if similarity:
+        scale = ((R * M).sum(dim=(-1, -2)) / spread.clamp_min(1e-30)).clamp(0.2, 5.0)
+        T = scale[..., None, None] * R
+    columns = T.permute(3, 0, 1, 2).contiguous()
+    return q, R, columns, 0.5 * (T * spoke[:, None, None, :]).sum(dim=-1)
+
+
+def _assemble_covariance(x: torch.Tensor, spoke: torch.Tensor, k0, k1, k2) -> torch.Tensor:
+    """M[..., :, d] = x_i s_i[d] - (K_d x)_i, shape (N, B, 3, 3)."""
+    return torch.stack([x * spoke[:, None, d, None] - k for d, k in enumerate((k0, k1, k2))], dim=-1)
 
 
 def _rotation_part(A: torch.Tensor, q: torch.Tensor, steps: int) -> torch.Tensor:
@@ -394,14 +406,12 @@ def _rotation_part(A: torch.Tensor, q: torch.Tensor, steps: int) -> torch.Tensor
         oy = sum(r[2][k] * a[0][k] - r[0][k] * a[2][k] for k in range(3))
         oz = sum(r[0][k] * a[1][k] - r[1][k] * a[0][k] for k in range(3))
         denom = sum(r[i][k] * a[i][k] for i in range(3) for k in range(3)).abs() + eps
-        ox, oy, oz = ox / denom, oy / denom, oz / denom
-        angle = torch.sqrt(ox * ox + oy * oy + oz * oz + 1e-30)
-        half = angle / 2
-        c = torch.cos(half)
-        sn = torch.sin(half) / angle  # sin(angle/2)/angle, smooth: angle >= 1e-15
-        dx, dy, dz = ox * sn, oy * sn, oz * sn
-        w, x, y, z = (c * w - dx * x - dy * y - dz * z, c * x + dx * w + dy * z - dz * y,
-                      c * y - dx * z + dy * w + dz * x, c * z + dx * y - dy * x + dz * w)
+        # turn by omega: the quaternion (1, omega / 2), normalised below, is exp(omega) to second
+        # order and has the same fixed point (omega = 0), without trigonometry
+        half = 0.5 / denom
+        dx, dy, dz = ox * half, oy * half, oz * half
+        w, x, y, z = (w - dx * x - dy * y - dz * z, x + dx * w + dy * z - dz * y,
+                      y - dx * z + dy * w + dz * x, z + dx * y - dy * x + dz * w)
         norm = torch.sqrt(w * w + x * x + y * y + z * z)
         w, x, y, z = w / norm, x / norm, y / norm, z / norm
     return torch.stack([w, x, y, z], dim=-1)
