@@ -222,7 +222,7 @@ class SlippageSolver:
         spread = self.spread[:, None]
         for it in range(iterations):
             # warm-started: one rotation step per iteration after the first
-            q, R, columns, b0 = self._local(self._covariance(x), q, spread, self.spoke, 1 if it else 8,
+            q, R, columns, b0 = self._local(self._covariance(x), q, spread, self.spoke, 1 if it else 3,
                                             self.mode == "slippage")
             b = self._arap_rhs(columns, b0)
             if self.regions:
