@@ -50,6 +50,7 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--seed", type=int, default=0, help="seed for choosing edit sets (default 0)")
     a.add_argument("--iterations", type=int, default=60, help="solver iterations at most (default 60)")
     a.add_argument("--max-edge", type=float, help="split edges longer than this (unit box) before deforming")
+    a.add_argument("--compile", action="store_true", help="torch.compile the solver (a one-off compile; faster from a few dozen variants)")
     a.set_defaults(run=_augment)
 
     g = sub.add_parser("generate", help="run the main job on built-in objects (or the ones named)")
@@ -118,7 +119,7 @@ def _augment(args) -> int:
         print("slipdiff: error: this mesh has no category; pass --preset CATEGORY or --edit SPEC", file=sys.stderr)
         return 2
     aug = augment(mesh, edit_sets, category=category, variants=None if args.edit else args.variants, seed=args.seed,
-                  iterations=args.iterations, progress=True)
+                  iterations=args.iterations, compile=args.compile, progress=True)
     written = write_variants(aug, args.out)
     bad = [v.edit_set.name for v in aug.variants if not v.converged or v.figures.get("inverted_faces")]
     print(f"wrote {written['variants']} variants of {mesh.name} to {args.out}/ (variants.json, variants.png)")

@@ -9,7 +9,7 @@ bounding box centred at the origin, its largest side 1, as the paper normalises)
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -109,11 +109,6 @@ def prepare(
         name=name or label,
         repairs=repairs,
     )
-
-
-def with_vertices(mesh: Mesh, vertices: torch.Tensor) -> Mesh:
-    """The same mesh (connectivity, frame, labels) with other unit-frame vertices."""
-    return replace(mesh, vertices=vertices)
 
 
 def _load(source) -> tuple[trimesh.Trimesh, str]:

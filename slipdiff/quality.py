@@ -168,13 +168,8 @@ def axis_scaling(mesh: Mesh, compiled: Compiled, frame: ObjectFrame) -> torch.Te
     return frame.origin + s_axis * along + s_across * (d - along)
 
 
-def libigl_arap(mesh: Mesh, compiled: Compiled, iterations: int) -> torch.Tensor:
-    """Baseline: libigl's ARAP with the same handles and targets."""
-    data = arap_precompute(mesh, compiled, iterations)
-    return torch.from_numpy(arap_solve(data, compiled.targets, mesh))
-
-
 def arap_precompute(mesh: Mesh, compiled: Compiled, iterations: int):
+    """Baseline: libigl's ARAP precomputation for the compiled edit set's handles."""
     import igl
 
     data = igl.ARAPData()
@@ -186,6 +181,7 @@ def arap_precompute(mesh: Mesh, compiled: Compiled, iterations: int):
 
 
 def arap_solve(data, targets: torch.Tensor, mesh: Mesh) -> np.ndarray:
+    """Baseline: libigl's ARAP solve from the rest pose to the handle targets."""
     import igl
 
     return igl.arap_solve(np.ascontiguousarray(targets.detach().numpy()), data, np.ascontiguousarray(mesh.vertices.numpy()))
