@@ -136,8 +136,8 @@ class SlippageSolver:
             raise ValueError(f"mode must be 'slippage' or 'arap', not {mode!r}")
         device = torch.device(device or rest.device)
         self.dtype, self.device, self.mode = dtype, device, mode
-        # torch.compile fuses the elementwise local step into one kernel (about 20x faster on CPU,
-        # after a one-off compile of some seconds); off by default so short runs start at once
+        # torch.compile fuses the elementwise local step and covariance assembly (the solver runs
+        # about 2x faster on CPU after a one-off compile of seconds); off so short runs start at once
         self._local = torch.compile(_local_step, dynamic=False) if compile else _local_step
         self._assemble = torch.compile(_assemble_covariance, dynamic=False) if compile else _assemble_covariance
         p = rest.detach().cpu().numpy().astype(np.float64)
@@ -151,9 +151,9 @@ class SlippageSolver:
             np.add.at(counts, r.vertices.numpy(), 1.0)
         system = (lap + sp.diags(self.weight * counts + 1e-9)).tocsr()
         handles = constraints.handles.cpu().numpy()
-        free = np.setdiff1d(np.arange(n), handles)
         if len(handles) == 0:
             raise SlipdiffError("a deformation needs at least one handle vertex")
+        free = np.setdiff1d(np.arange(n), handles)
         self.free = torch.as_tensor(free, device=device)
         self.handles = constraints.handles.to(device)
         self.regions = self.regions if len(free) else []
@@ -172,15 +172,14 @@ class SlippageSolver:
         K = [sp.csr_matrix((wc.data * edge[:, d], (wc.row, wc.col)), shape=(n, n)) for d in range(3)]
         self.K_rows = _sparse(sp.vstack(K), dtype, device)  # (3N, N): all K_d x in one product
         self.K_cols = _sparse(sp.hstack(K), dtype, device)  # (N, 3N): sum_d K_d y_d in one product
-        self.spoke = torch.as_tensor(np.asarray(w @ p) - np.asarray(w.sum(axis=1)) * p, dtype=dtype, device=device)
-        self.spoke = -self.spoke  # s_i = sum_j w_ij (p_i - p_j)
+        # s_i = sum_j w_ij (p_i - p_j)
+        self.spoke = torch.as_tensor(np.asarray(w.sum(axis=1)) * p - np.asarray(w @ p), dtype=dtype, device=device)
         self.rest = torch.as_tensor(p, dtype=dtype, device=device)
         # sum_j w_ij |p_i - p_j|^2, the denominator of the closed-form local scale
         spread = np.bincount(wc.row, wc.data * np.square(edge).sum(axis=1), minlength=n)
         self.spread = torch.as_tensor(spread, dtype=dtype, device=device)
-        self.counts = torch.as_tensor(counts, dtype=dtype, device=device)
-        self._rest_fits = [_rest_frame(self.rest, r, dtype, device) for r in self.regions]
-        self._rest_fits = [dict(f, offset=self._offset(r, f)) for r, f in zip(self.regions, self._rest_fits)]
+        fits = [_rest_frame(self.rest, r, dtype, device) for r in self.regions]
+        self._rest_fits = [dict(f, offset=self._offset(r, f)) for r, f in zip(self.regions, fits)]
         # all region memberships in one list, so region rotations are found in one batched call
         sizes = [len(r.vertices) for r in self.regions]
         ends = np.cumsum([0] + sizes)
