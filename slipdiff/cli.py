@@ -122,7 +122,10 @@ def _augment(args) -> int:
                   iterations=args.iterations, compile=args.compile, progress=True)
     written = write_variants(aug, args.out)
     bad = [v.edit_set.name for v in aug.variants if not v.converged or v.figures.get("inverted_faces")]
+    figures = [v.figures for v in aug.variants]
     print(f"wrote {written['variants']} variants of {mesh.name} to {args.out}/ (variants.json, variants.png)")
+    print(f"converged {sum(v.converged for v in aug.variants)}/{len(figures)}; largest slippage residual "
+          f"{max(f['slippage_residual'] for f in figures):.2%}, preserved error {max(f['preserved_error'] for f in figures):.2%}")
     if bad:
         print(f"{len(bad)} variants did not converge or have inverted faces (see variants.json): {', '.join(bad[:5])}")
     return 0
