@@ -150,3 +150,62 @@ def solve_ik(panda: Panda, targets: torch.Tensor, q0: torch.Tensor | None = None
 
 def _weighted_cost(pe: torch.Tensor, re: torch.Tensor) -> torch.Tensor:
     return torch.sqrt(pe ** 2 + (ROTATION_WEIGHT * re) ** 2)
+
+
+MAX_JOINT_STEP = 0.25  # rad between two recorded steps (5 rad/s at 20 Hz) before a path counts as a jump
+
+
+@dataclass
+class PathResult:
+    q: torch.Tensor  # (B, T, 7)
+    converged: torch.Tensor  # (B, T) bool
+    position_error: torch.Tensor  # (B, T)
+    rotation_error: torch.Tensor  # (B, T)
+    jump: torch.Tensor  # (B, T) bool: the step from t-1 to t is larger than MAX_JOINT_STEP
+
+    @property
+    def ok(self) -> torch.Tensor:
+        """(B,) every step converged and no jumps."""
+        return (self.converged & ~self.jump).all(-1)
+
+
+def solve_path(panda: Panda, targets: torch.Tensor, *, seeds: torch.Tensor | None = None,
+               q_start: torch.Tensor | None = None, pos_tol: float = 2e-4, rot_tol: float = 2e-3) -> PathResult:
+    """Joint paths (B, T, 7) through TCP targets (B, T, 4, 4), smooth and on one IK branch.
+
+    seeds (B, T, 7), e.g. the source demonstration's joints: every step is solved at once from its
+    seed, then steps that failed or jumped are solved again from the previous step's solution.
+    Without seeds the path is solved step by step from q_start (default: home).
+    Differentiable with respect to `targets`.
+    """
+    B, T = targets.shape[:2]
+    kw = dict(restarts=0, pos_tol=pos_tol, rot_tol=rot_tol)
+    start = q_start if q_start is not None else (seeds[:, 0] if seeds is not None else panda.home)
+    start = start.to(panda.dtype).expand(B, 7)
+    if seeds is not None:
+        first = solve_ik(panda, targets, q0=seeds, iterations=20, **kw)
+        q, pe, re = (list(x.unbind(1)) for x in (first.q, first.position_error, first.rotation_error))
+        redo = ~first.converged | _jumps(first.q, start[:, None])
+    else:
+        q, pe, re = [None] * T, [None] * T, [None] * T
+        redo = torch.ones(B, T, dtype=torch.bool, device=panda.device)
+    previous = start
+    for t in range(T):
+        rows = redo[:, t].nonzero()[:, 0]
+        if rows.numel():
+            step = solve_ik(panda, targets[rows, t], q0=previous[rows], iterations=30, **kw)
+            if q[t] is None:
+                q[t], pe[t], re[t] = step.q, step.position_error, step.rotation_error
+            else:
+                q[t] = q[t].index_put((rows,), step.q)
+                pe[t] = pe[t].index_put((rows,), step.position_error)
+                re[t] = re[t].index_put((rows,), step.rotation_error)
+        previous = q[t]
+    q, pe, re = torch.stack(q, 1), torch.stack(pe, 1), torch.stack(re, 1)
+    converged = (pe <= pos_tol) & (re <= rot_tol) & panda.within_limits(q)
+    return PathResult(q, converged, pe, re, _jumps(q, start[:, None]))
+
+
+def _jumps(q: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
+    previous = torch.cat([start, q[:, :-1]], 1)
+    return (q - previous).abs().amax(-1) > MAX_JOINT_STEP

@@ -170,17 +170,21 @@ def _mug(radius: float = 36 * MM, height: float = 95 * MM, wall: float = 4 * MM,
     return solid, labels
 
 
-def _plate(radius: float = 110 * MM, foot: float = 70 * MM, rim: float = 103 * MM, height: float = 22 * MM,
-           thick: float = 4 * MM):
-    """Plate: a flat well, a sloped side and a flat rim, revolved."""
-    profile = np.array([(0, 0), (foot, 0), (rim + 2 * MM, height - thick), (radius, height - thick), (radius, height),
-                        (rim, height), (foot - 2 * MM, thick), (0, thick)])
+def _plate(radius: float = 70 * MM, foot: float = 51 * MM, height: float = 30 * MM, thick: float = 4 * MM,
+           lip: float = 5 * MM):
+    """Deep plate: a flat well, a steep side of constant thickness and a flat lip on top, revolved.
+
+    The side is steep enough (58 degrees) that the Franka hand can pinch it, one finger in the well.
+    """
+    slope = (radius - foot) / height  # run per rise of the side
+    inner_foot = radius - lip - (height - thick) * slope
+    profile = np.array([(0, 0), (foot, 0), (radius, height), (radius - lip, height), (inner_foot, thick), (0, thick)])
     solid = mf.CrossSection([profile]).revolve(96).refine_to_length(6 * MM)
 
     def labels(p):
         r, z = _radius(p), p[:, 2]
-        return {"base": np.flatnonzero(_near(z, 0.0)), "well": np.flatnonzero(_near(z, thick) & (r < foot)),
-                "rim": np.flatnonzero((r >= rim - 1e-6) & (z >= height - thick - 1e-6))}
+        return {"base": np.flatnonzero(_near(z, 0.0)), "well": np.flatnonzero(_near(z, thick) & (r < inner_foot)),
+                "rim": np.flatnonzero(_near(z, height))}
 
     return solid, labels
 
@@ -191,7 +195,7 @@ BUILTINS = {b.name: b for b in (
     Builtin("hex_nut", "fastener", _hex_nut, "M16 hex nut, 24 mm across flats"),
     Builtin("l_bracket", "bracket", _l_bracket, "L-bracket 80 x 60 x 60 mm, 5 mm plate, four 8 mm holes"),
     Builtin("mug", "container", _mug, "mug, 72 mm diameter, 95 mm tall, 4 mm wall, with handle"),
-    Builtin("plate", "container", _plate, "plate, 220 mm diameter, with a rim"),
+    Builtin("plate", "container", _plate, "deep plate, 140 mm diameter, 30 mm deep, steep side, flat lip"),
 )}
 
 

@@ -147,14 +147,18 @@ def _axis_rotations(axes: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:
 # impedance defaults; fingers are driven to the commanded half-opening with a force limit per finger.
 ARM_KP = (4500, 4500, 3500, 3500, 2000, 2000, 2000)
 ARM_KV = (450, 450, 350, 350, 200, 200, 200)
-FINGER_KP = 2000.0
-FINGER_FORCE = 40.0  # N per finger, the hand's continuous force is 70 N in all
+FINGER_KP = 4000.0
+FINGER_FORCE = 35.0  # N per finger: the hand's continuous force, 70 N in all
+# A closing command aims this far (m per finger) inside the object, so the squeeze is about
+# FINGER_KP * GRIP_SQUEEZE = FINGER_FORCE per finger whatever the object's width.
+GRIP_SQUEEZE = FINGER_FORCE / FINGER_KP
 
 
 def panda_spec():
     """A `mujoco.MjSpec` of the Panda (collision meshes, gravity compensated, position actuators, TCP site).
 
-    Actuators: 7 arm joints (rad) then 2 fingers (m of travel each, 0 closed .. 0.04 open).
+    Actuators: 7 arm joints (rad) then 2 fingers (m of travel each, 0 closed .. 0.04 open; targets down to
+    -GRIP_SQUEEZE so that a closed hand squeezes thin parts too).
     """
     import mujoco
 
@@ -180,7 +184,7 @@ def panda_spec():
         spec.joint(name).damping = [20.0, 0.0, 0.0]
         act = spec.add_actuator(name=name + "_act", target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.set_to_position(kp=FINGER_KP)
-        act.ctrlrange = [0.0, MAX_OPENING / 2]
+        act.ctrlrange = [-GRIP_SQUEEZE, MAX_OPENING / 2]
         act.ctrllimited = True
         act.forcerange = [-FINGER_FORCE, FINGER_FORCE]
         act.forcelimited = True

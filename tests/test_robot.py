@@ -5,7 +5,7 @@ import numpy as np
 import roma
 import torch
 
-from slipdiff.robot import ARM_JOINTS, FINGER_JOINTS, MAX_OPENING, load_panda, panda_spec
+from slipdiff.robot import ARM_JOINTS, FINGER_JOINTS, GRIP_SQUEEZE, MAX_OPENING, load_panda, panda_spec
 
 
 def test_pytorch_kinematics_and_mujoco_agree_on_the_tcp():
@@ -40,6 +40,6 @@ def test_spec_has_the_actuators_and_the_hand():
     assert model.nu == 9
     names = [model.actuator(i).name for i in range(model.nu)]
     assert names[:7] == [n + "_act" for n in ARM_JOINTS] and names[7:] == [n + "_act" for n in FINGER_JOINTS]
-    assert np.allclose(model.actuator_ctrlrange[7], [0, MAX_OPENING / 2])
+    assert np.allclose(model.actuator_ctrlrange[7], [-GRIP_SQUEEZE, MAX_OPENING / 2])
     panda = load_panda()
     assert torch.all(panda.lower < panda.home) and torch.all(panda.home < panda.upper)

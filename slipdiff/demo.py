@@ -1,0 +1,227 @@
+"""Source demonstrations: a scripted expert picks an object in MuJoCo and places it at a goal.
+
+The expert chooses antipodal grasps on the canonical mesh (best first, a few distinct ones), plans a
+timeline of TCP poses along SE(3) geodesics with minimum-jerk timing (approach, descend, close, lift
+20 cm, carry, lower, release, retreat), solves the joint path with the batched IK, replays it in
+MuJoCo and keeps the first grasp whose rollout passes the success criteria. What the simulation did
+is recorded: object poses T_i, TCP poses g_i, finger opening, joints q_i, the commanded actions,
+and the two contacts as surface points of the canonical mesh (face id + barycentric coordinates).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+
+from . import se3
+from .errors import SlipdiffError
+from .grasp import OPENING_MARGIN, Grasp, antipodal_grasps
+from .ik import solve_path
+from .mesh import Mesh
+from .robot import GRIP_SQUEEZE, MAX_OPENING, load_panda
+from .sim import ObjectModel, build_scene, convex_parts, replay
+from .sim.criteria import Phases, judge
+
+METRES_PER_UNIT = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+FPS = 20.0
+APPROACH = 0.10  # m above the grasp, along the approach axis
+LIFT = 0.20  # m
+# Phase name and duration (s); 15 s in all, 300 steps at 20 Hz.
+PHASES = (("approach", 3.0), ("descend", 1.5), ("close", 0.8), ("lift", 2.0), ("carry", 3.0), ("lower", 2.0),
+          ("release", 0.7), ("retreat", 2.0))
+
+
+@dataclass
+class Layout:
+    """Where the object starts and where it goes on the table (robot base frame, m, rad)."""
+
+    start_xy: tuple[float, float] = (0.5, -0.15)
+    goal_xy: tuple[float, float] = (0.5, 0.15)
+    goal_yaw: float = 0.5
+
+
+def metres_per_unit(mesh: Mesh) -> float:
+    if mesh.units not in METRES_PER_UNIT:
+        raise SlipdiffError(f"{mesh.name}: the mesh's units are unknown; set them (one of {', '.join(METRES_PER_UNIT)})")
+    return METRES_PER_UNIT[mesh.units]
+
+
+def object_points(mesh: Mesh, vertices: torch.Tensor | None = None) -> np.ndarray:
+    """Vertices (unit frame; default the canonical ones) in the object's frame, in metres."""
+    v = mesh.vertices if vertices is None else vertices
+    return (mesh.to_input_units(v.detach().to(torch.float64)) * metres_per_unit(mesh)).cpu().numpy()
+
+
+def rest_pose(points: np.ndarray, xy, yaw: float) -> np.ndarray:
+    """Object-to-world pose with the lowest point on the table and the footprint's centre at xy."""
+    lo, hi = points.min(0), points.max(0)
+    centre = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.eye(4)
+    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    T[:3, 3] = np.array([xy[0], xy[1], 0.0]) - T[:3, :3] @ centre
+    return T
+
+
+@dataclass
+class Plan:
+    tcp: np.ndarray  # (T, 4, 4) world
+    fingers: np.ndarray  # (T,) target per finger (m)
+    phase: np.ndarray  # (T,) index into PHASES
+    phases: Phases
+
+
+def _min_jerk(s: np.ndarray) -> np.ndarray:
+    return 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
+
+
+def plan_pick_and_place(start: np.ndarray, goal: np.ndarray, grasp: np.ndarray, width: float, home_tcp: np.ndarray,
+                        fps: float = FPS) -> Plan:
+    """TCP timeline from home through the grasp of the object at `start` to its release at `goal`."""
+    back = np.eye(4)
+    back[2, 3] = -APPROACH
+    up = np.eye(4)
+    up[2, 3] = LIFT
+    at_start, at_goal = start @ grasp, goal @ grasp
+    ways = {"approach": (home_tcp, at_start @ back), "descend": (at_start @ back, at_start),
+            "close": (at_start, at_start), "lift": (at_start, up @ at_start), "carry": (up @ at_start, up @ at_goal),
+            "lower": (up @ at_goal, at_goal), "release": (at_goal, at_goal), "retreat": (at_goal, at_goal @ back)}
+    open_half = min(MAX_OPENING, width + OPENING_MARGIN) / 2
+    closed_half = width / 2 - GRIP_SQUEEZE
+    poses, fingers, phase, ends = [], [], [], {}
+    for k, (name, seconds) in enumerate(PHASES):
+        n = int(round(seconds * fps))
+        s = _min_jerk(np.arange(1, n + 1) / n)
+        a, b = (torch.as_tensor(w) for w in ways[name])
+        poses.append(se3.geodesic(a, b, torch.as_tensor(s)).numpy())
+        if name == "close":
+            fingers.append(open_half + (closed_half - open_half) * s)
+        elif name == "release":
+            fingers.append(closed_half + (open_half - closed_half) * s)
+        else:
+            fingers.append(np.full(n, closed_half if name in ("lift", "carry", "lower") else open_half))
+        phase.append(np.full(n, k))
+        ends[name] = sum(len(p) for p in poses) - 1
+    phases = Phases(closed=ends["close"], lifted=ends["lift"], lowered=ends["lower"], end=ends["retreat"])
+    return Plan(np.concatenate(poses), np.concatenate(fingers), np.concatenate(phase), phases)
+
+
+@dataclass
+class Demo:
+    """One recorded pick-and-place of an object (world = robot base frame, metres)."""
+
+    name: str
+    fps: float
+    object_poses: np.ndarray  # (T, 4, 4) T_i
+    tcp_poses: np.ndarray  # (T, 4, 4) g_i
+    opening: np.ndarray  # (T,) measured pad-to-pad distance
+    joints: np.ndarray  # (T, 9) measured: 7 arm joints, 2 fingers
+    actions: np.ndarray  # (T, 9) commanded joint targets, 2 finger targets
+    phase: np.ndarray  # (T,) index into PHASES
+    phases: Phases
+    grasp: np.ndarray  # (4, 4) TCP in the object frame
+    width: float  # between the contacts, m
+    contact_faces: np.ndarray  # (2,) canonical mesh faces of the +y and -y finger contacts
+    contact_barycentric: np.ndarray  # (2, 3)
+    contact_points: np.ndarray  # (2, 3) object frame
+    start_pose: np.ndarray  # (4, 4)
+    goal_pose: np.ndarray  # (4, 4)
+    centre: np.ndarray  # (3,) object centre in its frame, for the placement error
+    metres_per_unit: float  # the mesh's input units to metres
+    figures: dict = field(default_factory=dict)
+
+    @property
+    def steps(self) -> int:
+        return len(self.phase)
+
+    def save(self, path) -> Path:
+        """Write the demo as one .npz file, atomically."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        data = asdict(self)
+        meta = {"name": data.pop("name"), "fps": data.pop("fps"), "width": data.pop("width"),
+                "metres_per_unit": data.pop("metres_per_unit"), "phases": data.pop("phases"),
+                "figures": data.pop("figures")}
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
+        os.close(fd)
+        np.savez(tmp, meta=json.dumps(meta), **data)
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def load(cls, path) -> Demo:
+        try:
+            with np.load(path) as data:
+                meta = json.loads(str(data["meta"]))
+                arrays = {k: data[k] for k in data.files if k != "meta"}
+        except (OSError, ValueError, KeyError) as exc:
+            raise SlipdiffError(f"{path}: not a slipdiff demo file ({exc})") from None
+        meta["phases"] = Phases(**meta["phases"])
+        return cls(**meta, **arrays)
+
+
+def _oriented(grasp: Grasp, start: np.ndarray) -> Grasp:
+    """The same grasp turned half a turn about the approach if that keeps the wrist nearer home."""
+    if (start[:3, :3] @ grasp.pose[:3, 0])[0] >= 0:
+        return grasp
+    flip = np.diag([-1.0, -1.0, 1.0, 1.0])
+    return Grasp(grasp.pose @ flip, grasp.width, grasp.contacts[::-1].copy(), grasp.faces[::-1].copy(),
+                 grasp.barycentric[::-1].copy(), grasp.normal_angle, grasp.score)
+
+
+def _distinct(grasps: list[Grasp], count: int) -> list[Grasp]:
+    """The best grasps that differ from each other by 1 cm or 20 degrees."""
+    chosen = []
+    for g in grasps:
+        if all(np.linalg.norm(g.pose[:3, 3] - c.pose[:3, 3]) > 0.01
+               or abs(g.pose[:3, 1] @ c.pose[:3, 1]) < np.cos(np.radians(20)) for c in chosen):
+            chosen.append(g)
+        if len(chosen) == count:
+            break
+    return chosen
+
+
+def record_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), attempts: int = 6,
+                seed: int = 0) -> Demo:
+    """Record one successful pick-and-place of `mesh` (at its real size) with the scripted expert."""
+    points = object_points(mesh)
+    faces = mesh.faces.cpu().numpy()
+    surface = trimesh.Trimesh(points, faces, process=False)
+    start = rest_pose(points, layout.start_xy, 0.0)
+    goal = rest_pose(points, layout.goal_xy, layout.goal_yaw)
+    centre = (points.min(0) + points.max(0)) / 2
+    grasps = antipodal_grasps(surface, table_height=points[:, 2].min(), seed=seed)
+    if not grasps:
+        raise SlipdiffError(f"{mesh.name}: no collision-free antipodal grasp fits the Franka hand "
+                            f"(opening <= {MAX_OPENING * 100:.0f} cm, fingertips above the table)")
+    obj = ObjectModel(convex_parts(points, faces))
+    panda = load_panda()
+    home_tcp = panda.fk(panda.home).numpy()
+    causes = Counter()
+    for grasp in _distinct([_oriented(g, start) for g in grasps], attempts):
+        plan = plan_pick_and_place(start, goal, grasp.pose, grasp.width, home_tcp, fps)
+        path = solve_path(panda, torch.as_tensor(plan.tcp)[None])
+        if not bool(path.ok[0]):
+            causes["ik"] += 1
+            continue
+        q = path.q[0].numpy()
+        rollout = replay(build_scene(obj, start), q, plan.fingers, fps=fps)
+        verdict = judge(rollout, plan.phases, grasp.contacts, goal, centre)
+        if not verdict.success:
+            causes[verdict.cause] += 1
+            continue
+        actions = np.concatenate([q, np.repeat(plan.fingers[:, None], 2, 1)], 1)
+        return Demo(mesh.name, fps, rollout.object_poses, rollout.tcp_poses, rollout.qpos[:, 7:].sum(1),
+                    rollout.qpos, actions, plan.phase, plan.phases, grasp.pose, grasp.width, grasp.faces,
+                    grasp.barycentric, grasp.contacts, start, goal, centre, metres_per_unit(mesh),
+                    {"grasps_tried": sum(causes.values()) + 1, **verdict.figures})
+    raise SlipdiffError(f"{mesh.name}: none of the {sum(causes.values())} best grasps held in simulation "
+                        f"({', '.join(f'{k}: {v}' for k, v in causes.items())})")

@@ -1,0 +1,180 @@
+"""Antipodal top-down grasps for the Franka hand, and the hand's shape for collision checks.
+
+A grasp is two contact points on the object's surface whose normals face each other along a
+horizontal closing axis, narrow enough for the fingers (opening <= 8 cm with a margin) and high enough
+that the fingertips clear the table. The hand and fingers are boxes in the TCP frame (z: approach,
+y: closing); a grasp or a hand pose is collision-free when no point sampled on the object lies inside
+a box (the object's surface points are tested, which needs no signed distance).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+from .robot import MAX_OPENING, PAD_HALF_LENGTH, PAD_HALF_WIDTH
+
+# Franka hand in the TCP frame, from the collision meshes that ship with the URDF (m).
+FINGER_LENGTH = 0.054  # finger from its joint to the tip; the tip is 7 mm beyond the TCP
+FINGER_TIP = 0.0072
+FINGER_THICKNESS = 0.0264  # along y, outward from the inner pad face
+FINGER_HALF_WIDTH = 0.0105
+HAND_BOTTOM = -0.039  # the palm, above the TCP
+HAND_BOX = ((-0.032, 0.032), (-0.104, 0.104), (-0.131, HAND_BOTTOM))
+OPENING_MARGIN = 0.01  # extra opening before closing, m
+TABLE_CLEARANCE = 0.004  # fingertips stay this far above the table, m
+MAX_NORMAL_ANGLE = np.radians(15)  # between a contact normal and the closing axis
+MAX_TILT = np.radians(40)  # of the closing axis from horizontal (a plate's sloped rim)
+
+
+@dataclass
+class Grasp:
+    """A grasp in the object's frame (metres): TCP pose, opening, and the two contacts."""
+
+    pose: np.ndarray  # (4, 4) TCP in the object frame
+    width: float  # distance between the contacts
+    contacts: np.ndarray  # (2, 3) left (+y) and right (-y) finger contacts
+    faces: np.ndarray  # (2,) face ids of the contacts
+    barycentric: np.ndarray  # (2, 3)
+    normal_angle: float  # worst angle between a contact normal and the closing axis (rad)
+    score: float
+
+
+def hand_boxes(opening: float, sweep: float = 0.0) -> np.ndarray:
+    """(3, 3, 2) boxes (hand, left finger, right finger) in the TCP frame: [box][axis] = (lo, hi).
+
+    sweep: extend the boxes backwards along the approach (the volume swept while descending).
+    """
+    half = opening / 2
+    finger_z = (FINGER_TIP - FINGER_LENGTH - sweep, FINGER_TIP)
+    fingers = [((-FINGER_HALF_WIDTH, FINGER_HALF_WIDTH), (half, half + FINGER_THICKNESS), finger_z),
+               ((-FINGER_HALF_WIDTH, FINGER_HALF_WIDTH), (-half - FINGER_THICKNESS, -half), finger_z)]
+    hand = (HAND_BOX[0], HAND_BOX[1], (HAND_BOX[2][0] - sweep, HAND_BOX[2][1]))
+    return np.array([hand, *fingers])
+
+
+def points_in_boxes(points: np.ndarray, boxes: np.ndarray, margin: float = 0.0) -> np.ndarray:
+    """(P,) bool: point (in the TCP frame) inside any box, the boxes grown by `margin`."""
+    lo, hi = boxes[:, :, 0] - margin, boxes[:, :, 1] + margin
+    inside = (points[:, None, :] > lo[None]) & (points[:, None, :] < hi[None])
+    return inside.all(-1).any(-1)
+
+
+def hand_collides(surface: np.ndarray, tcp_in_object: np.ndarray, opening: float, sweep: float = 0.0,
+                  margin: float = 0.001) -> bool:
+    """Whether the hand at `tcp_in_object` (4, 4) with `opening` has object surface points inside it."""
+    local = (surface - tcp_in_object[:3, 3]) @ tcp_in_object[:3, :3]
+    return bool(points_in_boxes(local, hand_boxes(opening, sweep), margin).any())
+
+
+def lowest_hand_point(tcp_in_world: np.ndarray, opening: float) -> float:
+    """World height of the lowest corner of the hand's boxes."""
+    boxes = hand_boxes(opening)
+    corners = np.array(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij")).reshape(3, -1).T
+    pts = np.concatenate([np.stack([b[0][c[0]], b[1][c[1]], b[2][c[2]]]) for b in boxes for c in corners]).reshape(-1, 3)
+    return float((pts @ tcp_in_world[:3, :3].T + tcp_in_world[:3, 3])[:, 2].min())
+
+
+def _tcp_frame(centre: np.ndarray, closing: np.ndarray) -> np.ndarray:
+    """TCP pose with y along `closing` and z (the approach) as close to straight down as allowed."""
+    y = closing / np.linalg.norm(closing)
+    down = np.array([0.0, 0.0, -1.0])
+    z = down - y * (down @ y)
+    z /= np.linalg.norm(z)
+    x = np.cross(y, z)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], 1)
+    T[:3, 3] = centre
+    return T
+
+
+def surface_samples(mesh: trimesh.Trimesh, count: int, seed: int = 0):
+    """Evenly spread surface points, their face ids and face normals."""
+    points, faces = trimesh.sample.sample_surface_even(mesh, count, seed=seed)
+    if len(points) < count // 2:  # sample_surface_even can return few points on thin meshes
+        points, faces = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    return np.asarray(points), np.asarray(faces), mesh.face_normals[faces]
+
+
+def antipodal_grasps(mesh: trimesh.Trimesh, *, table_height: float = 0.0, samples: int = 6000,
+                     candidates: int = 600, seed: int = 0, max_width: float = MAX_OPENING - OPENING_MARGIN,
+                     approach: float = 0.1) -> list[Grasp]:
+    """Collision-free antipodal grasps on `mesh` (object frame, metres, resting on z = table_height), best first.
+
+    Each candidate contact p (normal n, near horizontal) is paired with the first surface point q
+    behind it along -n; the pair is kept when q's normal faces back within the friction-cone angle, the
+    width fits the hand, the fingertips clear the table, and neither the grasp nor the descent along
+    `approach` metres puts the hand into the object. Score: normal misalignment plus the horizontal
+    distance of the grasp centre from the object's centre of mass and the tilt (lower is better).
+    """
+    points, faces, normals = surface_samples(mesh, samples, seed)
+    com = mesh.center_mass if mesh.is_volume else points.mean(0)
+    rng = np.random.default_rng(seed)
+    horizontal = np.abs(normals[:, 2]) < np.sin(MAX_TILT)
+    starts = rng.permutation(np.flatnonzero(horizontal))[:candidates]
+    grasps = []
+    for i in starts:
+        for j in _opposite_contacts(points, normals, i):
+            grasp = _grasp(mesh, points, faces, normals, i, j, com, table_height, max_width, approach)
+            if grasp is not None:
+                grasps.append(grasp)
+    grasps.sort(key=lambda g: g.score)
+    return grasps
+
+
+def _opposite_contacts(points: np.ndarray, normals: np.ndarray, i: int) -> set[int]:
+    """Where the other finger meets the object when closing from p = points[i] along -normal.
+
+    Two answers: the first surface behind p (a wall held from both sides, one finger in a cavity) and
+    the outermost point on the line (the whole object between the fingers); p itself must be the
+    outermost material in front of the pad.
+    """
+    p, n = points[i], normals[i]
+    rel = points - p
+    t = rel @ -n  # depth behind p along -n
+    off_line = np.linalg.norm(rel + t[:, None] * n, axis=1)
+    if np.any((t < -1e-3) & (off_line < PAD_HALF_WIDTH)):
+        return set()  # material in front of p: the pad would touch that first
+    ahead = np.flatnonzero((t > 1e-3) & (off_line < 1.5e-3))
+    if ahead.size == 0:
+        return set()
+    return {int(ahead[np.argmin(t[ahead])]), int(ahead[np.argmax(t[ahead])])}
+
+
+def _grasp(mesh, points, faces, normals, i, j, com, table_height, max_width, approach) -> Grasp | None:
+    """The grasp with contacts i (+y finger) and j (-y finger), or None where it does not hold."""
+    p, q, n = points[i], points[j], normals[i]
+    closing = q - p
+    width = float(np.linalg.norm(closing))
+    if width > max_width or normals[j] @ n > -np.cos(MAX_NORMAL_ANGLE):
+        return None
+    axis = closing / width
+    angle = max(np.arccos(np.clip(-n @ axis, -1, 1)), np.arccos(np.clip(normals[j] @ axis, -1, 1)))
+    centre = (p + q) / 2
+    # Raise the TCP over low contacts so the fingertips clear the table; the pads reach down.
+    lift = max(0.0, table_height + FINGER_TIP + TABLE_CLEARANCE - centre[2])
+    if lift > PAD_HALF_LENGTH - 0.002:
+        return None
+    pose = _tcp_frame(centre + [0.0, 0.0, lift], -closing)
+    opening = min(MAX_OPENING, width + OPENING_MARGIN)
+    if lowest_hand_point(pose, opening) < table_height + TABLE_CLEARANCE / 2 \
+            or hand_collides(points, pose, opening, sweep=approach) or _pad_misses(points, pose, width):
+        return None
+    bary = trimesh.triangles.points_to_barycentric(mesh.triangles[[faces[i], faces[j]]], np.stack([p, q]))
+    tilt = np.degrees(np.arcsin(min(1.0, abs(axis[2]))))
+    score = np.degrees(angle) + 0.2 * tilt + 100 * np.linalg.norm((centre - com)[:2])
+    return Grasp(pose, width, np.stack([p, q]), np.array([faces[i], faces[j]]), bary, float(angle), float(score))
+
+
+def _pad_misses(points: np.ndarray, pose: np.ndarray, width: float) -> bool:
+    """Whether a pad would sit on an edge or a tip: each pad's four quadrants need object surface under them."""
+    local = (points - pose[:3, 3]) @ pose[:3, :3]
+    on_pad = (np.abs(local[:, 0]) < PAD_HALF_WIDTH) & (np.abs(local[:, 2]) < PAD_HALF_LENGTH)
+    for side in (1.0, -1.0):
+        touching = on_pad & (np.abs(side * local[:, 1] - width / 2) < 2e-3)
+        quadrants = {(bool(x > 0), bool(z > 0)) for x, z in local[touching][:, [0, 2]]}
+        if len(quadrants) < 4:
+            return True
+    return False

@@ -1,0 +1,94 @@
+"""Replay a joint trajectory through the position actuators and record what happened.
+
+Between two recorded steps the arm's targets are interpolated linearly at every physics step, with
+the path's velocity fed forward (a position actuator pulls with kp (ctrl - q) - kv qdot, so the
+target is led by kv/kp times the desired velocity; without it the arm lags by centimetres); the
+fingers get the commanded half-opening each. Recorded per step: object and TCP poses, the 9 joint
+positions, and which finger pads touch the object (and where).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from .scene import Scene
+
+SETTLE = 0.3  # s of physics before the first step, so the object rests on the table
+
+
+@dataclass
+class Rollout:
+    object_poses: np.ndarray  # (T, 4, 4)
+    tcp_poses: np.ndarray  # (T, 4, 4)
+    qpos: np.ndarray  # (T, 9): 7 arm joints, 2 fingers
+    touching: np.ndarray  # (T, 2) bool: left / right finger touches the object
+    contact_points: np.ndarray  # (T, 2, 3) world, mean contact point per finger (nan if none)
+    contact_normals: np.ndarray  # (T, 2, 3) mean contact normal per finger, pointing into the finger
+    frames: np.ndarray | None = None  # (T, H, W, 3) uint8 when rendered
+
+
+def _set_initial(scene: Scene, q0: np.ndarray, opening0: float) -> None:
+    m, d = scene.model, scene.data
+    d.qpos[scene.arm_qpos] = q0
+    d.qpos[scene.finger_qpos] = opening0 / 2
+    d.ctrl[:7] = q0
+    d.ctrl[7:9] = opening0 / 2
+    mujoco.mj_forward(m, d)
+
+
+def _finger_contacts(scene: Scene):
+    d = scene.data
+    touching = np.zeros(2, bool)
+    points = np.full((2, 3), np.nan)
+    normals = np.full((2, 3), np.nan)
+    sums = [[], []]
+    for c in d.contact[:d.ncon]:
+        for k, fingers in enumerate(scene.finger_geoms):
+            pair = (c.geom1, c.geom2)
+            if (pair[0] in fingers and pair[1] in scene.object_geoms) or (pair[1] in fingers and pair[0] in scene.object_geoms):
+                sign = 1.0 if pair[1] in fingers else -1.0  # the frame's normal points from geom1 to geom2
+                sums[k].append((c.pos.copy(), sign * c.frame[:3].copy()))
+    for k in range(2):
+        if sums[k]:
+            touching[k] = True
+            points[k] = np.mean([p for p, _ in sums[k]], 0)
+            n = np.sum([v for _, v in sums[k]], 0)
+            normals[k] = n / max(np.linalg.norm(n), 1e-12)
+    return touching, points, normals
+
+
+def replay(scene: Scene, q: np.ndarray, finger_targets: np.ndarray, *, fps: float,
+           renderer: mujoco.Renderer | None = None, camera: str = "front") -> Rollout:
+    """Run the trajectory q (T, 7) with per-finger targets (T,) at `fps` and record every step."""
+    m, d = scene.model, scene.data
+    _set_initial(scene, q[0], 2 * finger_targets[0])
+    for _ in range(int(round(SETTLE / m.opt.timestep))):
+        mujoco.mj_step(m, d)
+    substeps = max(1, int(round(1.0 / (fps * m.opt.timestep))))
+    lead = -m.actuator_biasprm[:7, 2] / m.actuator_gainprm[:7, 0]  # kv / kp
+    T = len(q)
+    out = Rollout(np.zeros((T, 4, 4)), np.zeros((T, 4, 4)), np.zeros((T, 9)), np.zeros((T, 2), bool),
+                  np.zeros((T, 2, 3)), np.zeros((T, 2, 3)))
+    frames = []
+    previous = q[0]
+    for t in range(T):
+        d.ctrl[7:9] = finger_targets[t]
+        velocity = (q[t] - previous) * fps
+        for k in range(substeps):
+            d.ctrl[:7] = previous + (q[t] - previous) * (k + 1) / substeps + lead * velocity
+            mujoco.mj_step(m, d)
+        previous = q[t]
+        out.object_poses[t] = scene.object_pose()
+        out.tcp_poses[t] = scene.tcp_pose()
+        out.qpos[t, :7] = d.qpos[scene.arm_qpos]
+        out.qpos[t, 7:] = d.qpos[scene.finger_qpos]
+        out.touching[t], out.contact_points[t], out.contact_normals[t] = _finger_contacts(scene)
+        if renderer is not None:
+            renderer.update_scene(d, camera=camera)
+            frames.append(renderer.render().copy())
+    if frames:
+        out.frames = np.stack(frames)
+    return out

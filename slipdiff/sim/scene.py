@@ -1,0 +1,107 @@
+"""The MuJoCo scene, built in code with `mujoco.MjSpec`: table, Panda, one free object of convex parts.
+
+Stated physical parameters: object density 1000 kg/m^3 (a plastic part), friction 1.0 between the
+finger pads and the object, 0.8 on the table, torsional friction 0.01 so a pinch resists spinning.
+The table top is the plane z = 0 of the robot's base frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from ..robot import ARM_JOINTS, FINGER_JOINTS, panda_spec
+
+DENSITY = 1000.0  # kg/m^3
+FRICTION = 1.0
+TABLE_FRICTION = 0.8
+TORSIONAL_FRICTION = 0.01
+TIMESTEP = 0.002  # s
+# Stiffer contacts than MuJoCo's default (time constant 0.02 s): a pinched part sits in the pads
+# about 0.5 mm deep instead of 3 mm and cannot pivot on the soft contact.
+CONTACT_SOLREF = [0.005, 1.0]
+CAMERA = "front"
+
+
+@dataclass
+class ObjectModel:
+    """An object for simulation: convex parts in its own frame (metres)."""
+
+    parts: list[tuple[np.ndarray, np.ndarray]]
+    density: float = DENSITY
+    friction: float = FRICTION
+
+
+@dataclass
+class Scene:
+    model: mujoco.MjModel
+    data: mujoco.MjData
+    arm_qpos: np.ndarray  # qpos addresses of the 7 arm joints
+    finger_qpos: np.ndarray  # and of the 2 finger joints
+    object_qpos: int  # first qpos address of the object's free joint
+    object_body: int
+    object_geoms: set[int]
+    finger_geoms: tuple[set[int], set[int]]  # left, right
+    tcp_site: int
+    extras: dict = field(default_factory=dict)
+
+    def object_pose(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = self.data.xmat[self.object_body].reshape(3, 3)
+        T[:3, 3] = self.data.xpos[self.object_body]
+        return T
+
+    def tcp_pose(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = self.data.site_xmat[self.tcp_site].reshape(3, 3)
+        T[:3, 3] = self.data.site_xpos[self.tcp_site]
+        return T
+
+
+def build_scene(obj: ObjectModel, start_pose: np.ndarray, *, image_size: int = 128) -> Scene:
+    """Compile the scene with the object at `start_pose` (4, 4) and return it ready to step."""
+    spec = panda_spec()
+    spec.option.timestep = TIMESTEP
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.impratio = 10.0
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST  # stable with stiff servos
+    spec.visual.quality.shadowsize = 0
+    spec.visual.quality.offsamples = 0
+    spec.visual.global_.offwidth = image_size
+    spec.visual.global_.offheight = image_size
+    for geom in spec.geoms:  # the robot collides with the world, never with itself
+        geom.contype, geom.conaffinity = 1, 0
+        geom.friction = [obj.friction, TORSIONAL_FRICTION, 0.0001]
+        geom.condim = 4
+        geom.solref = CONTACT_SOLREF
+    world = spec.worldbody
+    world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.45, 0.6, 0.02], pos=[0.55, 0.0, -0.02],
+                   rgba=[0.55, 0.45, 0.35, 1], friction=[TABLE_FRICTION, TORSIONAL_FRICTION, 0.0001])
+    world.add_light(pos=[0.5, 0.0, 1.5], dir=[0, 0, -1])
+    world.add_camera(name=CAMERA, pos=[1.35, 0.0, 0.55], xyaxes=[0, 1, 0, -0.35, 0, 0.94])
+    body = world.add_body(name="object", pos=start_pose[:3, 3], quat=_quat(start_pose[:3, :3]))
+    body.add_freejoint(name="object_free")
+    for i, (v, f) in enumerate(obj.parts):
+        spec.add_mesh(name=f"object_part{i}", uservert=v.astype(np.float64).ravel().tolist(),
+                      userface=f.astype(np.int32).ravel().tolist())
+        body.add_geom(name=f"object_part{i}", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"object_part{i}",
+                      density=obj.density, friction=[obj.friction, TORSIONAL_FRICTION, 0.0001], condim=4,
+                      solref=CONTACT_SOLREF,
+                      contype=1, conaffinity=1, rgba=[0.2, 0.5, 0.8, 1])
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    body_id = model.body("object").id
+    geoms = lambda b: {g for g in range(model.ngeom) if model.geom_bodyid[g] == model.body(b).id}  # noqa: E731
+    return Scene(model, data,
+                 np.array([model.joint(n).qposadr[0] for n in ARM_JOINTS]),
+                 np.array([model.joint(n).qposadr[0] for n in FINGER_JOINTS]),
+                 int(model.joint("object_free").qposadr[0]), body_id, geoms("object"),
+                 (geoms("panda_leftfinger"), geoms("panda_rightfinger")), model.site("tcp").id)
+
+
+def _quat(R: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=np.float64).ravel())
+    return q
