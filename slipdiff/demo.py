@@ -23,7 +23,7 @@ import trimesh
 
 from . import se3
 from .errors import SlipdiffError
-from .grasp import OPENING_MARGIN, Grasp, antipodal_grasps
+from .grasp import OPENING_MARGIN, Grasp, antipodal_grasps, half_turn
 from .ik import solve_path
 from .mesh import Mesh
 from .robot import GRIP_SQUEEZE, MAX_OPENING, load_panda
@@ -170,11 +170,7 @@ class Demo:
 
 def _oriented(grasp: Grasp, start: np.ndarray) -> Grasp:
     """The same grasp turned half a turn about the approach if that keeps the wrist nearer home."""
-    if (start[:3, :3] @ grasp.pose[:3, 0])[0] >= 0:
-        return grasp
-    flip = np.diag([-1.0, -1.0, 1.0, 1.0])
-    return Grasp(grasp.pose @ flip, grasp.width, grasp.contacts[::-1].copy(), grasp.faces[::-1].copy(),
-                 grasp.barycentric[::-1].copy(), grasp.normal_angle, grasp.score)
+    return grasp if (start[:3, :3] @ grasp.pose[:3, 0])[0] >= 0 else half_turn(grasp)
 
 
 def _distinct(grasps: list[Grasp], count: int) -> list[Grasp]:

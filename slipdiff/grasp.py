@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 import trimesh
 
 from .robot import MAX_OPENING, PAD_HALF_LENGTH, PAD_HALF_WIDTH
@@ -42,23 +43,30 @@ class Grasp:
     score: float
 
 
-def hand_boxes(opening: float, sweep: float = 0.0) -> np.ndarray:
-    """(3, 3, 2) boxes (hand, left finger, right finger) in the TCP frame: [box][axis] = (lo, hi).
+def hand_boxes(opening, sweep: float = 0.0) -> np.ndarray:
+    """(..., 3, 3, 2) boxes (hand, +y finger, -y finger) in the TCP frame: [box][axis] = (lo, hi).
 
-    sweep: extend the boxes backwards along the approach (the volume swept while descending).
+    opening: pad-to-pad distance, a number or an array of them. sweep: extend the boxes backwards
+    along the approach (the volume swept while descending).
     """
-    half = opening / 2
-    finger_z = (FINGER_TIP - FINGER_LENGTH - sweep, FINGER_TIP)
-    fingers = [((-FINGER_HALF_WIDTH, FINGER_HALF_WIDTH), (half, half + FINGER_THICKNESS), finger_z),
-               ((-FINGER_HALF_WIDTH, FINGER_HALF_WIDTH), (-half - FINGER_THICKNESS, -half), finger_z)]
-    hand = (HAND_BOX[0], HAND_BOX[1], (HAND_BOX[2][0] - sweep, HAND_BOX[2][1]))
-    return np.array([hand, *fingers])
+    half = np.asarray(opening, dtype=np.float64) / 2
+    boxes = np.zeros(half.shape + (3, 3, 2))
+    boxes[..., 0, :, :] = [HAND_BOX[0], HAND_BOX[1], (HAND_BOX[2][0] - sweep, HAND_BOX[2][1])]
+    for k, sign in ((1, 1.0), (2, -1.0)):
+        boxes[..., k, 0, :] = (-FINGER_HALF_WIDTH, FINGER_HALF_WIDTH)
+        inner, outer = sign * half, sign * (half + FINGER_THICKNESS)
+        boxes[..., k, 1, 0], boxes[..., k, 1, 1] = np.minimum(inner, outer), np.maximum(inner, outer)
+        boxes[..., k, 2, :] = (FINGER_TIP - FINGER_LENGTH - sweep, FINGER_TIP)
+    return boxes
 
 
-def points_in_boxes(points: np.ndarray, boxes: np.ndarray, margin: float = 0.0) -> np.ndarray:
-    """(P,) bool: point (in the TCP frame) inside any box, the boxes grown by `margin`."""
-    lo, hi = boxes[:, :, 0] - margin, boxes[:, :, 1] + margin
-    inside = (points[:, None, :] > lo[None]) & (points[:, None, :] < hi[None])
+def points_in_boxes(points, boxes, margin: float = 0.0):
+    """(..., P) bool: points (..., P, 3) in the TCP frame inside any box (..., K, 3, 2) grown by `margin`.
+
+    Works on numpy arrays and on torch tensors alike.
+    """
+    lo, hi = boxes[..., None, :, :, 0] - margin, boxes[..., None, :, :, 1] + margin
+    inside = (points[..., :, None, :] > lo) & (points[..., :, None, :] < hi)
     return inside.all(-1).any(-1)
 
 
@@ -69,12 +77,25 @@ def hand_collides(surface: np.ndarray, tcp_in_object: np.ndarray, opening: float
     return bool(points_in_boxes(local, hand_boxes(opening, sweep), margin).any())
 
 
+def box_corners(boxes):
+    """(..., K * 8, 3) corners of boxes (..., K, 3, 2) (numpy or torch)."""
+    idx = [(i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1)]
+    stack = np.stack if isinstance(boxes, np.ndarray) else torch.stack
+    corners = [stack([boxes[..., 0, i], boxes[..., 1, j], boxes[..., 2, k]], -1) for i, j, k in idx]
+    return stack(corners, -2).reshape(*boxes.shape[:-3], -1, 3)
+
+
 def lowest_hand_point(tcp_in_world: np.ndarray, opening: float) -> float:
     """World height of the lowest corner of the hand's boxes."""
-    boxes = hand_boxes(opening)
-    corners = np.array(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij")).reshape(3, -1).T
-    pts = np.concatenate([np.stack([b[0][c[0]], b[1][c[1]], b[2][c[2]]]) for b in boxes for c in corners]).reshape(-1, 3)
-    return float((pts @ tcp_in_world[:3, :3].T + tcp_in_world[:3, 3])[:, 2].min())
+    corners = box_corners(hand_boxes(opening))
+    return float((corners @ tcp_in_world[:3, :3].T + tcp_in_world[:3, 3])[:, 2].min())
+
+
+def half_turn(grasp: Grasp) -> Grasp:
+    """The same grasp turned half a turn about the approach axis (the fingers swap contacts)."""
+    flip = np.diag([-1.0, -1.0, 1.0, 1.0])
+    return Grasp(grasp.pose @ flip, grasp.width, grasp.contacts[::-1].copy(), grasp.faces[::-1].copy(),
+                 grasp.barycentric[::-1].copy(), grasp.normal_angle, grasp.score)
 
 
 def _tcp_frame(centre: np.ndarray, closing: np.ndarray) -> np.ndarray:
@@ -160,7 +181,7 @@ def _grasp(mesh, points, faces, normals, i, j, com, table_height, max_width, app
     pose = _tcp_frame(centre + [0.0, 0.0, lift], -closing)
     opening = min(MAX_OPENING, width + OPENING_MARGIN)
     if lowest_hand_point(pose, opening) < table_height + TABLE_CLEARANCE / 2 \
-            or hand_collides(points, pose, opening, sweep=approach) or _pad_misses(points, pose, width):
+            or hand_collides(points, pose, opening, sweep=approach) or pad_misses(points, pose, width):
         return None
     bary = trimesh.triangles.points_to_barycentric(mesh.triangles[[faces[i], faces[j]]], np.stack([p, q]))
     tilt = np.degrees(np.arcsin(min(1.0, abs(axis[2]))))
@@ -168,7 +189,7 @@ def _grasp(mesh, points, faces, normals, i, j, com, table_height, max_width, app
     return Grasp(pose, width, np.stack([p, q]), np.array([faces[i], faces[j]]), bary, float(angle), float(score))
 
 
-def _pad_misses(points: np.ndarray, pose: np.ndarray, width: float) -> bool:
+def pad_misses(points: np.ndarray, pose: np.ndarray, width: float) -> bool:
     """Whether a pad would sit on an edge or a tip: each pad's four quadrants need object surface under them."""
     local = (points - pose[:3, 3]) @ pose[:3, :3]
     on_pad = (np.abs(local[:, 0]) < PAD_HALF_WIDTH) & (np.abs(local[:, 2]) < PAD_HALF_LENGTH)

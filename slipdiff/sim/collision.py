@@ -50,3 +50,40 @@ def convex_parts(vertices: np.ndarray, faces: np.ndarray, *, threshold: float = 
     np.savez(tmp, **arrays)
     os.replace(tmp, path)
     return parts
+
+
+def carry_parts(parts: list[tuple[np.ndarray, np.ndarray]], canonical: np.ndarray, faces: np.ndarray,
+                variant: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The canonical mesh's convex parts moved onto a variant through the correspondence.
+
+    Each part vertex is written as its closest point on the canonical surface (face, barycentric) plus
+    an offset along that face's normal; on the variant the same face and weights give the new point
+    and the variant's face normal carries the offset. MuJoCo takes each part's convex hull again.
+    """
+    import igl
+
+    def normals(v):
+        n = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-18)
+
+    n0, n1 = normals(canonical), normals(variant)
+    out = []
+    for v, f in parts:
+        _, face, closest = igl.point_mesh_squared_distance(v, canonical, faces)
+        a, b, c = (canonical[faces[face, k]] for k in range(3))
+        bary = _barycentric(closest, a, b, c)
+        offset = ((v - closest) * n0[face]).sum(1, keepdims=True)
+        moved = sum(bary[:, k:k + 1] * variant[faces[face, k]] for k in range(3)) + offset * n1[face]
+        out.append((moved, f))
+    return out
+
+
+def _barycentric(p, a, b, c) -> np.ndarray:
+    """Barycentric coordinates (P, 3) of points p in triangles (a, b, c)."""
+    v0, v1, v2 = b - a, c - a, p - a
+    d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
+    d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
+    denom = np.maximum(d00 * d11 - d01 * d01, 1e-30)
+    v = (d11 * d20 - d01 * d21) / denom
+    w = (d00 * d21 - d01 * d20) / denom
+    return np.stack([1 - v - w, v, w], 1)

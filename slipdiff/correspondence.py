@@ -1,0 +1,32 @@
+"""The dense map Phi between the canonical mesh and a variant: surface points, normals and local frames.
+
+A deformation keeps the connectivity, so a surface point given as (face id, barycentric coordinates)
+on the canonical mesh has its image on every variant with the same coordinates. The deformation's
+local frame at a point is the barycentric blend of its face's vertex rotations, projected back onto
+SO(3). Everything is batched over variants (B) and differentiable in the vertices.
+"""
+
+from __future__ import annotations
+
+import roma
+import torch
+
+
+def map_points(vertices: torch.Tensor, faces: torch.Tensor, face_ids: torch.Tensor, barycentric: torch.Tensor) -> torch.Tensor:
+    """Surface points (B, P, 3) on meshes with `vertices` (B, N, 3) from (P,) face ids and (P, 3) weights."""
+    corners = vertices[:, faces[face_ids]]  # (B, P, 3, 3)
+    return (corners * barycentric.to(vertices)[None, :, :, None]).sum(2)
+
+
+def face_normals(vertices: torch.Tensor, faces: torch.Tensor, face_ids: torch.Tensor) -> torch.Tensor:
+    """Unit outward normals (B, P, 3) of the faces `face_ids`."""
+    a, b, c = (vertices[:, faces[face_ids, k]] for k in range(3))
+    n = torch.linalg.cross(b - a, c - a, dim=-1)
+    return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-18)
+
+
+def local_frames(rotations: torch.Tensor, faces: torch.Tensor, face_ids: torch.Tensor, barycentric: torch.Tensor) -> torch.Tensor:
+    """Rotations (B, P, 3, 3) of the deformation at surface points, from per-vertex frames (B, N, 3, 3)."""
+    corners = rotations[:, faces[face_ids]]  # (B, P, 3, 3, 3)
+    blend = (corners * barycentric.to(rotations)[None, :, :, None, None]).sum(2)
+    return roma.special_procrustes(blend)

@@ -1,0 +1,233 @@
+"""Trajectory transfer from a source demonstration to shape variants: the paper's two stages, batched.
+
+Stage 1 warps the object path: offsets D_i = S(s_i)^-1 T_i from the unit-speed SE(3) geodesic S
+between the demo's start and goal poses are re-applied along the variant's geodesic S', whose start
+and goal sit on the variant's own support (its lowest point stays on the table).
+Stage 2 carries the grasp: the contacts map through Phi, the grasp frame turns with the deformation's
+local frame at the contacts and then so that its closing axis meets the mapped contacts, the TCP
+keeps its offset from the contacts' midpoint, and the opening follows the new width. The same
+correction C = G' G^-1 (object frame) moves every object-relative hand pose, so approach and retreat
+come along; g'_i = T'_i C T_i^-1 g_i.
+
+Beyond the paper, two failure causes are checked before any simulation: contact normals that leave
+the friction cone after the deformation (a curvature change) and hand-object collisions; where
+either occurs a nearby antipodal grasp on the variant is taken if one exists.
+Stages 1 and 2 are torch ops, differentiable in the variant's vertices (and so in edit parameters).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import roma
+import torch
+import trimesh
+
+from . import se3
+from .correspondence import face_normals, local_frames, map_points
+from .demo import APPROACH, PHASES, Demo, object_points
+from .grasp import (MAX_NORMAL_ANGLE, OPENING_MARGIN, antipodal_grasps, box_corners, half_turn, hand_boxes,
+                    hand_collides, pad_misses, points_in_boxes)
+from .ik import PathResult, solve_path
+from .mesh import Mesh
+from .robot import GRIP_SQUEEZE, MAX_OPENING, Panda, load_panda
+
+SAMPLES = 2000  # canonical surface points carried to each variant for collision checks
+ADJUST_RADIUS = 0.02  # m: how far a replacement grasp may be from the mapped one
+OPEN_PHASES = {"approach", "descend", "retreat"}
+CONTACT_GAP = 0.002  # m: surface this close to a pad counts as touching it
+
+
+@dataclass
+class Transfer:
+    """Transferred demonstrations for B variants (world = robot base frame, metres)."""
+
+    object_poses: torch.Tensor  # (B, T, 4, 4) T'_i
+    tcp_poses: torch.Tensor  # (B, T, 4, 4) g'_i
+    fingers: torch.Tensor  # (B, T) finger targets (m each)
+    grasp: torch.Tensor  # (B, 4, 4) TCP in the object frame at the grasp
+    width: torch.Tensor  # (B,) between the mapped contacts
+    contacts: torch.Tensor  # (B, 2, 3) object frame
+    start: torch.Tensor  # (B, 4, 4)
+    goal: torch.Tensor  # (B, 4, 4)
+    contact_faces: torch.Tensor  # (B, 2) canonical face ids (changed where the grasp was adjusted)
+    contact_barycentric: torch.Tensor  # (B, 2, 3)
+    curvature_change: torch.Tensor  # (B,) bool: the mapped contacts left the friction cone
+    adjusted: torch.Tensor  # (B,) bool: a nearby grasp replaced the mapped one
+    collision: torch.Tensor | None = None  # (B, T) bool, from `check_collisions`
+    joints: PathResult | None = None  # from `solve_joints`
+    seconds: dict = field(default_factory=dict)
+
+    def causes(self) -> list[str | None]:
+        """Per variant: None when transfer and IK succeeded, else 'ik' or 'collision'."""
+        out = []
+        for b in range(self.tcp_poses.shape[0]):
+            if self.joints is not None and not bool(self.joints.ok[b]):
+                out.append("ik")
+            elif self.collision is not None and bool(self.collision[b].any()):
+                out.append("collision")
+            else:
+                out.append(None)
+        return out
+
+
+def _metric(mesh: Mesh, vertices: torch.Tensor, demo: Demo) -> torch.Tensor:
+    return mesh.to_input_units(vertices.to(torch.float64)) * demo.metres_per_unit
+
+
+def _align(R: torch.Tensor, target_y: torch.Tensor) -> torch.Tensor:
+    """The smallest rotation of R (B, 3, 3) that turns its y axis onto target_y (B, 3)."""
+    y = R[..., 1]
+    axis = torch.linalg.cross(y, target_y, dim=-1)
+    s, c = axis.norm(dim=-1), (y * target_y).sum(-1)
+    angle = torch.atan2(s, c)
+    rotvec = axis / s.clamp_min(1e-12)[..., None] * angle[..., None]
+    return roma.rotvec_to_rotmat(rotvec) @ R
+
+
+def stage1(demo: Demo, support_shift: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Object paths (B, T, 4, 4) of the variants, their start and goal poses; support_shift (B,) in m."""
+    T = torch.as_tensor(demo.object_poses, dtype=support_shift.dtype)
+    s = torch.linspace(0, 1, T.shape[0], dtype=T.dtype)
+    offsets = se3.inverse(se3.geodesic(T[0], T[-1], s)) @ T
+    shift = se3.translation(torch.stack([torch.zeros_like(support_shift), torch.zeros_like(support_shift), support_shift], -1))
+    start, goal = T[0] @ shift, T[-1] @ shift
+    return se3.geodesic(start, goal, s) @ offsets, start, goal
+
+
+def stage2(demo: Demo, points: torch.Tensor, rotations: torch.Tensor, faces: torch.Tensor, canonical: torch.Tensor,
+           contact_faces: torch.Tensor, contact_bary: torch.Tensor):
+    """The corrected grasp G' (B, 4, 4), mapped contacts (B, 2, 3) and width (B,) on the variants."""
+    dtype = points.dtype
+    G = torch.as_tensor(demo.grasp, dtype=dtype)
+    c0 = map_points(canonical[None], faces, contact_faces[0], contact_bary[0])[0]
+    if contact_faces.shape[0] == 1:
+        c1 = map_points(points, faces, contact_faces[0], contact_bary[0])
+        frames = local_frames(rotations.to(dtype), faces, contact_faces[0], contact_bary[0])
+    else:  # per-variant contacts (after an adjustment)
+        c1 = torch.stack([map_points(points[b:b + 1], faces, contact_faces[b], contact_bary[b])[0] for b in range(points.shape[0])])
+        frames = torch.stack([local_frames(rotations[b:b + 1].to(dtype), faces, contact_faces[b], contact_bary[b])[0]
+                              for b in range(points.shape[0])])
+    R_c = roma.special_procrustes(frames.sum(1))
+    closing = c1[:, 0] - c1[:, 1]
+    width = closing.norm(dim=-1)
+    R = _align(R_c @ G[:3, :3], closing / width[:, None])
+    offset = G[:3, :3].T @ (G[:3, 3] - c0.mean(0))
+    return se3.make(R, c1.mean(1) + (R @ offset[:, None])[..., 0]), c1, width
+
+
+def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Tensor, *, adjust: bool = True) -> Transfer:
+    """Carry `demo` (recorded on `mesh`) to variants with `vertices` (B, N, 3) and local frames (B, N, 3, 3).
+
+    Vertices are in the mesh's unit frame, as the deformation returns them.
+    """
+    t0 = time.perf_counter()
+    faces = mesh.faces
+    canonical = _metric(mesh, mesh.vertices, demo)
+    points = _metric(mesh, vertices, demo)
+    shift = canonical[:, 2].min() - points[..., 2].amin(-1)
+    objects, start, goal = stage1(demo, shift)
+    t1 = time.perf_counter()
+    cf = torch.as_tensor(demo.contact_faces)[None]
+    cb = torch.as_tensor(demo.contact_barycentric)[None]
+    grasp, contacts, width = stage2(demo, points, rotations, faces, canonical, cf, cb)
+    B = points.shape[0]
+    cf, cb = cf.expand(B, 2).clone(), cb.expand(B, 2, 3).clone()
+    normals = torch.stack([face_normals(points[b:b + 1], faces, cf[b])[0] for b in range(B)])
+    y = grasp[:, :3, 1]
+    cones = torch.maximum(torch.arccos((normals[:, 0] * y).sum(-1).clamp(-1, 1)),
+                          torch.arccos((-normals[:, 1] * y).sum(-1).clamp(-1, 1)))
+    curvature = cones > MAX_NORMAL_ANGLE
+    adjusted = torch.zeros(B, dtype=torch.bool)
+    if adjust:
+        collides = _grasp_collides(demo, mesh, points, grasp, width)
+        for b in torch.nonzero(curvature | collides)[:, 0].tolist():
+            found = _nearby_grasp(points[b].detach(), faces, grasp[b].detach())
+            if found is not None:
+                cf[b], cb[b] = torch.as_tensor(found.faces), torch.as_tensor(found.barycentric)
+                adjusted[b] = True
+        if adjusted.any():
+            grasp, contacts, width = stage2(demo, points, rotations, faces, canonical, cf, cb)
+    t2 = time.perf_counter()
+    G = torch.as_tensor(demo.grasp, dtype=points.dtype)
+    correction = grasp @ se3.inverse(G)
+    source_obj = torch.as_tensor(demo.object_poses, dtype=points.dtype)
+    in_object = se3.inverse(source_obj) @ torch.as_tensor(demo.tcp_poses, dtype=points.dtype)
+    tcp = objects @ correction[:, None] @ in_object
+    fingers = torch.as_tensor(demo.actions[:, 7], dtype=points.dtype)[None] + (width[:, None] - demo.width) / 2
+    fingers = fingers.clamp(-GRIP_SQUEEZE, MAX_OPENING / 2)
+    out = Transfer(objects, tcp, fingers, grasp, width, contacts, start, goal, cf, cb, curvature, adjusted)
+    out.seconds = {"stage1": t1 - t0, "stage2": time.perf_counter() - t1, "adjust": t2 - t1 if adjust else 0.0}
+    out.seconds["stage2"] -= out.seconds["adjust"]
+    return out
+
+
+def _samples(mesh: Mesh, count: int = SAMPLES) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fixed surface samples of the canonical mesh as (face ids, barycentric), carried by Phi to variants."""
+    surface = mesh.to_trimesh()
+    pts, fid = trimesh.sample.sample_surface_even(surface, count, seed=0)
+    bary = trimesh.triangles.points_to_barycentric(surface.triangles[fid], pts)
+    return torch.as_tensor(fid), torch.as_tensor(bary)
+
+
+def _grasp_collides(demo, mesh, points, grasp, width) -> torch.Tensor:
+    """(B,) the open hand at the grasp, swept along the approach, meets the variant, or a pad sits on an edge."""
+    fid, bary = _samples(mesh)
+    surface = map_points(points.detach(), mesh.faces, fid, bary).numpy()
+    out = torch.zeros(points.shape[0], dtype=torch.bool)
+    for b in range(points.shape[0]):
+        G, w = grasp[b].detach().numpy(), float(width[b])
+        out[b] = hand_collides(surface[b], G, min(MAX_OPENING, w + OPENING_MARGIN), sweep=APPROACH) \
+            or pad_misses(surface[b], G, w)
+    return out
+
+
+def _nearby_grasp(points: torch.Tensor, faces: torch.Tensor, mapped: torch.Tensor):
+    """The best antipodal grasp on the variant within ADJUST_RADIUS of the mapped one, or None."""
+    surface = trimesh.Trimesh(points.numpy(), faces.numpy(), process=False)
+    mapped = mapped.numpy()
+    for g in antipodal_grasps(surface, table_height=float(points[:, 2].min()), samples=4000, candidates=400):
+        if np.linalg.norm(g.pose[:3, 3] - mapped[:3, 3]) < ADJUST_RADIUS \
+                and abs(g.pose[:3, 1] @ mapped[:3, 1]) > np.cos(np.radians(30)):
+            return g if g.pose[:3, 1] @ mapped[:3, 1] > 0 else half_turn(g)
+    return None
+
+
+def check_collisions(demo: Demo, mesh: Mesh, vertices: torch.Tensor, out: Transfer) -> torch.Tensor:
+    """(B, T) the hand meets the variant or the table.
+
+    Approach, descent and retreat test the hand and both fingers against the variant's surface; while
+    the hand holds the object only the palm is tested, at the grasp (the pads touch the object by
+    design, and when releasing they open away from it). Every step tests the boxes against the table.
+    """
+    fid, bary = _samples(mesh)
+    surface = map_points(_metric(mesh, vertices.detach(), demo), mesh.faces, fid, bary)
+    tcp = out.tcp_poses.detach()
+    in_object = se3.inverse(out.object_poses.detach()) @ tcp  # (B, T, 4, 4)
+    open_hand = torch.tensor([PHASES[p][0] in OPEN_PHASES for p in demo.phase])
+    # Fingers closing on the object stop at its surface: that is contact, not collision.
+    opening = torch.maximum(2 * out.fingers.detach(), out.width.detach()[:, None] + 2 * CONTACT_GAP)
+    boxes = torch.as_tensor(hand_boxes(opening.numpy()))  # (B, T, 3, 3, 2)
+    B, T = out.fingers.shape
+    collision = torch.zeros(B, T, dtype=torch.bool)
+    steps = torch.nonzero(open_hand)[:, 0]
+    held = torch.tensor([demo.phases.closed])
+    for b in range(B):
+        for idx, kinds in ((steps, slice(None)), (held, slice(0, 1))):
+            rel = in_object[b, idx]
+            local = (surface[b][None] - rel[:, None, :3, 3]) @ rel[:, :3, :3]
+            collision[b, idx] = points_in_boxes(local, boxes[b, idx][:, kinds], CONTACT_GAP / 2).any(-1)
+    corners = box_corners(boxes)  # (B, T, 24, 3)
+    lowest = (corners @ tcp[..., :3, :3].transpose(-1, -2) + tcp[..., None, :3, 3])[..., 2].amin(-1)
+    return collision | (lowest < 0.0)
+
+
+def solve_joints(demo: Demo, out: Transfer, panda: Panda | None = None) -> PathResult:
+    """Joint paths for the transferred TCP poses, seeded with the source demo's joints."""
+    panda = panda or load_panda()
+    B = out.tcp_poses.shape[0]
+    seeds = torch.as_tensor(demo.actions[:, :7], dtype=panda.dtype)[None].expand(B, -1, -1)
+    out.joints = solve_path(panda, out.tcp_poses.to(panda.dtype), seeds=seeds)
+    return out.joints
