@@ -79,7 +79,7 @@ class Plan:
     phases: Phases
 
 
-def _min_jerk(s: np.ndarray) -> np.ndarray:
+def min_jerk(s: np.ndarray) -> np.ndarray:
     return 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
 
 
@@ -99,7 +99,7 @@ def plan_pick_and_place(start: np.ndarray, goal: np.ndarray, grasp: np.ndarray, 
     poses, fingers, phase, ends = [], [], [], {}
     for k, (name, seconds) in enumerate(PHASES):
         n = int(round(seconds * fps))
-        s = _min_jerk(np.arange(1, n + 1) / n)
+        s = min_jerk(np.arange(1, n + 1) / n)
         a, b = (torch.as_tensor(w) for w in ways[name])
         poses.append(se3.geodesic(a, b, torch.as_tensor(s)).numpy())
         if name == "close":

@@ -6,8 +6,9 @@ and goal sit on the variant's own support (its lowest point stays on the table).
 Stage 2 carries the grasp: the contacts map through Phi, the grasp frame turns with the deformation's
 local frame at the contacts and then so that its closing axis meets the mapped contacts, the TCP
 keeps its offset from the contacts' midpoint, and the opening follows the new width. The same
-correction C = G' G^-1 (object frame) moves every object-relative hand pose, so approach and retreat
-come along; g'_i = T'_i C T_i^-1 g_i.
+correction C = G' G^-1 (object frame) moves every object-relative hand pose, so descent and retreat
+come along; g'_i = T'_i C T_i^-1 g_i. The approach leaves from the source's first hand pose, so every
+transferred demo starts where the robot stands.
 
 Beyond the paper, two failure causes are checked before any simulation: contact normals that leave
 the friction cone after the deformation (a curvature change) and hand-object collisions; where
@@ -27,7 +28,7 @@ import trimesh
 
 from . import se3
 from .correspondence import face_normals, local_frames, map_points
-from .demo import APPROACH, PHASES, Demo, object_points
+from .demo import APPROACH, PHASES, Demo, min_jerk
 from .grasp import (MAX_NORMAL_ANGLE, OPENING_MARGIN, antipodal_grasps, box_corners, half_turn, hand_boxes,
                     hand_collides, pad_misses, points_in_boxes)
 from .ik import PathResult, solve_path
@@ -97,24 +98,18 @@ def stage1(demo: Demo, support_shift: torch.Tensor) -> tuple[torch.Tensor, torch
     return se3.geodesic(start, goal, s) @ offsets, start, goal
 
 
-def stage2(demo: Demo, points: torch.Tensor, rotations: torch.Tensor, faces: torch.Tensor, canonical: torch.Tensor,
-           contact_faces: torch.Tensor, contact_bary: torch.Tensor):
-    """The corrected grasp G' (B, 4, 4), mapped contacts (B, 2, 3) and width (B,) on the variants."""
+def stage2(demo: Demo, points: torch.Tensor, rotations: torch.Tensor, faces: torch.Tensor, canonical: torch.Tensor):
+    """The mapped grasp G' (B, 4, 4) in the object frame, the mapped contacts (B, 2, 3) and the width (B,)."""
     dtype = points.dtype
     G = torch.as_tensor(demo.grasp, dtype=dtype)
-    c0 = map_points(canonical[None], faces, contact_faces[0], contact_bary[0])[0]
-    if contact_faces.shape[0] == 1:
-        c1 = map_points(points, faces, contact_faces[0], contact_bary[0])
-        frames = local_frames(rotations.to(dtype), faces, contact_faces[0], contact_bary[0])
-    else:  # per-variant contacts (after an adjustment)
-        c1 = torch.stack([map_points(points[b:b + 1], faces, contact_faces[b], contact_bary[b])[0] for b in range(points.shape[0])])
-        frames = torch.stack([local_frames(rotations[b:b + 1].to(dtype), faces, contact_faces[b], contact_bary[b])[0]
-                              for b in range(points.shape[0])])
-    R_c = roma.special_procrustes(frames.sum(1))
+    cf, cb = torch.as_tensor(demo.contact_faces), torch.as_tensor(demo.contact_barycentric)
+    c0 = map_points(canonical[None], faces, cf, cb)[0]
+    c1 = map_points(points, faces, cf, cb)
+    R_c = roma.special_procrustes(local_frames(rotations.to(dtype), faces, cf, cb).sum(1))
     closing = c1[:, 0] - c1[:, 1]
     width = closing.norm(dim=-1)
     R = _align(R_c @ G[:3, :3], closing / width[:, None])
-    offset = G[:3, :3].T @ (G[:3, 3] - c0.mean(0))
+    offset = G[:3, :3].T @ (G[:3, 3] - c0.mean(0))  # the TCP relative to the contacts' midpoint
     return se3.make(R, c1.mean(1) + (R @ offset[:, None])[..., 0]), c1, width
 
 
@@ -130,38 +125,55 @@ def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Te
     shift = canonical[:, 2].min() - points[..., 2].amin(-1)
     objects, start, goal = stage1(demo, shift)
     t1 = time.perf_counter()
-    cf = torch.as_tensor(demo.contact_faces)[None]
-    cb = torch.as_tensor(demo.contact_barycentric)[None]
-    grasp, contacts, width = stage2(demo, points, rotations, faces, canonical, cf, cb)
+    grasp, contacts, width = stage2(demo, points, rotations, faces, canonical)
     B = points.shape[0]
-    cf, cb = cf.expand(B, 2).clone(), cb.expand(B, 2, 3).clone()
-    normals = torch.stack([face_normals(points[b:b + 1], faces, cf[b])[0] for b in range(B)])
+    cf = torch.as_tensor(demo.contact_faces).expand(B, 2).clone()
+    cb = torch.as_tensor(demo.contact_barycentric).expand(B, 2, 3).clone()
+    normals = face_normals(points, faces, cf[0])
     y = grasp[:, :3, 1]
     cones = torch.maximum(torch.arccos((normals[:, 0] * y).sum(-1).clamp(-1, 1)),
                           torch.arccos((-normals[:, 1] * y).sum(-1).clamp(-1, 1)))
     curvature = cones > MAX_NORMAL_ANGLE
     adjusted = torch.zeros(B, dtype=torch.bool)
+    t2 = time.perf_counter()
     if adjust:
-        collides = _grasp_collides(demo, mesh, points, grasp, width)
+        # A replacement grasp is a new choice, not a function of the edit: it carries no gradient.
+        grasp, contacts, width = grasp.clone(), contacts.clone(), width.clone()
+        collides = _grasp_collides(mesh, points, grasp, width)
         for b in torch.nonzero(curvature | collides)[:, 0].tolist():
             found = _nearby_grasp(points[b].detach(), faces, grasp[b].detach())
             if found is not None:
+                grasp[b] = torch.as_tensor(found.pose, dtype=grasp.dtype)
+                contacts[b] = torch.as_tensor(found.contacts, dtype=contacts.dtype)
+                width[b] = found.width
                 cf[b], cb[b] = torch.as_tensor(found.faces), torch.as_tensor(found.barycentric)
                 adjusted[b] = True
-        if adjusted.any():
-            grasp, contacts, width = stage2(demo, points, rotations, faces, canonical, cf, cb)
-    t2 = time.perf_counter()
+    t3 = time.perf_counter()
     G = torch.as_tensor(demo.grasp, dtype=points.dtype)
     correction = grasp @ se3.inverse(G)
     source_obj = torch.as_tensor(demo.object_poses, dtype=points.dtype)
     in_object = se3.inverse(source_obj) @ torch.as_tensor(demo.tcp_poses, dtype=points.dtype)
-    tcp = objects @ correction[:, None] @ in_object
+    tcp = _from_start(demo, objects @ correction[:, None] @ in_object)
     fingers = torch.as_tensor(demo.actions[:, 7], dtype=points.dtype)[None] + (width[:, None] - demo.width) / 2
     fingers = fingers.clamp(-GRIP_SQUEEZE, MAX_OPENING / 2)
     out = Transfer(objects, tcp, fingers, grasp, width, contacts, start, goal, cf, cb, curvature, adjusted)
-    out.seconds = {"stage1": t1 - t0, "stage2": time.perf_counter() - t1, "adjust": t2 - t1 if adjust else 0.0}
-    out.seconds["stage2"] -= out.seconds["adjust"]
+    out.seconds = {"stage1": t1 - t0, "stage2": (t2 - t1) + (time.perf_counter() - t3), "checks_and_adjust": t3 - t2}
     return out
+
+
+def _from_start(demo: Demo, tcp: torch.Tensor) -> torch.Tensor:
+    """The approach phase re-timed from the source's first hand pose to the transferred pre-grasp.
+
+    The robot starts where the source demo started, whatever the variant; the corrected object-relative
+    path takes over when the approach ends.
+    """
+    steps = np.flatnonzero(demo.phase == 0)
+    if len(steps) < 2:
+        return tcp
+    s = torch.as_tensor(min_jerk(np.linspace(0.0, 1.0, len(steps))), dtype=tcp.dtype)
+    start = torch.as_tensor(demo.tcp_poses[steps[0]], dtype=tcp.dtype).expand(tcp.shape[0], 4, 4)
+    approach = se3.geodesic(start, tcp[:, steps[-1]], s)
+    return torch.cat([approach, tcp[:, steps[-1] + 1:]], 1) if steps[0] == 0 else tcp
 
 
 def _samples(mesh: Mesh, count: int = SAMPLES) -> tuple[torch.Tensor, torch.Tensor]:
@@ -172,7 +184,7 @@ def _samples(mesh: Mesh, count: int = SAMPLES) -> tuple[torch.Tensor, torch.Tens
     return torch.as_tensor(fid), torch.as_tensor(bary)
 
 
-def _grasp_collides(demo, mesh, points, grasp, width) -> torch.Tensor:
+def _grasp_collides(mesh, points, grasp, width) -> torch.Tensor:
     """(B,) the open hand at the grasp, swept along the approach, meets the variant, or a pad sits on an edge."""
     fid, bary = _samples(mesh)
     surface = map_points(points.detach(), mesh.faces, fid, bary).numpy()

@@ -23,3 +23,23 @@ def edit_context(name: str):
     regions = detect_regions(mesh)
     groups = name_regions(mesh, regions, mesh.category)
     return mesh, regions, groups, object_frame(mesh, groups, regions)
+
+
+@pytest.fixture(scope="session")
+def nut_demo():
+    """The built-in nut and its recorded source demonstration (recorded once per test session)."""
+    from slipdiff import load_builtin
+    from slipdiff.demo import record_demo
+
+    mesh = load_builtin("hex_nut")
+    return mesh, record_demo(mesh)
+
+
+def scaled(mesh, sx: float, sy: float, sz: float):
+    """Vertices (1, N, 3) of `mesh` scaled about its centre, with identity local frames."""
+    import torch
+
+    v = mesh.vertices
+    centre = (v.min(0).values + v.max(0).values) / 2
+    out = centre + (v - centre) * torch.tensor([sx, sy, sz], dtype=v.dtype)
+    return out[None], torch.eye(3, dtype=v.dtype).expand(1, v.shape[0], 3, 3)

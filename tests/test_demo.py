@@ -1,0 +1,63 @@
+"""Source demonstrations: the grasp planner, the scripted expert in MuJoCo, and the Demo file."""
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from slipdiff import prepare
+from slipdiff.correspondence import map_points
+from slipdiff.demo import Demo, object_points, record_demo
+from slipdiff.errors import SlipdiffError
+from slipdiff.grasp import MAX_NORMAL_ANGLE, antipodal_grasps, hand_collides
+from slipdiff.sim.criteria import LIFT_HEIGHT, PLACEMENT_TOLERANCE
+
+
+def test_antipodal_grasps_on_a_box_pinch_opposite_faces():
+    box = trimesh.creation.box([0.03, 0.05, 0.04])
+    box.apply_translation([0, 0, 0.02])
+    grasps = antipodal_grasps(box, table_height=0.0)
+    assert grasps
+    for g in grasps[:10]:
+        assert min(abs(g.width - 0.03), abs(g.width - 0.05)) < 1e-4
+        assert g.normal_angle <= MAX_NORMAL_ANGLE
+        assert not hand_collides(box.sample(3000), g.pose, g.width + 0.01, sweep=0.1)
+        assert abs(g.pose[2, 2] + 1) < 1e-4  # straight down onto a box
+    assert all(a.score <= b.score for a, b in zip(grasps, grasps[1:]))
+
+
+def test_object_too_wide_for_the_hand_is_refused_with_a_reason():
+    cube = trimesh.creation.box([0.12, 0.12, 0.12])
+    mesh = prepare(cube, name="big_cube")
+    mesh.units = "m"
+    with pytest.raises(SlipdiffError, match="big_cube: no collision-free antipodal grasp fits the Franka hand"):
+        record_demo(mesh)
+
+
+def test_scripted_demo_of_the_nut_lifts_and_places(nut_demo):
+    mesh, demo = nut_demo
+    assert demo.steps == 300 and demo.fps == 20
+    assert demo.figures["lift_m"] >= LIFT_HEIGHT - 0.01
+    assert demo.figures["placement_error_m"] <= PLACEMENT_TOLERANCE
+    assert demo.width <= 0.07
+    # contacts are surface points of the canonical mesh
+    points = torch.as_tensor(object_points(mesh))
+    mapped = map_points(points[None], mesh.faces, torch.as_tensor(demo.contact_faces),
+                        torch.as_tensor(demo.contact_barycentric))[0]
+    assert torch.allclose(mapped, torch.as_tensor(demo.contact_points), atol=1e-9)
+    # the object travelled with the hand: start and goal as planned
+    assert np.linalg.norm(demo.object_poses[0][:2, 3] - demo.start_pose[:2, 3]) < 0.005
+    assert np.linalg.norm(demo.object_poses[-1][:2, 3] - demo.goal_pose[:2, 3]) < 0.02
+    assert demo.object_poses[demo.phases.lifted][2, 3] - demo.object_poses[0][2, 3] > 0.19
+
+
+def test_demo_file_round_trip_and_corrupt_file(nut_demo, tmp_path):
+    _, demo = nut_demo
+    path = demo.save(tmp_path / "nut.npz")
+    back = Demo.load(path)
+    assert back.name == demo.name and back.phases == demo.phases
+    assert np.array_equal(back.joints, demo.joints) and np.array_equal(back.contact_faces, demo.contact_faces)
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a demo")
+    with pytest.raises(SlipdiffError, match="not a slipdiff demo file"):
+        Demo.load(bad)

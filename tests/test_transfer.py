@@ -1,0 +1,84 @@
+"""Trajectory transfer: identity, known deformations, the pre-simulation checks, IK and gradients."""
+
+import numpy as np
+import torch
+
+from conftest import scaled
+from slipdiff import se3
+from slipdiff.demo import object_points
+from slipdiff.transfer import check_collisions, solve_joints, stage1, transfer
+
+
+def test_identity_variant_reproduces_the_source(nut_demo):
+    mesh, demo = nut_demo
+    out = transfer(demo, mesh, *scaled(mesh, 1, 1, 1))
+    after_approach = np.flatnonzero(demo.phase > 0)
+    tcp = out.tcp_poses[0].numpy()
+    assert np.abs(tcp[after_approach] - demo.tcp_poses[after_approach]).max() < 1e-9
+    assert np.abs(out.object_poses[0].numpy() - demo.object_poses).max() < 1e-9
+    assert np.abs(tcp[0] - demo.tcp_poses[0]).max() < 1e-12  # starts where the robot stands
+    assert not out.adjusted.any() and not out.curvature_change.any()
+
+
+def test_wider_variant_widens_the_grasp_and_sits_on_the_table(nut_demo):
+    mesh, demo = nut_demo
+    vertices, frames = scaled(mesh, 1.2, 1.2, 0.8)
+    out = transfer(demo, mesh, vertices, frames)
+    assert abs(out.width.item() - 1.2 * demo.width) < 1e-6
+    # Stage 1: the variant's lowest point is where the canonical's was, at the start and at the goal
+    points = torch.as_tensor(object_points(mesh, vertices[0]))
+    canonical = torch.as_tensor(object_points(mesh))
+    for pose, source in ((out.start[0], demo.object_poses[0]), (out.goal[0], demo.object_poses[-1])):
+        resting = se3.apply(torch.as_tensor(source), canonical)[:, 2].min()
+        assert abs(se3.apply(pose, points)[:, 2].min() - resting) < 1e-5
+    # the fingers open for the new width and squeeze the same
+    assert abs((out.fingers[0] - torch.as_tensor(demo.actions[:, 7])).max().item() - 0.1 * demo.width) < 1e-7
+    # the grasp is mapped, not replaced, and the joints follow
+    path = solve_joints(demo, out)
+    assert bool(path.ok.all())
+    assert not check_collisions(demo, mesh, vertices, out).any()
+
+
+def test_taller_variant_is_flagged_as_a_hand_collision(nut_demo):
+    mesh, demo = nut_demo
+    # Stretch the nut upwards above its contacts only: the grasp stays, the palm meets the top.
+    points = object_points(mesh)
+    grip = demo.contact_points[:, 2].max()
+    points[:, 2] = np.where(points[:, 2] > grip, grip + 15 * (points[:, 2] - grip), points[:, 2])
+    unit = (torch.as_tensor(points) / demo.metres_per_unit - mesh.offset) / mesh.scale
+    vertices, frames = unit[None], torch.eye(3, dtype=unit.dtype).expand(1, len(unit), 3, 3)
+    out = transfer(demo, mesh, vertices, frames, adjust=False)
+    out.collision = check_collisions(demo, mesh, vertices, out)
+    assert out.collision[0, demo.phases.closed]
+    out.joints = solve_joints(demo, out)
+    assert out.causes() == ["collision"]
+
+
+def test_stage1_keeps_the_offsets_from_the_geodesic(nut_demo):
+    _, demo = nut_demo
+    shift = torch.tensor([0.0, 0.01], dtype=torch.float64)
+    path, start, goal = stage1(demo, shift)
+    source = torch.as_tensor(demo.object_poses)
+    assert torch.allclose(path[0], source, atol=1e-12)
+    # a pure vertical shift of start and goal moves every pose by it
+    assert torch.allclose(path[1, :, 2, 3] - source[:, 2, 3], torch.full((demo.steps,), 0.01, dtype=torch.float64), atol=1e-9)
+    assert torch.allclose(path[1, :, :3, :3], source[:, :3, :3], atol=1e-9)
+
+
+def test_transfer_is_differentiable_in_the_vertices(nut_demo):
+    mesh, demo = nut_demo
+
+    def grasp_position(s):
+        v = mesh.vertices
+        centre = (v.min(0).values + v.max(0).values) / 2
+        vertices = (centre + (v - centre) * torch.stack([s, s, torch.ones_like(s)]))[None]
+        frames = torch.eye(3, dtype=v.dtype).expand(1, v.shape[0], 3, 3)
+        out = transfer(demo, mesh, vertices, frames, adjust=False)
+        return torch.cat([out.tcp_poses[0, demo.phases.closed, :3, 3], out.width])
+
+    s = torch.tensor(1.1, dtype=torch.float64, requires_grad=True)
+    (jac,) = torch.autograd.functional.jacobian(grasp_position, (s,))
+    h = 1e-6
+    fd = (grasp_position(s.detach() + h) - grasp_position(s.detach() - h)) / (2 * h)
+    assert torch.allclose(jac, fd, atol=1e-6)
+    assert jac[3].abs() > 0.01  # the width grows with the scale
