@@ -12,10 +12,16 @@ $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q $(TORCH)
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q -e '.[test,lerobot]'
+	$(PY) -m pip install -q --no-deps lerobot==0.4.4
 	touch $@
 
-setup: $(VENV)/.installed
+# The built-in objects' source demonstrations, recorded once into the cache (about a minute).
+$(VENV)/.demos: $(VENV)/.installed
+	$(VENV)/bin/slipdiff demo --all
+	touch $@
+
+setup: $(VENV)/.demos
 
 demo: setup
 	$(VENV)/bin/slipdiff generate --out $(OUT)

@@ -1,4 +1,4 @@
-"""The `slipdiff` command line: objects, inspect, generate."""
+"""The `slipdiff` command line: objects, inspect, augment, demo, generate."""
 
 from __future__ import annotations
 
@@ -52,6 +52,14 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--max-edge", type=float, help="split edges longer than this (unit box) before deforming")
     a.add_argument("--compile", action="store_true", help="torch.compile the solver (a one-off compile; faster from a few dozen variants)")
     a.set_defaults(run=_augment)
+
+    d = sub.add_parser("demo", help="record a source pick-and-place demonstration with the scripted expert")
+    d.add_argument("mesh", nargs="?", metavar="MESH_OR_NAME", help="a mesh file at real size or a built-in name")
+    d.add_argument("--all", action="store_true", help="record (or check the cache of) every built-in object")
+    d.add_argument("--out", help="write the demo as a LeRobot dataset to this new folder")
+    d.add_argument("--units", choices=["m", "cm", "mm"], help="the mesh file's length unit (required for files)")
+    d.add_argument("--seed", type=int, default=0, help="seed of the grasp sampler (default 0)")
+    d.set_defaults(run=_demo)
 
     g = sub.add_parser("generate", help="run the main job on built-in objects (or the ones named)")
     g.add_argument("--objects", nargs="+", metavar="NAME", help="built-in names or mesh files (default: all built-ins)")
@@ -128,6 +136,34 @@ def _augment(args) -> int:
           f"{max(f['slippage_residual'] for f in figures):.2%}, preserved error {max(f['preserved_error'] for f in figures):.2%}")
     if bad:
         print(f"{len(bad)} variants did not converge or have inverted faces (see variants.json): {', '.join(bad[:5])}")
+    return 0
+
+
+def _demo(args) -> int:
+    from tqdm import tqdm
+
+    from .demo import cached_demo
+    from .objects import builtin_names, load_object
+
+    if args.all == bool(args.mesh):
+        print("slipdiff: error: name one mesh or pass --all", file=sys.stderr)
+        return 2
+    names = builtin_names() if args.all else [args.mesh]
+    print(f"{'object':<12} {'grasp width':>11} {'lift':>7} {'placement':>9} {'tried':>5}")
+    for name in tqdm(names, desc="demos", disable=len(names) == 1, leave=False):
+        mesh = load_object(name)
+        if mesh.units is None:
+            if args.units is None:
+                raise SlipdiffError(f"{name}: give the mesh's length unit with --units m|cm|mm")
+            mesh.units = args.units
+        demo = cached_demo(mesh, seed=args.seed)
+        f = demo.figures
+        tqdm.write(f"{demo.name:<12} {demo.width * 1000:>8.1f} mm {f['lift_m'] * 100:>5.1f} cm "
+                   f"{f['placement_error_m'] * 1000:>6.1f} mm {f['grasps_tried']:>5}")
+        if args.out:
+            from .lerobot_io import save_demo
+
+            print(f"wrote {save_demo(demo, args.out)} (LeRobot dataset, {demo.steps} frames at {demo.fps:g} Hz)")
     return 0
 
 

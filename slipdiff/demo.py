@@ -10,6 +10,7 @@ and the two contacts as surface points of the canonical mesh (face id + barycent
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
@@ -28,6 +29,7 @@ from .ik import solve_path
 from .mesh import Mesh
 from .robot import GRIP_SQUEEZE, MAX_OPENING, load_panda
 from .sim import ObjectModel, build_scene, convex_parts, replay
+from .sim.collision import cache_dir
 from .sim.criteria import Phases, judge
 
 METRES_PER_UNIT = {"m": 1.0, "cm": 0.01, "mm": 0.001}
@@ -221,3 +223,19 @@ def record_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), atte
                     {"grasps_tried": sum(causes.values()) + 1, **verdict.figures})
     raise SlipdiffError(f"{mesh.name}: none of the {sum(causes.values())} best grasps held in simulation "
                         f"({', '.join(f'{k}: {v}' for k, v in causes.items())})")
+
+
+# Bump when recording changes, so cached demos are recorded again.
+DEMO_FORMAT = 1
+
+
+def cached_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), seed: int = 0) -> Demo:
+    """`record_demo`, kept on disk by a hash of the mesh and settings (the set-up fills it for built-ins)."""
+    key = hashlib.sha256(object_points(mesh).round(9).tobytes() + mesh.faces.cpu().numpy().tobytes()
+                         + repr((fps, layout, seed, DEMO_FORMAT)).encode()).hexdigest()[:24]
+    path = cache_dir() / "demos" / f"{mesh.name}-{key}.npz"
+    if path.exists():
+        return Demo.load(path)
+    demo = record_demo(mesh, fps=fps, layout=layout, seed=seed)
+    demo.save(path)
+    return demo

@@ -27,6 +27,7 @@ HAND_BOX = ((-0.032, 0.032), (-0.104, 0.104), (-0.131, HAND_BOTTOM))
 OPENING_MARGIN = 0.01  # extra opening before closing, m
 TABLE_CLEARANCE = 0.004  # fingertips stay this far above the table, m
 MAX_NORMAL_ANGLE = np.radians(15)  # between a contact normal and the closing axis
+COLLISION_STRIDE = 3  # every third surface sample is enough to find the hand inside the object
 MAX_TILT = np.radians(40)  # of the closing axis from horizontal (a plate's sloped rim)
 
 
@@ -121,7 +122,7 @@ def surface_samples(mesh: trimesh.Trimesh, count: int, seed: int = 0):
 
 def antipodal_grasps(mesh: trimesh.Trimesh, *, table_height: float = 0.0, samples: int = 6000,
                      candidates: int = 600, seed: int = 0, max_width: float = MAX_OPENING - OPENING_MARGIN,
-                     approach: float = 0.1) -> list[Grasp]:
+                     approach: float = 0.1, near: tuple[np.ndarray, float] | None = None) -> list[Grasp]:
     """Collision-free antipodal grasps on `mesh` (object frame, metres, resting on z = table_height), best first.
 
     Each candidate contact p (normal n, near horizontal) is paired with the first surface point q
@@ -129,11 +130,14 @@ def antipodal_grasps(mesh: trimesh.Trimesh, *, table_height: float = 0.0, sample
     width fits the hand, the fingertips clear the table, and neither the grasp nor the descent along
     `approach` metres puts the hand into the object. Score: normal misalignment plus the horizontal
     distance of the grasp centre from the object's centre of mass and the tilt (lower is better).
+    near: (point, radius) to look only for contacts within radius of a point (a grasp to replace).
     """
     points, faces, normals = surface_samples(mesh, samples, seed)
     com = mesh.center_mass if mesh.is_volume else points.mean(0)
     rng = np.random.default_rng(seed)
     horizontal = np.abs(normals[:, 2]) < np.sin(MAX_TILT)
+    if near is not None:
+        horizontal &= np.linalg.norm(points - near[0], axis=1) < near[1]
     starts = rng.permutation(np.flatnonzero(horizontal))[:candidates]
     grasps = []
     for i in starts:
@@ -181,7 +185,7 @@ def _grasp(mesh, points, faces, normals, i, j, com, table_height, max_width, app
     pose = _tcp_frame(centre + [0.0, 0.0, lift], -closing)
     opening = min(MAX_OPENING, width + OPENING_MARGIN)
     if lowest_hand_point(pose, opening) < table_height + TABLE_CLEARANCE / 2 \
-            or hand_collides(points, pose, opening, sweep=approach) or pad_misses(points, pose, width):
+            or hand_collides(points[::COLLISION_STRIDE], pose, opening, sweep=approach) or pad_misses(points, pose, width):
         return None
     bary = trimesh.triangles.points_to_barycentric(mesh.triangles[[faces[i], faces[j]]], np.stack([p, q]))
     tilt = np.degrees(np.arcsin(min(1.0, abs(axis[2]))))

@@ -35,7 +35,7 @@ from .ik import PathResult, solve_path
 from .mesh import Mesh
 from .robot import GRIP_SQUEEZE, MAX_OPENING, Panda, load_panda
 
-SAMPLES = 2000  # canonical surface points carried to each variant for collision checks
+SAMPLES = 1500  # canonical surface points carried to each variant for collision checks
 ADJUST_RADIUS = 0.02  # m: how far a replacement grasp may be from the mapped one
 OPEN_PHASES = {"approach", "descend", "retreat"}
 CONTACT_GAP = 0.002  # m: surface this close to a pad counts as touching it
@@ -57,6 +57,7 @@ class Transfer:
     contact_barycentric: torch.Tensor  # (B, 2, 3)
     curvature_change: torch.Tensor  # (B,) bool: the mapped contacts left the friction cone
     adjusted: torch.Tensor  # (B,) bool: a nearby grasp replaced the mapped one
+    samples: tuple[torch.Tensor, torch.Tensor] | None = None  # canonical surface samples (face ids, barycentric)
     collision: torch.Tensor | None = None  # (B, T) bool, from `check_collisions`
     joints: PathResult | None = None  # from `solve_joints`
     seconds: dict = field(default_factory=dict)
@@ -136,10 +137,11 @@ def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Te
     curvature = cones > MAX_NORMAL_ANGLE
     adjusted = torch.zeros(B, dtype=torch.bool)
     t2 = time.perf_counter()
+    samples = _samples(mesh)
     if adjust:
         # A replacement grasp is a new choice, not a function of the edit: it carries no gradient.
         grasp, contacts, width = grasp.clone(), contacts.clone(), width.clone()
-        collides = _grasp_collides(mesh, points, grasp, width)
+        collides = _grasp_collides(mesh, samples, points, grasp, width)
         for b in torch.nonzero(curvature | collides)[:, 0].tolist():
             found = _nearby_grasp(points[b].detach(), faces, grasp[b].detach())
             if found is not None:
@@ -156,7 +158,7 @@ def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Te
     tcp = _from_start(demo, objects @ correction[:, None] @ in_object)
     fingers = torch.as_tensor(demo.actions[:, 7], dtype=points.dtype)[None] + (width[:, None] - demo.width) / 2
     fingers = fingers.clamp(-GRIP_SQUEEZE, MAX_OPENING / 2)
-    out = Transfer(objects, tcp, fingers, grasp, width, contacts, start, goal, cf, cb, curvature, adjusted)
+    out = Transfer(objects, tcp, fingers, grasp, width, contacts, start, goal, cf, cb, curvature, adjusted, samples)
     out.seconds = {"stage1": t1 - t0, "stage2": (t2 - t1) + (time.perf_counter() - t3), "checks_and_adjust": t3 - t2}
     return out
 
@@ -184,9 +186,9 @@ def _samples(mesh: Mesh, count: int = SAMPLES) -> tuple[torch.Tensor, torch.Tens
     return torch.as_tensor(fid), torch.as_tensor(bary)
 
 
-def _grasp_collides(mesh, points, grasp, width) -> torch.Tensor:
+def _grasp_collides(mesh, samples, points, grasp, width) -> torch.Tensor:
     """(B,) the open hand at the grasp, swept along the approach, meets the variant, or a pad sits on an edge."""
-    fid, bary = _samples(mesh)
+    fid, bary = samples
     surface = map_points(points.detach(), mesh.faces, fid, bary).numpy()
     out = torch.zeros(points.shape[0], dtype=torch.bool)
     for b in range(points.shape[0]):
@@ -200,7 +202,8 @@ def _nearby_grasp(points: torch.Tensor, faces: torch.Tensor, mapped: torch.Tenso
     """The best antipodal grasp on the variant within ADJUST_RADIUS of the mapped one, or None."""
     surface = trimesh.Trimesh(points.numpy(), faces.numpy(), process=False)
     mapped = mapped.numpy()
-    for g in antipodal_grasps(surface, table_height=float(points[:, 2].min()), samples=4000, candidates=400):
+    for g in antipodal_grasps(surface, table_height=float(points[:, 2].min()), samples=3000, candidates=80,
+                              near=(mapped[:3, 3], ADJUST_RADIUS)):
         if np.linalg.norm(g.pose[:3, 3] - mapped[:3, 3]) < ADJUST_RADIUS \
                 and abs(g.pose[:3, 1] @ mapped[:3, 1]) > np.cos(np.radians(30)):
             return g if g.pose[:3, 1] @ mapped[:3, 1] > 0 else half_turn(g)
@@ -214,7 +217,7 @@ def check_collisions(demo: Demo, mesh: Mesh, vertices: torch.Tensor, out: Transf
     the hand holds the object only the palm is tested, at the grasp (the pads touch the object by
     design, and when releasing they open away from it). Every step tests the boxes against the table.
     """
-    fid, bary = _samples(mesh)
+    fid, bary = out.samples if out.samples is not None else _samples(mesh)
     surface = map_points(_metric(mesh, vertices.detach(), demo), mesh.faces, fid, bary)
     tcp = out.tcp_poses.detach()
     in_object = se3.inverse(out.object_poses.detach()) @ tcp  # (B, T, 4, 4)

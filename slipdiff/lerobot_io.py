@@ -1,0 +1,151 @@
+"""LeRobot datasets (v3.0 format, written by lerobot itself): source demonstrations in and out.
+
+Per frame: `observation.state` (7 arm joints + 2 fingers, measured; the opening is the fingers' sum),
+`action` (the commanded joint and finger targets), `observation.object_pose` and
+`observation.tcp_pose` (x, y, z, qx, qy, qz, qw in the robot base frame) and the task string. What is
+constant over a demonstration (the grasp, the contacts as surface points of the canonical mesh, start
+and goal poses, the steps of each phase) goes into `meta/slipdiff.json` beside lerobot's metadata.
+(Features of shape (1,) are left out: lerobot 0.4.4 cannot encode them with numpy 2.)
+
+lerobot 0.4.4 is the last release for Python 3.11 and pins an older torch; slipdiff installs it
+without its dependencies (see the Makefile). Its import of torchvision then needs two operator
+schemas that PyPI's CUDA torchvision registers from a native library that cannot load beside the CPU
+torch; `import_lerobot` defines them first when they are missing.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import roma
+import torch
+
+from .demo import PHASES, Demo
+from .errors import SlipdiffError
+from .sim.criteria import Phases
+
+ROBOT_TYPE = "franka_panda"
+STATE_NAMES = [f"panda_joint{i}" for i in range(1, 8)] + ["panda_finger_joint1", "panda_finger_joint2"]
+POSE_NAMES = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+META_FILE = "meta/slipdiff.json"
+
+DEMO_FEATURES = {
+    "observation.state": {"dtype": "float32", "shape": (9,), "names": STATE_NAMES},
+    "action": {"dtype": "float32", "shape": (9,), "names": STATE_NAMES},
+    "observation.object_pose": {"dtype": "float32", "shape": (7,), "names": POSE_NAMES},
+    "observation.tcp_pose": {"dtype": "float32", "shape": (7,), "names": POSE_NAMES},
+}
+
+
+_TORCHVISION_SCHEMAS = torch.library.Library("torchvision", "FRAGMENT")
+
+
+def import_lerobot():
+    """The `LeRobotDataset` class, importable beside the CPU build of torch."""
+    import sys
+
+    try:
+        import torchvision  # noqa: F401
+    except RuntimeError:  # "operator torchvision::nms does not exist": its native library did not load
+        for name in [m for m in sys.modules if m == "torchvision" or m.startswith("torchvision.")]:
+            del sys.modules[name]
+        _TORCHVISION_SCHEMAS.define("nms(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
+        _TORCHVISION_SCHEMAS.define("qnms(Tensor qdets, Tensor scores, float iou_threshold) -> Tensor")
+    except ImportError:  # lerobot reports what is missing below
+        pass
+    try:
+        import datasets
+
+        datasets.disable_progress_bars()
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    except ImportError as exc:
+        raise SlipdiffError(f"LeRobot datasets need the 'lerobot' package ({exc}); run `make setup`") from None
+    return LeRobotDataset
+
+
+def pose_to_vector(T: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) -> (..., 7): position and unit quaternion (x, y, z, w)."""
+    q = roma.rotmat_to_unitquat(torch.as_tensor(T[..., :3, :3])).numpy()
+    return np.concatenate([T[..., :3, 3], q], -1)
+
+
+def vector_to_pose(v: np.ndarray) -> np.ndarray:
+    """(..., 7) -> (..., 4, 4), the inverse of `pose_to_vector`."""
+    v = np.asarray(v, dtype=np.float64)
+    T = np.zeros(v.shape[:-1] + (4, 4))
+    T[..., :3, :3] = roma.unitquat_to_rotmat(torch.as_tensor(v[..., 3:])).numpy()
+    T[..., :3, 3] = v[..., :3]
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def _meta(demo: Demo) -> dict:
+    return {"name": demo.name, "width": demo.width, "metres_per_unit": demo.metres_per_unit,
+            "phases": vars(demo.phases), "phase_names": [p[0] for p in PHASES], "figures": demo.figures,
+            "phase_steps": np.bincount(demo.phase, minlength=len(PHASES)).tolist(),
+            "grasp": demo.grasp.tolist(), "contact_faces": demo.contact_faces.tolist(),
+            "contact_barycentric": demo.contact_barycentric.tolist(), "contact_points": demo.contact_points.tolist(),
+            "start_pose": demo.start_pose.tolist(), "goal_pose": demo.goal_pose.tolist(), "centre": demo.centre.tolist()}
+
+
+def save_demo(demo: Demo, root, *, repo_id: str | None = None, task: str | None = None) -> Path:
+    """Write `demo` as a one-episode LeRobot dataset at `root`, atomically (a new folder or nothing)."""
+    LeRobotDataset = import_lerobot()
+    root = Path(root)
+    if root.exists():
+        raise SlipdiffError(f"{root} exists; remove it or choose another folder")
+    root.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(dir=root.parent, prefix=f".{root.name}.")) / "dataset"
+    try:
+        ds = LeRobotDataset.create(repo_id or f"slipdiff/{demo.name}_source", fps=int(round(demo.fps)),
+                                   features=DEMO_FEATURES, root=staging, robot_type=ROBOT_TYPE, use_videos=False)
+        task = task or f"pick up the {demo.name.replace('_', ' ')} and place it at the goal"
+        objects, tcps = pose_to_vector(demo.object_poses), pose_to_vector(demo.tcp_poses)
+        for t in range(demo.steps):
+            ds.add_frame({"observation.state": demo.joints[t].astype(np.float32),
+                          "action": demo.actions[t].astype(np.float32),
+                          "observation.object_pose": objects[t].astype(np.float32),
+                          "observation.tcp_pose": tcps[t].astype(np.float32),
+                          "task": task})
+        ds.save_episode()
+        ds.finalize()
+        (staging / META_FILE).write_text(json.dumps(_meta(demo), indent=1))
+        os.replace(staging, root)
+    finally:
+        shutil.rmtree(staging.parent, ignore_errors=True)
+    return root
+
+
+def load_demo(root, *, episode: int = 0) -> Demo:
+    """A source demo from a LeRobot dataset written by `save_demo` (float32 frames, float64 metadata)."""
+    LeRobotDataset = import_lerobot()
+    root = Path(root)
+    meta_path = root / META_FILE
+    if not meta_path.is_file():
+        raise SlipdiffError(f"{root}: not a slipdiff source demo (no {META_FILE}); record one with `slipdiff demo`")
+    try:
+        meta = json.loads(meta_path.read_text())
+        ds = LeRobotDataset(f"slipdiff/{meta['name']}_source", root=root)
+        frames = ds.hf_dataset.with_format("numpy")
+        rows = frames.filter(lambda e: e == episode, input_columns="episode_index")
+        column = lambda k: np.asarray(rows[k], dtype=np.float64)  # noqa: E731
+    except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
+        raise SlipdiffError(f"{root}: unreadable LeRobot dataset ({type(exc).__name__}: {exc})") from None
+    if len(rows) == 0:
+        raise SlipdiffError(f"{root}: no episode {episode}")
+    state = column("observation.state")
+    phase = np.repeat(np.arange(len(meta["phase_steps"])), meta["phase_steps"])
+    if len(phase) != len(state):
+        raise SlipdiffError(f"{root}: episode {episode} has {len(state)} frames, its phases {len(phase)}")
+    return Demo(meta["name"], float(ds.fps), vector_to_pose(column("observation.object_pose")),
+                vector_to_pose(column("observation.tcp_pose")), state[:, 7:].sum(1), state,
+                column("action"), phase, Phases(**meta["phases"]),
+                np.asarray(meta["grasp"]), float(meta["width"]), np.asarray(meta["contact_faces"], np.int64),
+                np.asarray(meta["contact_barycentric"]), np.asarray(meta["contact_points"]),
+                np.asarray(meta["start_pose"]), np.asarray(meta["goal_pose"]), np.asarray(meta["centre"]),
+                float(meta["metres_per_unit"]), meta.get("figures", {}))

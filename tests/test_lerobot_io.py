@@ -1,0 +1,51 @@
+"""Source demos as LeRobot datasets: written by lerobot, loaded by LeRobotDataset unchanged, read back."""
+
+import numpy as np
+import pytest
+import torch
+
+from slipdiff.cli import main
+from slipdiff.errors import SlipdiffError
+from slipdiff.lerobot_io import import_lerobot, load_demo, pose_to_vector, save_demo, vector_to_pose
+
+
+def test_pose_vectors_round_trip():
+    from slipdiff import se3
+
+    T = se3.exp(torch.randn(5, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(0))).numpy()
+    assert np.abs(vector_to_pose(pose_to_vector(T)) - T).max() < 1e-12
+
+
+def test_demo_dataset_loads_with_lerobot_and_round_trips(nut_demo, tmp_path):
+    _, demo = nut_demo
+    root = save_demo(demo, tmp_path / "nut")
+    LeRobotDataset = import_lerobot()
+    ds = LeRobotDataset("slipdiff/hex_nut_source", root=root)
+    assert ds.num_episodes == 1 and ds.num_frames == demo.steps and ds.fps == 20
+    frame = ds[10]
+    assert frame["observation.state"].shape == (9,) and frame["task"].startswith("pick up the hex nut")
+    back = load_demo(root)
+    assert np.abs(back.object_poses - demo.object_poses).max() < 1e-6
+    assert np.abs(back.joints - demo.joints).max() < 1e-6
+    assert np.array_equal(back.phase, demo.phase) and back.phases == demo.phases
+    assert np.array_equal(back.contact_faces, demo.contact_faces)
+    with pytest.raises(SlipdiffError, match="exists"):
+        save_demo(demo, root)  # never overwritten
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging left behind
+
+
+def test_a_folder_that_is_not_a_demo_is_refused(tmp_path):
+    (tmp_path / "meta").mkdir()
+    with pytest.raises(SlipdiffError, match="not a slipdiff source demo"):
+        load_demo(tmp_path)
+    (tmp_path / "meta" / "slipdiff.json").write_text("{not json")
+    with pytest.raises(SlipdiffError, match="unreadable LeRobot dataset"):
+        load_demo(tmp_path)
+
+
+def test_cli_demo_writes_a_dataset(tmp_path, capsys):
+    assert main(["demo", "hex_nut", "--out", str(tmp_path / "ds")]) == 0
+    out = capsys.readouterr().out
+    assert "hex_nut" in out and "LeRobot dataset, 300 frames" in out
+    assert (tmp_path / "ds" / "meta" / "info.json").is_file()
+    assert main(["demo"]) == 2
