@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import textwrap
 from pathlib import Path
 
 import matplotlib
@@ -79,3 +80,21 @@ def regions_picture(mesh, regions, path, title: str | None = None) -> Path:
     panel = {"vertices": mesh.vertices.numpy(), "faces": mesh.faces.numpy(), "colours": colours,
              "title": title or f"{mesh.name}: " + ", ".join(f"{n} {k}" for k, n in counts.items() if n)}
     return save_panels([panel], path, columns=1, legend=KIND_COLOURS)
+
+
+def filmstrip(rows: list[tuple[str, np.ndarray]], path, titles: list[str] | None = None) -> Path:
+    """A grid of rendered frames: one row per (label, frames (K, H, W, 3)) pair, K frames each."""
+    cols = max(len(frames) for _, frames in rows)
+    fig, axes = plt.subplots(len(rows), cols, figsize=(2.2 * cols, 2.3 * len(rows)), squeeze=False)
+    for r, (label, frames) in enumerate(rows):
+        for c in range(cols):
+            ax = axes[r, c]
+            ax.set_axis_off()
+            if c < len(frames):
+                ax.imshow(frames[c])
+            if titles and r == 0 and c < len(titles):
+                ax.set_title(titles[c], fontsize=9)
+        axes[r, 0].text(-0.05, 0.5, textwrap.fill(label, 18, replace_whitespace=False), transform=axes[r, 0].transAxes,
+                        ha="right", va="center", fontsize=8)
+    fig.subplots_adjust(left=0.2, wspace=0.03, hspace=0.08)
+    return _save(fig, path)

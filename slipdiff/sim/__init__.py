@@ -1,7 +1,17 @@
-"""MuJoCo simulation: the scene built in code, convex collision parts, and replay of joint trajectories."""
+"""MuJoCo simulation: the scene built in code, convex collision parts, and replay of joint trajectories.
 
-from .collision import convex_parts
-from .replay import Rollout, replay
-from .scene import ObjectModel, Scene, build_scene
+Offscreen rendering uses EGL (Mesa's software renderer on machines without a GPU) unless MUJOCO_GL
+says otherwise; it must be chosen before mujoco is imported.
+"""
+
+import os
+import sys
+
+if sys.platform.startswith("linux"):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+from .collision import convex_parts  # noqa: E402
+from .replay import Rollout, replay  # noqa: E402
+from .scene import ObjectModel, Scene, build_scene  # noqa: E402
 
 __all__ = ["convex_parts", "ObjectModel", "Scene", "build_scene", "Rollout", "replay"]

@@ -80,7 +80,7 @@ def build_scene(obj: ObjectModel, start_pose: np.ndarray, *, image_size: int = 1
     world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.45, 0.6, 0.02], pos=[0.55, 0.0, -0.02],
                    rgba=[0.55, 0.45, 0.35, 1], friction=[TABLE_FRICTION, TORSIONAL_FRICTION, 0.0001])
     world.add_light(pos=[0.5, 0.0, 1.5], dir=[0, 0, -1])
-    world.add_camera(name=CAMERA, pos=[1.35, 0.0, 0.55], xyaxes=[0, 1, 0, -0.35, 0, 0.94])
+    world.add_camera(name=CAMERA, pos=[1.32, 0.0, 0.65], xyaxes=[0, 1, 0, -0.57, 0, 0.82])  # 35 deg down on the table
     body = world.add_body(name="object", pos=start_pose[:3, 3], quat=_quat(start_pose[:3, :3]))
     body.add_freejoint(name="object_free")
     for i, (v, f) in enumerate(obj.parts):
