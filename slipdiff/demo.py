@@ -239,3 +239,60 @@ def cached_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), seed
     demo = record_demo(mesh, fps=fps, layout=layout, seed=seed)
     demo.save(path)
     return demo
+
+
+def demo_from_trajectory(mesh: Mesh, fps: float, object_poses: np.ndarray, joints: np.ndarray,
+                         actions: np.ndarray | None = None, name: str | None = None) -> Demo:
+    """A source demo from a recorded trajectory (e.g. teleoperation): object poses (T, 4, 4) in the robot
+    base frame and joints (T, 9) (7 arm joints and 2 fingers).
+
+    What the scripted expert knows is inferred: the hand closed on the object in the last frame before
+    the object starts to rise (5 mm), the lift ends at 95 % of its highest point, the placement at
+    the last frame more than 3 mm above the final rest; the contacts are the mesh points nearest to
+    the two pads at the closing frame; approach is where the hand is more than APPROACH from that
+    grasp, descend the rest until the fingers start to close.
+    """
+    import igl
+
+    T = len(object_poses)
+    if T < 10 or joints.shape != (T, 9):
+        raise SlipdiffError(f"a source trajectory needs T >= 10 object poses and (T, 9) joints, got {object_poses.shape} "
+                            f"and {joints.shape}")
+    panda = load_panda()
+    tcp = panda.fk(torch.as_tensor(joints[:, :7], dtype=torch.float64)).numpy()
+    opening = joints[:, 7:].sum(1)
+    z = object_poses[:, 2, 3]
+    rising = np.flatnonzero(z > z[0] + 0.005)
+    if rising.size == 0:
+        raise SlipdiffError("the object is never lifted in this trajectory: not a pick-and-place")
+    closed = int(rising[0]) - 1
+    lifted = int(np.flatnonzero(z >= z[0] + 0.95 * (z.max() - z[0]))[0])
+    held = np.flatnonzero(z > z[-1] + 0.003)
+    lowered = min(int(held[-1]) + 1, T - 1)
+    grasp = np.linalg.inv(object_poses[closed]) @ tcp[closed]
+    pads = np.array([[0.0, opening[closed] / 2, 0.0], [0.0, -opening[closed] / 2, 0.0]])
+    points = object_points(mesh)
+    faces = mesh.faces.cpu().numpy()
+    _, face, contacts = igl.point_mesh_squared_distance(pads @ grasp[:3, :3].T + grasp[:3, 3], points, faces)
+    bary = trimesh.triangles.points_to_barycentric(points[faces[face]], contacts)
+    relative = np.linalg.inv(object_poses) @ tcp
+    far = np.linalg.norm(relative[:, :3, 3] - grasp[:3, 3], axis=1) > APPROACH
+    closing = np.flatnonzero(np.diff(opening[:closed + 1]) < -1e-4)
+    close_start = int(closing[0]) if closing.size else closed
+    near = np.flatnonzero(~far[:close_start])
+    first_near = int(near[0]) if near.size else close_start
+    phase = np.full(T, 7)  # retreat, unless one of the below
+    phase[:first_near] = 0
+    phase[first_near:close_start] = 1
+    phase[close_start:closed + 1] = 2
+    phase[closed + 1:lifted + 1] = 3
+    phase[lifted + 1:lowered + 1] = 4  # carry and lower are one phase here
+    opening_after = np.flatnonzero(np.diff(opening[lowered:]) > 1e-4)
+    release_end = lowered + (int(opening_after[-1]) + 1 if opening_after.size else 0)
+    phase[lowered + 1:release_end + 1] = 6
+    actions = actions if actions is not None else np.concatenate([joints[1:], joints[-1:]])
+    centre = (points.min(0) + points.max(0)) / 2
+    return Demo(name or mesh.name, fps, object_poses, tcp, opening, joints, actions, phase,
+                Phases(closed=closed, lifted=lifted, lowered=lowered, end=T - 1), grasp,
+                float(np.linalg.norm(contacts[0] - contacts[1])), face, bary, contacts, object_poses[0],
+                object_poses[-1], centre, metres_per_unit(mesh), {"inferred": True})

@@ -25,7 +25,7 @@ import numpy as np
 import roma
 import torch
 
-from .demo import PHASES, Demo
+from .demo import PHASES, Demo, demo_from_trajectory
 from .errors import SlipdiffError
 from .sim.criteria import Phases
 
@@ -121,30 +121,39 @@ def save_demo(demo: Demo, root, *, repo_id: str | None = None, task: str | None 
     return root
 
 
-def load_demo(root, *, episode: int = 0) -> Demo:
-    """A source demo from a LeRobot dataset written by `save_demo` (float32 frames, float64 metadata)."""
+def load_demo(root, *, episode: int = 0, mesh=None, object_pose_key: str = "observation.object_pose") -> Demo:
+    """A source demo from a LeRobot dataset.
+
+    A dataset written by `save_demo` carries everything. Any other Panda dataset (a teleoperated demo)
+    works given the object's `mesh` (at real size): its frames need `observation.state` (7 arm joints
+    and 2 fingers) and the object pose under `object_pose_key` (x, y, z, qx, qy, qz, qw, robot base
+    frame); grasp, contacts and phases are then inferred (`demo.demo_from_trajectory`).
+    """
     LeRobotDataset = import_lerobot()
     root = Path(root)
     meta_path = root / META_FILE
-    if not meta_path.is_file():
-        raise SlipdiffError(f"{root}: not a slipdiff source demo (no {META_FILE}); record one with `slipdiff demo`")
+    if not meta_path.is_file() and mesh is None:
+        raise SlipdiffError(f"{root}: not a slipdiff source demo (no {META_FILE}); record one with `slipdiff demo`, "
+                            "or pass the object's mesh to infer grasp and phases")
     try:
-        meta = json.loads(meta_path.read_text())
-        ds = LeRobotDataset(f"slipdiff/{meta['name']}_source", root=root)
+        meta = json.loads(meta_path.read_text()) if meta_path.is_file() else None
+        ds = LeRobotDataset(f"slipdiff/{meta['name'] if meta else root.name}", root=root)
         frames = ds.hf_dataset.with_format("numpy")
         rows = frames.filter(lambda e: e == episode, input_columns="episode_index")
         column = lambda k: np.asarray(rows[k], dtype=np.float64)  # noqa: E731
+        if len(rows) == 0:
+            raise SlipdiffError(f"{root}: no episode {episode}")
+        state, objects = column("observation.state"), vector_to_pose(column(object_pose_key))
+        actions = column("action") if "action" in rows.column_names else None
     except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
         raise SlipdiffError(f"{root}: unreadable LeRobot dataset ({type(exc).__name__}: {exc})") from None
-    if len(rows) == 0:
-        raise SlipdiffError(f"{root}: no episode {episode}")
-    state = column("observation.state")
+    if meta is None:
+        return demo_from_trajectory(mesh, float(ds.fps), objects, state, actions)
     phase = np.repeat(np.arange(len(meta["phase_steps"])), meta["phase_steps"])
     if len(phase) != len(state):
         raise SlipdiffError(f"{root}: episode {episode} has {len(state)} frames, its phases {len(phase)}")
-    return Demo(meta["name"], float(ds.fps), vector_to_pose(column("observation.object_pose")),
-                vector_to_pose(column("observation.tcp_pose")), state[:, 7:].sum(1), state,
-                column("action"), phase, Phases(**meta["phases"]),
+    return Demo(meta["name"], float(ds.fps), objects, vector_to_pose(column("observation.tcp_pose")),
+                state[:, 7:].sum(1), state, actions, phase, Phases(**meta["phases"]),
                 np.asarray(meta["grasp"]), float(meta["width"]), np.asarray(meta["contact_faces"], np.int64),
                 np.asarray(meta["contact_barycentric"]), np.asarray(meta["contact_points"]),
                 np.asarray(meta["start_pose"]), np.asarray(meta["goal_pose"]), np.asarray(meta["centre"]),

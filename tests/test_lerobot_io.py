@@ -49,3 +49,22 @@ def test_cli_demo_writes_a_dataset(tmp_path, capsys):
     assert "hex_nut" in out and "LeRobot dataset, 300 frames" in out
     assert (tmp_path / "ds" / "meta" / "info.json").is_file()
     assert main(["demo"]) == 2
+
+
+def test_a_dataset_without_slipdiff_metadata_is_read_given_the_mesh(nut_demo, tmp_path):
+    mesh, demo = nut_demo
+    root = save_demo(demo, tmp_path / "teleop")
+    (root / "meta" / "slipdiff.json").unlink()  # what a teleoperated Panda dataset would lack
+    with pytest.raises(SlipdiffError, match="pass the object's mesh"):
+        load_demo(root)
+    inferred = load_demo(root, mesh=mesh)
+    assert abs(inferred.phases.closed - demo.phases.closed) <= 6
+    assert abs(inferred.phases.lowered - demo.phases.lowered) <= 6
+    assert np.abs(inferred.contact_points - demo.contact_points).max() < 0.004
+    assert abs(inferred.width - demo.width) < 0.001
+    assert inferred.figures["inferred"]
+    from conftest import scaled
+    from slipdiff.transfer import solve_joints, transfer
+
+    out = transfer(inferred, mesh, *scaled(mesh, 1.1, 1.1, 1.0))
+    assert bool(solve_joints(inferred, out).ok.all())
