@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from .errors import SlipdiffError
@@ -61,11 +62,16 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0, help="seed of the grasp sampler (default 0)")
     d.set_defaults(run=_demo)
 
-    g = sub.add_parser("generate", help="run the main job on built-in objects (or the ones named)")
-    g.add_argument("--objects", nargs="+", metavar="NAME", help="built-in names or mesh files (default: all built-ins)")
-    g.add_argument("--out", default="out", help="output folder (default: out)")
-    g.add_argument("--variants", type=int, default=4, help="shape variants per object from its preset (default 4)")
+    g = sub.add_parser("generate", help="the main job: variants, transfer, IK, MuJoCo validation, LeRobot dataset, report")
+    g.add_argument("--objects", nargs="+", metavar="NAME", help="built-in objects (default: all of them)")
+    g.add_argument("--mesh", action="append", metavar="PATH", help="a mesh file of your own (repeatable); needs --category")
+    g.add_argument("--category", choices=["gear", "fastener", "bracket", "container"], help="the category of --mesh")
+    g.add_argument("--units", choices=["m", "cm", "mm"], help="the length unit of --mesh (default: inferred from its size)")
+    g.add_argument("--variants", type=int, default=24, help="shape variants per object from its preset (default 24)")
+    g.add_argument("--out", default="out", help="output folder (default: out); a resumed run needs the same options")
+    g.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)), help="simulation processes (default: the cores)")
     g.add_argument("--seed", type=int, default=0, help="seed for choosing the preset's edit sets")
+    g.add_argument("--keep-failures", action="store_true", help="keep failed simulated episodes too, flagged")
     g.set_defaults(run=_generate)
     return p
 
@@ -168,16 +174,35 @@ def _demo(args) -> int:
 
 
 def _generate(args) -> int:
-    from .pipeline import generate
+    from pathlib import Path
 
-    summary = generate(args.objects, args.out, variants=args.variants, seed=args.seed)
-    failed = {k: v["error"] for k, v in summary.items() if "error" in v}
-    for name, err in failed.items():
-        print(f"slipdiff: {name}: {err}", file=sys.stderr)
-    made = sum(len(v.get("variants", [])) for v in summary.values())
-    print(f"inspected {len(summary) - len(failed)} objects, made {made} variants; report in {args.out}/report/, "
-          f"variants in {args.out}/variants/")
-    return 1 if failed and len(failed) == len(summary) else 0
+    from .pipeline import Source, generate
+
+    if args.mesh and not args.category:
+        print("slipdiff: error: --mesh needs --category", file=sys.stderr)
+        return 2
+    sources = [Source(n) for n in (args.objects or ([] if args.mesh else None) or _builtins())]
+    sources += [Source(Path(p).stem, p, args.category, args.units) for p in args.mesh or []]
+    summary = generate(sources, args.out, variants=args.variants, seed=args.seed, workers=args.workers,
+                       keep_failures=args.keep_failures)
+    for name, o in summary["objects"].items():
+        if "error" in o:
+            error = o["error"][len(name) + 2:] if o["error"].startswith(f"{name}: ") else o["error"]
+            print(f"slipdiff: {name}: {error}", file=sys.stderr)
+        else:
+            causes = ", ".join(f"{k} {v}" for k, v in o["failures"].items())
+            print(f"{name:<14} {o['successes']:>3}/{o['variants']:<3} {100 * o['success_rate']:5.1f} %  {causes}"
+                  + (f"  ({o['note']})" if o.get("note") else ""))
+    rates = ", ".join(f"{c} {100 * r:.1f} %" for c, r in summary["categories"].items())
+    print(f"{summary['episodes']} validated episodes ({summary['episodes_per_hour']:.0f}/hour); {rates}")
+    print(f"dataset: {args.out}/dataset (LeRobot), report: {args.out}/report/index.html")
+    return 0 if summary["episodes"] else 1
+
+
+def _builtins() -> list[str]:
+    from .objects import builtin_names
+
+    return builtin_names()
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ import json
 import os
 import shutil
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -158,3 +159,61 @@ def load_demo(root, *, episode: int = 0, mesh=None, object_pose_key: str = "obse
                 np.asarray(meta["contact_barycentric"]), np.asarray(meta["contact_points"]),
                 np.asarray(meta["start_pose"]), np.asarray(meta["goal_pose"]), np.asarray(meta["centre"]),
                 float(meta["metres_per_unit"]), meta.get("figures", {}))
+
+
+IMAGE_KEY = "observation.images.front"
+
+
+def episode_features(image_size: int) -> dict:
+    """Features of augmented episodes: the source demo's, a camera, the variant's edits, a success flag."""
+    return {
+        "observation.state": DEMO_FEATURES["observation.state"],
+        "action": DEMO_FEATURES["action"],
+        "observation.object_pose": DEMO_FEATURES["observation.object_pose"],
+        IMAGE_KEY: {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]},
+        "variant.edit_set": {"dtype": "string", "shape": (1,), "names": None},
+        "episode.success": {"dtype": "bool", "shape": (1,), "names": None},
+    }
+
+
+def write_episodes(root, episodes: list[dict], *, fps: float, image_size: int, repo_id: str) -> Path:
+    """Build a LeRobot dataset of `episodes` in a new folder next to `root` and point `root` at it.
+
+    root is a symbolic link swapped atomically (os.replace), so whoever opens it sees the previous
+    complete dataset or the new complete one, never a half-written one. Each episode is a dict with
+    state (T, 9), action (T, 9), object_pose (T, 7), frames (T, H, W, 3) uint8, edit_set (JSON text),
+    success (bool), task (text) and object / variant for `meta/slipdiff_episodes.json`.
+    """
+    LeRobotDataset = import_lerobot()
+    root = Path(root)
+    root.parent.mkdir(parents=True, exist_ok=True)
+    if root.exists() and not root.is_symlink():
+        raise SlipdiffError(f"{root} is not a dataset written by slipdiff; move it away")
+    build = Path(tempfile.mkdtemp(dir=root.parent, prefix=f".{root.name}-"))
+    target = build / "lerobot"
+    ds = LeRobotDataset.create(repo_id, fps=int(round(fps)), features=episode_features(image_size), root=target,
+                               robot_type=ROBOT_TYPE, use_videos=False)
+    index = []
+    for k, ep in enumerate(episodes):
+        for t in range(len(ep["state"])):
+            ds.add_frame({"observation.state": ep["state"][t].astype(np.float32),
+                          "action": ep["action"][t].astype(np.float32),
+                          "observation.object_pose": ep["object_pose"][t].astype(np.float32),
+                          IMAGE_KEY: ep["frames"][t], "variant.edit_set": ep["edit_set"],
+                          "episode.success": np.array([bool(ep["success"])]), "task": ep["task"]})
+        index.append({"episode_index": k, "object": ep["object"], "variant": int(ep["variant"]),
+                      "success": bool(ep["success"]), "cause": ep.get("cause"), "edit_set": json.loads(ep["edit_set"])})
+        with warnings.catch_warnings():  # lerobot's statistics convert the bool flag to uint8 and say so
+            warnings.simplefilter("ignore", RuntimeWarning)
+            ds.save_episode()
+    ds.finalize()
+    (target / "meta" / "slipdiff_episodes.json").write_text(json.dumps(index, indent=1))
+    link = root.parent / f".{root.name}.link"
+    if link.is_symlink() or link.exists():
+        link.unlink()
+    os.symlink(target.relative_to(root.parent), link)
+    previous = root.resolve() if root.is_symlink() else None
+    os.replace(link, root)
+    if previous is not None and previous != target.resolve():
+        shutil.rmtree(previous.parent, ignore_errors=True)
+    return root

@@ -1,55 +1,96 @@
-"""The main job that `slipdiff generate` runs: prepare and inspect objects, draw their regions, and
-make slippage-preserving variants from the category presets.
+"""The main job that `slipdiff generate` runs: variants, transfer, IK, MuJoCo validation, a LeRobot dataset.
 
-Later stages (transfer, validation, datasets) extend this same function.
+For each object (built-ins by name, or a user's mesh with its category): its source demo (cached, the
+scripted expert records it first), the category preset's variants, the demo transferred to every
+variant and solved for joints, every variant replayed in MuJoCo with the camera on and judged. Each
+finished episode is written at once to ``OUT/work/OBJECT/variant_NNN.npz`` (atomically); after every
+object the report is rewritten, and the dataset ``OUT/dataset`` is rebuilt from the finished episodes
+and swapped in atomically at the end and whenever REBUILD_SECONDS have passed since the last build
+(writing images is the slowest stage, so it is not redone after every object). So a killed run
+leaves a dataset that loads (the last one built), and the same command resumes where it stopped,
+without duplicating or losing episodes. An ``OUT`` made with another configuration is refused.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import multiprocessing
 import os
 import tempfile
+import time
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
+import torch
 from tqdm import tqdm
 
 from .augment import augment, write_variants
+from .demo import METRES_PER_UNIT, cached_demo, object_points
 from .errors import SlipdiffError
+from .lerobot_io import pose_to_vector, write_episodes
 from .objects import builtin_names, load_object
-from .regions import detect_regions, mesh_summary
 from .render import regions_picture
+from .sim import convex_parts
+from .sim.criteria import CAUSES
+from .sim.validate import run_job, variant_job
+from .transfer import check_collisions, solve_joints, transfer
+
+IMAGE_SIZE = 96
+TYPICAL_SIZE = {"gear": 0.06, "fastener": 0.04, "bracket": 0.08, "container": 0.1}  # m, largest extent
+PAPER_TABLE_I = {"gear": 91.7, "fastener": 87.5, "bracket": 95.8, "container": 87.5}
+STAGES = ("demo", "deform", "transfer", "ik", "simulate", "write")
+REBUILD_SECONDS = float(os.environ.get("SLIPDIFF_REBUILD_SECONDS", 600))
 
 
-def generate(objects: list[str] | None = None, out: str | os.PathLike = "out", variants: int = 4,
-             seed: int = 0, progress: bool = True) -> dict:
-    """Prepare every object (default: all built-ins), segment it, make `variants` shape variants.
+@dataclass
+class Config:
+    """What makes a run; a resumed run must have the same."""
 
-    Writes ``OUT/report/objects/NAME.png`` (regions coloured by kind), ``OUT/variants/NAME/`` (the
-    `augment` output: PLY files, variants.json, a contact sheet) and ``OUT/report/objects.json``.
-    An object that cannot be prepared or edited is listed with its error; the others go on.
-    """
-    out = Path(out)
-    names = objects or builtin_names()
-    summary: dict[str, dict] = {}
-    for name in tqdm(names, desc="inspect objects", disable=not progress):
-        try:
-            mesh = load_object(name)
-            regions = detect_regions(mesh)
-        except SlipdiffError as exc:
-            summary[name] = {"error": str(exc)}
-            continue
-        picture = regions_picture(mesh, regions, out / "report" / "objects" / f"{mesh.name}.png")
-        summary[name] = mesh_summary(mesh, regions) | {"picture": str(picture.relative_to(out))}
-        if variants and mesh.category:
-            try:
-                aug = augment(mesh, category=mesh.category, variants=variants, seed=seed, regions=regions)
-            except SlipdiffError as exc:
-                summary[name]["variants_error"] = str(exc)
-                continue
-            write_variants(aug, out / "variants" / mesh.name)
-            summary[name]["variants"] = [v.summary() for v in aug.variants]
-    write_json(out / "report" / "objects.json", summary)
-    return summary
+    objects: list
+    variants: int = 24
+    seed: int = 0
+    keep_failures: bool = False
+    image_size: int = IMAGE_SIZE
+    format: int = 1
+
+
+@dataclass
+class Source:
+    """An object to process: a built-in name, or a mesh file with its category and units."""
+
+    name: str
+    path: str | None = None
+    category: str | None = None
+    units: str | None = None
+
+
+def infer_units(extent: float, category: str | None) -> str:
+    """The length unit that makes a mesh's largest extent closest to its category's typical size."""
+    typical = TYPICAL_SIZE.get(category, 0.08)
+    return min(METRES_PER_UNIT, key=lambda u: abs(math.log(extent * METRES_PER_UNIT[u] / typical)))
+
+
+def _load(source: Source):
+    if source.path is None:
+        return load_object(source.name), None
+    mesh = load_object(source.path)
+    mesh.name, mesh.category = source.name, source.category
+    extent = float((mesh.to_input_units(mesh.vertices).amax(0) - mesh.to_input_units(mesh.vertices).amin(0)).max())
+    mesh.units = source.units or infer_units(extent, source.category)
+    note = None if source.units else f"units inferred as {mesh.units} (largest extent {extent:.4g})"
+    return mesh, note
+
+
+def _atomic_npz(path: Path, **arrays) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
+    os.close(fd)
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
 
 
 def write_json(path: Path, data) -> None:
@@ -59,3 +100,163 @@ def write_json(path: Path, data) -> None:
     with os.fdopen(fd, "w") as f:
         json.dump(data, f, indent=2)
     os.replace(tmp, path)
+
+
+def _check_config(out: Path, config: Config) -> None:
+    path = out / "config.json"
+    if path.exists():
+        try:
+            previous = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            raise SlipdiffError(f"{path} is corrupt; remove {out} or choose another --out") from None
+        if previous != asdict(config):
+            raise SlipdiffError(f"{out} holds a run with another configuration ({previous}); "
+                                "choose another --out or remove it")
+    elif out.exists() and any(out.iterdir()):
+        raise SlipdiffError(f"{out} exists and is not a slipdiff generate folder; choose another --out")
+    else:
+        write_json(path, asdict(config))
+
+
+@dataclass
+class ObjectResult:
+    name: str
+    category: str | None
+    variants: int = 0
+    outcomes: list = field(default_factory=list)  # per variant: None (success) or a cause
+    error: str | None = None
+    note: str | None = None
+
+
+def generate(sources: list[Source] | None = None, out="out", *, variants: int = 24, seed: int = 0, workers: int = 1,
+             keep_failures: bool = False, image_size: int = IMAGE_SIZE, progress: bool = True) -> dict:
+    """Run the main job; returns the summary also written to ``OUT/report/summary.json``."""
+    from .report import write_report
+
+    out = Path(out)
+    sources = sources or [Source(n) for n in builtin_names()]
+    config = Config([asdict(s) for s in sources], variants, seed, keep_failures, image_size)
+    _check_config(out, config)
+    seconds = Counter()
+    results = []
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) if workers > 1 else None
+    built = time.perf_counter()
+    try:
+        for k, source in enumerate(tqdm(sources, desc="objects", disable=not progress)):
+            results.append(_run_object(source, out, config, seconds, pool, progress))
+            t = time.perf_counter()
+            if k == len(sources) - 1 or t - built >= REBUILD_SECONDS:
+                _rebuild_dataset(out, config, results)
+                built = time.perf_counter()
+                seconds["write"] += built - t
+            summary = write_report(out, results, dict(seconds), config)
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    return summary
+
+
+def _run_object(source: Source, out: Path, config: Config, seconds: Counter, pool, progress: bool) -> ObjectResult:
+    t = time.perf_counter()
+    try:
+        mesh, note = _load(source)
+        result = ObjectResult(mesh.name, mesh.category, note=note)
+        if mesh.category is None:
+            raise SlipdiffError("no category: pass --category for a mesh file")
+        demo = cached_demo(mesh)
+    except SlipdiffError as exc:
+        return ObjectResult(source.name, source.category, error=str(exc))
+    seconds["demo"] += time.perf_counter() - t
+    work = out / "work" / mesh.name
+    t = time.perf_counter()
+    try:
+        aug = augment(mesh, category=mesh.category, variants=config.variants, seed=config.seed)
+    except SlipdiffError as exc:
+        result.error = str(exc)
+        return result
+    write_variants(aug, out / "report" / "variants" / mesh.name)
+    regions_picture(mesh, aug.regions, out / "report" / "objects" / f"{mesh.name}.png")
+    seconds["deform"] += time.perf_counter() - t
+    result.variants = len(aug.variants)
+    vertices = torch.cat([mesh.vertices[None], torch.stack([v.vertices for v in aug.variants])])
+    frames = torch.cat([torch.eye(3, dtype=torch.float64).expand(1, mesh.num_vertices, 3, 3),
+                        torch.stack([v.rotations for v in aug.variants])])
+    t = time.perf_counter()
+    moved = transfer(demo, mesh, vertices, frames)  # index 0: the canonical object itself, for the report
+    moved.collision = check_collisions(demo, mesh, vertices, moved)
+    seconds["transfer"] += time.perf_counter() - t
+    t = time.perf_counter()
+    solve_joints(demo, moved)
+    seconds["ik"] += time.perf_counter() - t
+    canonical, faces = object_points(mesh), mesh.faces.numpy()
+    parts = convex_parts(canonical, faces)
+    causes = moved.causes()
+    todo, outcomes = [], {}
+    for b in range(len(vertices)):
+        path = work / ("canonical.npz" if b == 0 else f"variant_{b - 1:03d}.npz")
+        if path.exists():
+            with np.load(path) as done:
+                outcomes[b] = str(done["cause"]) or None
+        elif causes[b] is not None:
+            outcomes[b] = causes[b]
+            _atomic_npz(path, cause=np.array(causes[b]), success=np.array(False), figures=np.array("{}"))
+        else:
+            todo.append((b, path, variant_job(demo, canonical, faces, parts, object_points(mesh, vertices[b]), moved, b,
+                                              config.image_size)))
+    p = demo.phases
+    moments = np.array([p.closed - 30, p.closed, p.lifted, (p.lifted + p.lowered) // 2, p.end])
+    t = time.perf_counter()
+    runs = pool.map(run_job, [j for _, _, j in todo]) if pool is not None else map(run_job, [j for _, _, j in todo])
+    for (b, path, job), (verdict, rollout) in tqdm(zip(todo, runs), total=len(todo), desc=f"simulate {mesh.name}",
+                                                   disable=not progress, leave=False):
+        outcomes[b] = verdict.cause
+        edit = aug.variants[b - 1].edit_set.to_dict() if b else {"name": "canonical", "edits": []}
+        action = np.concatenate([job.q, np.repeat(job.fingers[:, None], 2, 1)], 1)
+        _atomic_npz(path, cause=np.array(verdict.cause or ""), success=np.array(verdict.success),
+                    figures=np.array(json.dumps(verdict.figures)), state=rollout.qpos, action=action,
+                    object_pose=pose_to_vector(rollout.object_poses), frames=rollout.frames,
+                    edit_set=np.array(json.dumps(edit)), task=np.array(_task(mesh.name)), moments=moments)
+    seconds["simulate"] += time.perf_counter() - t
+    result.outcomes = [outcomes[b] for b in range(1, len(vertices))]
+    return result
+
+
+def _task(name: str) -> str:
+    return f"pick up the {name.replace('_', ' ')} and place it at the goal"
+
+
+def _rebuild_dataset(out: Path, config: Config, results: list[ObjectResult]) -> None:
+    episodes = []
+    for result in results:
+        for k in range(result.variants):
+            path = out / "work" / result.name / f"variant_{k:03d}.npz"
+            if not path.exists():
+                continue
+            with np.load(path) as e:
+                if "state" not in e.files or not (bool(e["success"]) or config.keep_failures):
+                    continue
+                episodes.append({"state": e["state"], "action": e["action"], "object_pose": e["object_pose"],
+                                 "frames": e["frames"], "edit_set": str(e["edit_set"]), "success": bool(e["success"]),
+                                 "cause": str(e["cause"]) or None, "task": str(e["task"]),
+                                 "object": result.name, "variant": k})
+    if episodes:
+        write_episodes(out / "dataset", episodes, fps=20, image_size=config.image_size, repo_id="slipdiff/augmented")
+
+
+def success_table(results: list[ObjectResult]) -> dict:
+    """Per object and per category: variants, successes, success rate and failure causes."""
+    objects, by_category = {}, {}
+    for r in results:
+        if r.error:
+            objects[r.name] = {"category": r.category, "error": r.error}
+            continue
+        failures = Counter(c for c in r.outcomes if c is not None)
+        successes = sum(c is None for c in r.outcomes)
+        objects[r.name] = {"category": r.category, "variants": r.variants, "successes": successes,
+                           "success_rate": successes / r.variants if r.variants else 0.0,
+                           "failures": {c: failures.get(c, 0) for c in CAUSES if failures.get(c)}}
+        if r.note:
+            objects[r.name]["note"] = r.note
+        n, s = by_category.get(r.category, (0, 0))
+        by_category[r.category] = (n + r.variants, s + successes)
+    return {"objects": objects, "categories": {c: s / n if n else 0.0 for c, (n, s) in by_category.items()}}

@@ -56,16 +56,3 @@ def test_console_script_reports_missing_path_without_traceback(tmp_path):
     proc = subprocess.run([str(exe), "inspect", str(tmp_path / "missing.obj")], capture_output=True, text=True)
     assert proc.returncode == 2
     assert "no such file" in proc.stderr and "Traceback" not in proc.stderr
-
-
-def test_generate_writes_pictures_and_summary(tmp_path, capsys):
-    cube = tmp_path / "cube.stl"
-    trimesh.creation.box(extents=(0.03, 0.03, 0.03)).export(cube)
-    code, out, _ = _run(capsys, "generate", "--objects", "hex_nut", str(cube), str(tmp_path / "nope.stl"), "--out", str(tmp_path / "run"))
-    assert code == 0
-    summary = json.loads((tmp_path / "run" / "report" / "objects.json").read_text())
-    assert summary["hex_nut"]["watertight"] and "error" in summary[str(tmp_path / "nope.stl")]
-    assert (tmp_path / "run" / "report" / "objects" / "hex_nut.png").stat().st_size > 10_000
-    assert (tmp_path / "run" / "report" / "objects" / "cube.png").exists()
-    assert len(summary["hex_nut"]["variants"]) == 4
-    assert len(list((tmp_path / "run" / "variants" / "hex_nut").glob("variant_*.ply"))) == 4
