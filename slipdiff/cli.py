@@ -1,4 +1,4 @@
-"""The `slipdiff` command line: objects, inspect, augment, demo, generate."""
+"""The `slipdiff` command line: objects, inspect, augment, demo, generate, push."""
 
 from __future__ import annotations
 
@@ -73,6 +73,12 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int, default=0, help="seed for choosing the preset's edit sets")
     g.add_argument("--keep-failures", action="store_true", help="keep failed simulated episodes too, flagged")
     g.set_defaults(run=_generate)
+
+    u = sub.add_parser("push", help="push a generated dataset to the Hugging Face Hub (lerobot's push_to_hub)")
+    u.add_argument("out", metavar="DIR", help="the --out folder of `slipdiff generate`")
+    u.add_argument("--repo-id", required=True, metavar="USER/NAME", help="the Hub dataset to create or update")
+    u.add_argument("--private", action="store_true", help="make the Hub dataset private")
+    u.set_defaults(run=_push)
     return p
 
 
@@ -197,6 +203,13 @@ def _generate(args) -> int:
     print(f"{summary['episodes']} validated episodes ({summary['episodes_per_hour']:.0f}/hour); {rates}")
     print(f"dataset: {args.out}/dataset (LeRobot), report: {args.out}/report/index.html")
     return 0 if summary["episodes"] else 1
+
+
+def _push(args) -> int:
+    from .lerobot_io import push
+
+    print(f"pushed to {push(args.out, args.repo_id, private=args.private)}")
+    return 0
 
 
 def _builtins() -> list[str]:

@@ -217,3 +217,17 @@ def write_episodes(root, episodes: list[dict], *, fps: float, image_size: int, r
     if previous is not None and previous != target.resolve():
         shutil.rmtree(previous.parent, ignore_errors=True)
     return root
+
+
+def push(out, repo_id: str, *, private: bool = False) -> str:
+    """Push ``OUT/dataset`` (from `slipdiff generate`) to the Hugging Face Hub as `repo_id`, through
+    lerobot's own `push_to_hub`. Needs network access and a Hub token (`huggingface-cli login`)."""
+    if repo_id.count("/") != 1 or not all(repo_id.split("/")):
+        raise SlipdiffError(f"--repo-id must look like USER/NAME, got {repo_id!r}")
+    root = Path(out) / "dataset"
+    if not (root / "meta" / "info.json").is_file():
+        raise SlipdiffError(f"{root} is not a finished dataset; run `slipdiff generate --out {out}` first")
+    LeRobotDataset = import_lerobot()
+    ds = LeRobotDataset(repo_id, root=root.resolve())
+    ds.push_to_hub(private=private, tags=["slipdiff", "franka_panda", "augmentation"])
+    return f"https://huggingface.co/datasets/{repo_id}"

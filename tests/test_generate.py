@@ -81,3 +81,16 @@ def test_kill_minus_nine_leaves_a_loadable_dataset_and_the_rerun_completes(tmp_p
                                                   (0.06, "gear", "m"), (24.0, "fastener", "mm")])
 def test_units_are_inferred_from_size_and_category(extent, category, unit):
     assert infer_units(extent, category) == unit
+
+
+def test_push_goes_through_lerobot_up_to_the_network(tmp_path, monkeypatch, capsys):
+    LeRobotDataset = import_lerobot()
+    calls = []
+    monkeypatch.setattr(LeRobotDataset, "push_to_hub", lambda self, **kw: calls.append((self.repo_id, self.num_episodes, kw)))
+    run = tmp_path / "run"
+    assert main(["push", str(run), "--repo-id", "me/mugs"]) == 2
+    assert "not a finished dataset" in capsys.readouterr().err
+    assert main(["generate", "--objects", "hex_nut", "--variants", "1", "--workers", "1", "--out", str(run)]) == 0
+    assert main(["push", str(run), "--repo-id", "not-a-repo-id"]) == 2
+    assert main(["push", str(run), "--repo-id", "me/mugs"]) == 0
+    assert calls == [("me/mugs", 1, {"private": False, "tags": ["slipdiff", "franka_panda", "augmentation"]})]
