@@ -240,22 +240,24 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
         # each vertex once per kind of edit: where two radial edits meet (teeth on a body) the first
         # wins; edits of different kinds compose (radial, then height)
         mapped = done.setdefault(type(edit), torch.zeros(n, dtype=torch.bool))
-        pieces = isinstance(edit, Radial) and bool(edit.shift_of)
-        for region, vid in _parts(group, ids[~mapped[ids]] if pieces else ids, mesh, rigid_pieces=pieces):
+        by_piece = isinstance(edit, Radial) and bool(edit.shift_of)
+        for region, vid in _parts(group, ids[~mapped[ids]] if by_piece else ids, mesh, rigid_pieces=by_piece):
             vid = vid[~mapped[vid]]
             targets[vid] = _apply(edit, region, group, groups, frame, targets[vid], p)
             mapped[vid] = True
         if isinstance(edit, Bulge):
             bulged.update(id(r) for r in group)
         owned[ids] = True
-    # A preserved feature that an edit touches moves with it, unchanged: it translates by the mean
-    # displacement the edits give the vertices they share (a hole in a widened plate, a mug's handle).
+    # A preserved feature that an edit touches moves with it, unchanged: each connected piece (each
+    # hole of a set of holes) translates by the mean displacement the edits give the vertices it
+    # shares with them (a hole in a widened plate, a mug's handle); untouched pieces stay rigid.
     carried = torch.zeros(n, dtype=torch.bool)
-    for ids in rigid.values():
-        shared = ids[owned[ids]]
+    rigid_pieces = [piece for ids in rigid.values() for piece in pieces(mesh, ids)]
+    for piece in rigid_pieces:
+        shared = piece[owned[piece]]
         if len(shared):
-            targets[ids] = p[ids] + (targets[shared] - p[shared]).mean(dim=0)
-            carried[ids] = True
+            targets[piece] = p[piece] + (targets[shared] - p[shared]).mean(dim=0)
+            carried[piece] = True
     keep = torch.zeros(n, dtype=torch.bool)
     for ids in rigid.values():
         keep[ids] = True
@@ -281,7 +283,7 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
             continue
         direction = r.fit.axis if isinstance(r.fit, CylinderFit) else r.fit.normal if isinstance(r.fit, PlaneFit) else None
         slip.append(SlipRegion(r.kind, r.vertices, direction))
-    slip += [SlipRegion("rigid", ids) for ids in rigid.values() if not bool(carried[ids].all())]
+    slip += [SlipRegion("rigid", piece) for piece in rigid_pieces if not bool(carried[piece].all())]
     return Compiled(edit_set, Constraints(handles, slip), targets[handles], dict(rigid))
 
 
@@ -304,11 +306,11 @@ def _parts(group: list[Region], ids: torch.Tensor | None, mesh: Mesh | None = No
     if all(isinstance(r.fit, CylinderFit) for r in group):
         return [(r, r.vertices) for r in sorted(group, key=lambda r: -r.area)]
     if rigid_pieces and mesh is not None:
-        return [(None, piece) for piece in _pieces(mesh, ids)]
+        return [(None, piece) for piece in pieces(mesh, ids)]
     return [(None, ids)]
 
 
-def _pieces(mesh: Mesh, ids: torch.Tensor) -> list[torch.Tensor]:
+def pieces(mesh: Mesh, ids: torch.Tensor) -> list[torch.Tensor]:
     """Connected components of the vertex set `ids` along mesh edges."""
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components

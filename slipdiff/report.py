@@ -33,7 +33,8 @@ def _filmstrip(out: Path, name: str, outcomes: list) -> str | None:
         if path.exists():
             with np.load(path) as e:
                 if "frames" in e.files:
-                    rows.append((label + "\n" + json.loads(str(e["edit_set"]))["name"], e["frames"][e["moments"]]))
+                    edit = json.loads(str(e["edit_set"]))["name"]
+                    rows.append((label if edit == label else f"{label}\n{edit}", e["frames"][e["moments"]]))
     if not rows:
         return None
     picture = filmstrip(rows, out / "report" / "frames" / f"{name}.png", titles=list(MOMENTS))
