@@ -9,6 +9,7 @@ a box (the object's surface points are tested, which needs no signed distance).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +19,8 @@ import trimesh
 from .robot import MAX_OPENING, PAD_HALF_LENGTH, PAD_HALF_WIDTH
 
 # Franka hand in the TCP frame, from the collision meshes that ship with the URDF (m).
+FINGER_JOINT_Z = 0.0584  # finger joints below the hand (URDF)
+TCP_Z = 0.105  # the TCP below the hand (URDF's panda_grasptarget)
 FINGER_LENGTH = 0.054  # finger from its joint to the tip; the tip is 7 mm beyond the TCP
 FINGER_TIP = 0.0072
 FINGER_THICKNESS = 0.0264  # along y, outward from the inner pad face
@@ -86,10 +89,67 @@ def box_corners(boxes):
     return stack(corners, -2).reshape(*boxes.shape[:-3], -1, 3)
 
 
+@functools.cache
+def _mesh_points(part: str) -> np.ndarray:
+    """Vertices of the Franka 'finger' or 'hand' collision mesh (the URDF's), in that link's frame."""
+    from .robot import collision_mesh_path
+
+    return np.asarray(trimesh.load(collision_mesh_path(part), force="mesh").vertices, dtype=np.float64)
+
+
+@functools.cache
+def _finger_halfspaces() -> tuple[np.ndarray, np.ndarray]:
+    """The finger's convex collision mesh as half-spaces n . x <= d in the finger's frame."""
+    hull = trimesh.convex.convex_hull(_mesh_points("finger"))
+    normals = hull.face_normals
+    offsets = (normals * hull.triangles[:, 0]).sum(1)
+    planes = np.unique(np.round(np.c_[normals, offsets], 6), axis=0)
+    return planes[:, :3], planes[:, 3]
+
+
+def points_in_fingers(points: torch.Tensor, opening: torch.Tensor, margin: float = 0.0) -> torch.Tensor:
+    """(..., P) bool: points (..., P, 3) in the TCP frame inside either finger (its collision mesh,
+    grown by `margin`) at `opening` (...)."""
+    n, d = (torch.as_tensor(x, dtype=points.dtype) for x in _finger_halfspaces())
+    half = opening[..., None] / 2
+    zero = torch.zeros_like(half)
+    out = torch.zeros(points.shape[:-1], dtype=torch.bool)
+    for sign in (1.0, -1.0):
+        origin = torch.stack([zero, sign * half, zero + FINGER_JOINT_Z - TCP_Z], -1)  # (..., 1, 3)
+        local = (points - origin) * points.new_tensor([sign, sign, 1.0])  # the -y finger is turned about z
+        out |= ((local @ n.T) <= d + margin).all(-1)
+    return out
+
+
+def finger_points(opening):
+    """(..., 2 P, 3) both fingers' collision-mesh vertices in the TCP frame at `opening` (numpy or torch).
+
+    The fingers sit FINGER_JOINT_Z below the hand and the TCP TCP_Z below it; the -y finger is the +y
+    one turned half a turn about z, as in the URDF.
+    """
+    v = _mesh_points("finger")
+    is_torch = isinstance(opening, torch.Tensor)
+    half = (opening.detach().cpu().numpy() if is_torch else np.asarray(opening, dtype=np.float64))[..., None, None] / 2
+    shift = np.concatenate([np.zeros_like(half), half, np.zeros_like(half)], -1)
+    offset = np.array([0.0, 0.0, FINGER_JOINT_Z - TCP_Z])
+    points = np.concatenate([v + shift + offset, v * [-1.0, -1.0, 1.0] - shift + offset], -2)
+    return torch.as_tensor(points, dtype=opening.dtype) if is_torch else points
+
+
+def hand_points(opening):
+    """(..., P, 3) vertices of the hand's and both fingers' collision meshes in the TCP frame."""
+    fingers = finger_points(opening)
+    hand = _mesh_points("hand") - [0.0, 0.0, TCP_Z]
+    if isinstance(fingers, torch.Tensor):
+        hand = torch.as_tensor(hand, dtype=fingers.dtype).expand(*fingers.shape[:-2], -1, 3)
+        return torch.cat([hand, fingers], -2)
+    return np.concatenate([np.broadcast_to(hand, fingers.shape[:-2] + hand.shape), fingers], -2)
+
+
 def lowest_hand_point(tcp_in_world: np.ndarray, opening: float) -> float:
-    """World height of the lowest corner of the hand's boxes."""
-    corners = box_corners(hand_boxes(opening))
-    return float((corners @ tcp_in_world[:3, :3].T + tcp_in_world[:3, 3])[:, 2].min())
+    """World height of the lowest point of the hand and fingers (their collision meshes) at a TCP pose."""
+    pts = hand_points(opening)
+    return float((pts @ tcp_in_world[:3, :3].T + tcp_in_world[:3, 3])[:, 2].min())
 
 
 def half_turn(grasp: Grasp) -> Grasp:

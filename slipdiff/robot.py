@@ -43,6 +43,11 @@ def _package_dir() -> str:
     return os.path.join(pybullet_data.getDataPath(), "franka_panda")
 
 
+def collision_mesh_path(part: str) -> str:
+    """A collision mesh that ships with the URDF: 'finger' or 'hand'."""
+    return os.path.join(_package_dir(), "meshes", "collision", f"{part}.obj")
+
+
 @functools.cache
 def panda_urdf() -> str:
     """The Panda URDF with absolute mesh paths and without the tags neither parser knows."""

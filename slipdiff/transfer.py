@@ -29,8 +29,8 @@ import trimesh
 from . import se3
 from .correspondence import face_normals, local_frames, map_points
 from .demo import APPROACH, PHASES, Demo, min_jerk
-from .grasp import (MAX_NORMAL_ANGLE, OPENING_MARGIN, antipodal_grasps, box_corners, half_turn, hand_boxes,
-                    hand_collides, pad_misses, points_in_boxes)
+from .grasp import (MAX_NORMAL_ANGLE, OPENING_MARGIN, antipodal_grasps, half_turn, hand_boxes, hand_points,
+                    hand_collides, pad_misses, points_in_boxes, points_in_fingers)
 from .ik import PathResult, solve_path
 from .mesh import Mesh
 from .robot import GRIP_SQUEEZE, MAX_OPENING, Panda, load_panda
@@ -213,7 +213,8 @@ def _nearby_grasp(points: torch.Tensor, faces: torch.Tensor, mapped: torch.Tenso
 def check_collisions(demo: Demo, mesh: Mesh, vertices: torch.Tensor, out: Transfer) -> torch.Tensor:
     """(B, T) the hand meets the variant or the table.
 
-    Approach, descent and retreat test the hand and both fingers against the variant's surface; while
+    Approach, descent and retreat test the palm (a box) and both fingers (their collision meshes)
+    against the variant's surface; while
     the hand holds the object only the palm is tested, at the grasp (the pads touch the object by
     design, and when releasing they open away from it). Every step tests the boxes against the table.
     """
@@ -230,12 +231,16 @@ def check_collisions(demo: Demo, mesh: Mesh, vertices: torch.Tensor, out: Transf
     steps = torch.nonzero(open_hand)[:, 0]
     held = torch.tensor([demo.phases.closed])
     for b in range(B):
-        for idx, kinds in ((steps, slice(None)), (held, slice(0, 1))):
+        for idx, fingers in ((steps, True), (held, False)):
             rel = in_object[b, idx]
             local = (surface[b][None] - rel[:, None, :3, 3]) @ rel[:, :3, :3]
-            collision[b, idx] = points_in_boxes(local, boxes[b, idx][:, kinds], CONTACT_GAP / 2).any(-1)
-    corners = box_corners(boxes)  # (B, T, 24, 3)
-    lowest = (corners @ tcp[..., :3, :3].transpose(-1, -2) + tcp[..., None, :3, 3])[..., 2].amin(-1)
+            hit = points_in_boxes(local, boxes[b, idx][:, :1], CONTACT_GAP / 2)  # the palm
+            if fingers:  # the fingers as their collision meshes
+                hit |= points_in_fingers(local, opening[b, idx], CONTACT_GAP / 2)
+            collision[b, idx] = hit.any(-1)
+    # the table: the hand's and fingers' own collision meshes (the boxes are coarser)
+    hand = hand_points(opening)  # (B, T, P, 3)
+    lowest = (hand @ tcp[..., :3, :3].transpose(-1, -2) + tcp[..., None, :3, 3])[..., 2].amin(-1)
     return collision | (lowest < 0.0)
 
 

@@ -24,14 +24,14 @@ def cache_dir() -> Path:
 
 
 def convex_parts(vertices: np.ndarray, faces: np.ndarray, *, threshold: float = THRESHOLD,
-                 max_parts: int = MAX_PARTS, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Approximately convex parts (vertices, faces) covering the closed mesh (coacd, cached)."""
+                 max_parts: int = MAX_PARTS, seed: int = 0, cache: bool = True) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Approximately convex parts (vertices, faces) covering the closed mesh (coacd, cached unless cache=False)."""
     vertices = np.ascontiguousarray(vertices, dtype=np.float64)
     faces = np.ascontiguousarray(faces, dtype=np.int64)
     key = hashlib.sha256(vertices.round(9).tobytes() + faces.tobytes()
                          + f"{threshold}-{max_parts}-{seed}".encode()).hexdigest()[:24]
     path = cache_dir() / "coacd" / f"{key}.npz"
-    if path.exists():
+    if cache and path.exists():
         with np.load(path) as data:
             count = int(data["count"])
             return [(data[f"v{i}"], data[f"f{i}"]) for i in range(count)]
@@ -41,6 +41,8 @@ def convex_parts(vertices: np.ndarray, faces: np.ndarray, *, threshold: float = 
     parts = coacd.run_coacd(coacd.Mesh(vertices, faces), threshold=threshold, max_convex_hull=max_parts,
                             preprocess_resolution=30, resolution=1000, seed=seed)
     parts = [(np.asarray(v, np.float64), np.asarray(f, np.int64)) for v, f in parts]
+    if not cache:
+        return parts
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {"count": np.array(len(parts))}
     for i, (v, f) in enumerate(parts):
