@@ -29,7 +29,7 @@ import trimesh
 from . import se3
 from .correspondence import face_normals, local_frames, map_points
 from .demo import APPROACH, PHASES, Demo, min_jerk
-from .grasp import (MAX_NORMAL_ANGLE, OPENING_MARGIN, antipodal_grasps, half_turn, hand_boxes, hand_points,
+from .grasp import (MAX_NORMAL_ANGLE, OPENING_MARGIN, antipodal_grasps, half_turn, hand_boxes, hand_points, lowest_hand_point,
                     hand_collides, pad_misses, points_in_boxes, points_in_fingers)
 from .ik import PathResult, solve_path
 from .mesh import Mesh
@@ -187,14 +187,17 @@ def _samples(mesh: Mesh, count: int = SAMPLES) -> tuple[torch.Tensor, torch.Tens
 
 
 def _grasp_collides(mesh, samples, points, grasp, width) -> torch.Tensor:
-    """(B,) the open hand at the grasp, swept along the approach, meets the variant, or a pad sits on an edge."""
+    """(B,) the open hand at the grasp, swept along the approach, meets the variant or comes within
+    1 mm of the table (the variant's lowest point), or a pad sits on an edge."""
     fid, bary = samples
     surface = map_points(points.detach(), mesh.faces, fid, bary).numpy()
+    table = points.detach()[..., 2].amin(-1)
     out = torch.zeros(points.shape[0], dtype=torch.bool)
     for b in range(points.shape[0]):
         G, w = grasp[b].detach().numpy(), float(width[b])
-        out[b] = hand_collides(surface[b], G, min(MAX_OPENING, w + OPENING_MARGIN), sweep=APPROACH) \
-            or pad_misses(surface[b], G, w)
+        opening = min(MAX_OPENING, w + OPENING_MARGIN)
+        out[b] = hand_collides(surface[b], G, opening, sweep=APPROACH) or pad_misses(surface[b], G, w) \
+            or lowest_hand_point(G, opening) < float(table[b]) + 0.001
     return out
 
 
