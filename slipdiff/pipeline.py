@@ -140,7 +140,7 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
     seconds = Counter()
     results = []
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) if workers > 1 else None
-    built = time.perf_counter()
+    started = built = time.perf_counter()
     try:
         for k, source in enumerate(tqdm(sources, desc="objects", disable=not progress)):
             results.append(_run_object(source, out, config, seconds, pool, progress))
@@ -149,7 +149,7 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
                 _rebuild_dataset(out, config, results)
                 built = time.perf_counter()
                 seconds["write"] += built - t
-            summary = write_report(out, results, dict(seconds), config)
+            summary = write_report(out, results, dict(seconds), time.perf_counter() - started)
     finally:
         if pool is not None:
             pool.shutdown()

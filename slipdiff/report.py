@@ -41,15 +41,17 @@ def _filmstrip(out: Path, name: str, outcomes: list) -> str | None:
     return str(picture.relative_to(out / "report"))
 
 
-def write_report(out: Path, results: list, seconds: dict, config) -> dict:
-    """Write OUT/report/summary.json and OUT/report/index.html; return the summary."""
+def write_report(out: Path, results: list, seconds: dict, wall: float) -> dict:
+    """Write OUT/report/summary.json and OUT/report/index.html; return the summary.
+
+    episodes_per_hour counts this run's validated episodes over its wall time, everything included.
+    """
     from .pipeline import PAPER_TABLE_I, STAGES, success_table, write_json
 
     table = success_table(results)
     episodes = sum(o.get("successes", 0) for o in table["objects"].values())
-    total = sum(seconds.values())
-    summary = {**table, "episodes": episodes,
-               "episodes_per_hour": episodes / total * 3600 if total else 0.0,
+    summary = {**table, "episodes": episodes, "wall_seconds": round(wall, 1),
+               "episodes_per_hour": episodes / wall * 3600 if wall else 0.0,
                "seconds_by_stage": {s: round(seconds.get(s, 0.0), 2) for s in STAGES},
                "paper_table_i": PAPER_TABLE_I}
     write_json(out / "report" / "summary.json", summary)
