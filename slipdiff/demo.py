@@ -226,7 +226,7 @@ def record_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), atte
 
 
 # Bump when recording changes, so cached demos are recorded again.
-DEMO_FORMAT = 2
+DEMO_FORMAT = 3
 
 
 def cached_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), seed: int = 0) -> Demo:

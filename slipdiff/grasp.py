@@ -254,12 +254,19 @@ def _grasp(mesh, points, faces, normals, i, j, com, table_height, max_width, app
 
 
 def pad_misses(points: np.ndarray, pose: np.ndarray, width: float) -> bool:
-    """Whether a pad would sit on an edge or a tip: each pad's four quadrants need object surface under them."""
+    """Whether a pad would sit on an edge or a tip: each pad's quadrants need object surface under them.
+
+    The two quadrants towards the palm are required only where the object rises above the TCP
+    (a flat part lower than the pad, a thin gear, is held by the fingertip half of the pads).
+    """
     local = (points - pose[:3, 3]) @ pose[:3, :3]
     on_pad = (np.abs(local[:, 0]) < PAD_HALF_WIDTH) & (np.abs(local[:, 2]) < PAD_HALF_LENGTH)
+    rises = bool(((np.abs(local[:, 0]) < PAD_HALF_WIDTH) & (np.abs(local[:, 1]) < width / 2 + 2e-3)
+                  & (local[:, 2] < -2e-3)).any())
+    needed = 4 if rises else 2
     for side in (1.0, -1.0):
         touching = on_pad & (np.abs(side * local[:, 1] - width / 2) < 2e-3)
         quadrants = {(bool(x > 0), bool(z > 0)) for x, z in local[touching][:, [0, 2]]}
-        if len(quadrants) < 4:
+        if len(quadrants if rises else {q for q in quadrants if q[1]}) < needed:
             return True
     return False

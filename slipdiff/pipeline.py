@@ -130,7 +130,11 @@ class ObjectResult:
 
 def generate(sources: list[Source] | None = None, out="out", *, variants: int = 24, seed: int = 0, workers: int = 1,
              keep_failures: bool = False, image_size: int = IMAGE_SIZE, progress: bool = True) -> dict:
-    """Run the main job; returns the summary also written to ``OUT/report/summary.json``."""
+    """Run the main job; returns the summary also written to ``OUT/report/summary.json``.
+
+    workers > 1 runs the rollouts in spawned processes: a script that calls this needs the usual
+    ``if __name__ == "__main__":`` guard.
+    """
     from .report import write_report
 
     out = Path(out)
@@ -160,12 +164,16 @@ def _run_object(source: Source, out: Path, config: Config, seconds: Counter, poo
     t = time.perf_counter()
     try:
         mesh, note = _load(source)
-        result = ObjectResult(mesh.name, mesh.category, note=note)
+    except SlipdiffError as exc:
+        return ObjectResult(source.name, source.category, error=str(exc))
+    result = ObjectResult(mesh.name, mesh.category, note=note)
+    try:
         if mesh.category is None:
             raise SlipdiffError("no category: pass --category for a mesh file")
         demo = cached_demo(mesh)
     except SlipdiffError as exc:
-        return ObjectResult(source.name, source.category, error=str(exc))
+        result.error = str(exc)
+        return result
     seconds["demo"] += time.perf_counter() - t
     work = out / "work" / mesh.name
     t = time.perf_counter()
@@ -248,7 +256,7 @@ def success_table(results: list[ObjectResult]) -> dict:
     objects, by_category = {}, {}
     for r in results:
         if r.error:
-            objects[r.name] = {"category": r.category, "error": r.error}
+            objects[r.name] = {"category": r.category, "error": r.error} | ({"note": r.note} if r.note else {})
             continue
         failures = Counter(c for c in r.outcomes if c is not None)
         successes = sum(c is None for c in r.outcomes)
