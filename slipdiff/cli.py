@@ -58,7 +58,9 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("mesh", nargs="?", metavar="MESH_OR_NAME", help="a mesh file at real size or a built-in name")
     d.add_argument("--all", action="store_true", help="record (or check the cache of) every built-in object")
     d.add_argument("--out", help="write the demo as a LeRobot dataset to this new folder")
-    d.add_argument("--units", choices=["m", "cm", "mm"], help="the mesh file's length unit (required for files)")
+    d.add_argument("--units", choices=["m", "cm", "mm"], help="the mesh file's length unit (default: inferred from its size)")
+    d.add_argument("--size", type=float, metavar="METRES", help="instead of --units: the mesh's largest extent in metres "
+                   "(for a file drawn without a unit)")
     d.add_argument("--seed", type=int, default=0, help="seed of the grasp sampler (default 0)")
     d.set_defaults(run=_demo)
 
@@ -67,6 +69,8 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--mesh", action="append", metavar="PATH", help="a mesh file of your own (repeatable); needs --category")
     g.add_argument("--category", choices=["gear", "fastener", "bracket", "container"], help="the category of --mesh")
     g.add_argument("--units", choices=["m", "cm", "mm"], help="the length unit of --mesh (default: inferred from its size)")
+    g.add_argument("--size", type=float, metavar="METRES", help="instead of --units: the largest extent of --mesh in metres "
+                   "(for a file drawn without a unit)")
     g.add_argument("--variants", type=int, default=24, help="shape variants per object from its preset (default 24)")
     g.add_argument("--out", default="out", help="output folder (default: out); a resumed run needs the same options")
     g.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)), help="simulation processes (default: the cores)")
@@ -156,6 +160,7 @@ def _demo(args) -> int:
 
     from .demo import cached_demo
     from .objects import builtin_names, load_object
+    from .pipeline import set_units
 
     if args.all == bool(args.mesh):
         print("slipdiff: error: name one mesh or pass --all", file=sys.stderr)
@@ -165,9 +170,9 @@ def _demo(args) -> int:
     for name in tqdm(names, desc="demos", disable=len(names) == 1, leave=False):
         mesh = load_object(name)
         if mesh.units is None:
-            if args.units is None:
-                raise SlipdiffError(f"{name}: give the mesh's length unit with --units m|cm|mm")
-            mesh.units = args.units
+            note = set_units(mesh, args.units, args.size)
+            if note:
+                tqdm.write(f"{mesh.name}: {note}")
         demo = cached_demo(mesh, seed=args.seed)
         f = demo.figures
         tqdm.write(f"{demo.name:<12} {demo.width * 1000:>8.1f} mm {f['lift_m'] * 100:>5.1f} cm "
@@ -188,7 +193,7 @@ def _generate(args) -> int:
         print("slipdiff: error: --mesh needs --category", file=sys.stderr)
         return 2
     sources = [Source(n) for n in (args.objects or ([] if args.mesh else None) or _builtins())]
-    sources += [Source(Path(p).stem, p, args.category, args.units) for p in args.mesh or []]
+    sources += [Source(Path(p).stem, p, args.category, args.units, args.size) for p in args.mesh or []]
     summary = generate(sources, args.out, variants=args.variants, seed=args.seed, workers=args.workers,
                        keep_failures=args.keep_failures)
     for name, o in summary["objects"].items():

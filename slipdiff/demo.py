@@ -37,8 +37,11 @@ FPS = 20.0
 APPROACH = 0.10  # m above the grasp, along the approach axis
 LIFT = 0.20  # m
 # Phase name and duration (s); 15 s in all, 300 steps at 20 Hz.
-PHASES = (("approach", 3.0), ("descend", 1.5), ("close", 0.8), ("lift", 2.0), ("carry", 3.0), ("lower", 2.0),
-          ("release", 0.7), ("retreat", 2.0))
+PHASES = (("approach", 3.0), ("descend", 1.5), ("close", 1.2), ("lift", 2.0), ("carry", 3.0), ("lower", 2.0),
+          ("release", 0.7), ("retreat", 1.6))
+# The fingers close in the first 2/3 of the close phase and then hold, so the part settles in the
+# pinch before the lift starts (slip is judged from the end of the close phase).
+CLOSING_SHARE = 2 / 3
 
 
 @dataclass
@@ -51,8 +54,12 @@ class Layout:
 
 
 def metres_per_unit(mesh: Mesh) -> float:
+    """Metres per input unit: from the unit's name, or the number a unit-less file was given."""
+    if isinstance(mesh.units, (int, float)) and mesh.units > 0:
+        return float(mesh.units)
     if mesh.units not in METRES_PER_UNIT:
-        raise SlipdiffError(f"{mesh.name}: the mesh's units are unknown; set them (one of {', '.join(METRES_PER_UNIT)})")
+        raise SlipdiffError(f"{mesh.name}: the mesh's units are unknown; set them (one of {', '.join(METRES_PER_UNIT)}, "
+                            "or its size in metres)")
     return METRES_PER_UNIT[mesh.units]
 
 
@@ -105,7 +112,8 @@ def plan_pick_and_place(start: np.ndarray, goal: np.ndarray, grasp: np.ndarray, 
         a, b = (torch.as_tensor(w) for w in ways[name])
         poses.append(se3.geodesic(a, b, torch.as_tensor(s)).numpy())
         if name == "close":
-            fingers.append(open_half + (closed_half - open_half) * s)
+            closing = min_jerk(np.minimum(np.arange(1, n + 1) / (n * CLOSING_SHARE), 1.0))
+            fingers.append(open_half + (closed_half - open_half) * closing)
         elif name == "release":
             fingers.append(closed_half + (open_half - closed_half) * s)
         else:
@@ -226,7 +234,7 @@ def record_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), atte
 
 
 # Bump when recording changes, so cached demos are recorded again.
-DEMO_FORMAT = 3
+DEMO_FORMAT = 5
 
 
 def cached_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), seed: int = 0) -> Demo:

@@ -407,8 +407,10 @@ def _apply(edit, region, group, groups, frame, x: torch.Tensor, rest: torch.Tens
     if isinstance(edit, Radial):
         r_keep = _radius_of(groups, edit.keep_radius, frame) if edit.keep_radius else 0.0
         if edit.shift_of:
-            if region is None:  # a piece moves as one, along the direction of its centre
-                mid = radial.mean(dim=0, keepdim=True)
+            mid = radial.mean(dim=0, keepdim=True)
+            if region is None and mid.norm() > 0.5 * radial.norm(dim=1).mean():
+                # a piece off the axis (a gear tooth) moves as one, along the direction of its centre;
+                # one around the axis (a plate's rim) moves every vertex outward, keeping its width
                 unit = (mid / mid.norm().clamp_min(1e-12)).expand_as(radial)
             return x + (edit.scale - 1) * (_radius_of(groups, edit.shift_of, frame) - r_keep) * unit
         return c + along + (r_keep + edit.scale * (radial.norm(dim=1, keepdim=True) - r_keep)) * unit

@@ -152,6 +152,21 @@ def lowest_hand_point(tcp_in_world: np.ndarray, opening: float) -> float:
     return float((pts @ tcp_in_world[:3, :3].T + tcp_in_world[:3, 3])[:, 2].min())
 
 
+def clear_of_table(pose: np.ndarray, width: float, table_height: float) -> np.ndarray | None:
+    """The grasp `pose` moved back along its approach until the open hand (its lowest state: on a tilted
+    hand closing lifts the lower finger) is TABLE_CLEARANCE above the table, the pads reaching down over
+    low contacts; None when the contacts would end up more than PAD_HALF_LENGTH - 2 mm from the TCP."""
+    deficit = table_height + TABLE_CLEARANCE - lowest_hand_point(pose, min(MAX_OPENING, width + OPENING_MARGIN))
+    if deficit <= 0:
+        return pose
+    rise = -pose[2, 2]  # height gained per metre back along the approach
+    if rise <= 0.1 or deficit / rise > PAD_HALF_LENGTH - 0.002:
+        return None
+    out = pose.copy()
+    out[:3, 3] -= pose[:3, 2] * deficit / rise
+    return out
+
+
 def half_turn(grasp: Grasp) -> Grasp:
     """The same grasp turned half a turn about the approach axis (the fingers swap contacts)."""
     flip = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -238,14 +253,11 @@ def _grasp(mesh, points, faces, normals, i, j, com, table_height, max_width, app
     axis = closing / width
     angle = max(np.arccos(np.clip(-n @ axis, -1, 1)), np.arccos(np.clip(normals[j] @ axis, -1, 1)))
     centre = (p + q) / 2
-    # Raise the TCP over low contacts so the fingertips clear the table; the pads reach down.
-    lift = max(0.0, table_height + FINGER_TIP + TABLE_CLEARANCE - centre[2])
-    if lift > PAD_HALF_LENGTH - 0.002:
+    pose = clear_of_table(_tcp_frame(centre, -closing), width, table_height)
+    if pose is None:
         return None
-    pose = _tcp_frame(centre + [0.0, 0.0, lift], -closing)
     opening = min(MAX_OPENING, width + OPENING_MARGIN)
-    if lowest_hand_point(pose, opening) < table_height + TABLE_CLEARANCE / 2 \
-            or hand_collides(points[::COLLISION_STRIDE], pose, opening, sweep=approach) or pad_misses(points, pose, width):
+    if hand_collides(points[::COLLISION_STRIDE], pose, opening, sweep=approach) or pad_misses(points, pose, width):
         return None
     bary = trimesh.triangles.points_to_barycentric(mesh.triangles[[faces[i], faces[j]]], np.stack([p, q]))
     tilt = np.degrees(np.arcsin(min(1.0, abs(axis[2]))))

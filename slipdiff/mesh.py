@@ -30,7 +30,7 @@ class Mesh:
 
     vertices: (N, 3) float64, unit frame.  faces: (F, 3) int64, outward winding.
     scale, offset: ``p_input = p_unit * scale + offset``.  units: the input's length unit when known
-    ("m" for built-in objects), else None.  labels: semantic region name -> vertex ids, for objects
+    ("m" for built-in objects), metres per input unit (a number) for a file without a unit, else None.  labels: semantic region name -> vertex ids, for objects
     whose generator knows them.  repairs: what `prepare` changed, in words.
     """
 
@@ -38,7 +38,7 @@ class Mesh:
     faces: torch.Tensor
     scale: float = 1.0
     offset: torch.Tensor = field(default_factory=lambda: torch.zeros(3, dtype=torch.float64))
-    units: str | None = None
+    units: str | float | None = None
     name: str = "mesh"
     category: str | None = None
     labels: dict[str, torch.Tensor] = field(default_factory=dict)

@@ -41,6 +41,7 @@ from .transfer import check_collisions, solve_joints, transfer
 
 IMAGE_SIZE = 96
 TYPICAL_SIZE = {"gear": 0.06, "fastener": 0.04, "bracket": 0.08, "container": 0.1}  # m, largest extent
+UNITLESS_RATIO = 5.0  # beyond this from the typical size with every unit, a file has no length unit
 PAPER_TABLE_I = {"gear": 91.7, "fastener": 87.5, "bracket": 95.8, "container": 87.5}
 STAGES = ("demo", "deform", "transfer", "ik", "simulate", "write")
 REBUILD_SECONDS = float(os.environ.get("SLIPDIFF_REBUILD_SECONDS", 600))
@@ -60,18 +61,50 @@ class Config:
 
 @dataclass
 class Source:
-    """An object to process: a built-in name, or a mesh file with its category and units."""
+    """An object to process: a built-in name, or a mesh file with its category and its units or size
+    (largest extent in metres)."""
 
     name: str
     path: str | None = None
     category: str | None = None
     units: str | None = None
+    size: float | None = None
 
 
-def infer_units(extent: float, category: str | None) -> str:
-    """The length unit that makes a mesh's largest extent closest to its category's typical size."""
+def infer_units(extent: float, category: str | None) -> str | float:
+    """The length unit that makes a mesh's largest extent closest to its category's typical size.
+
+    Where even the best unit is off by more than UNITLESS_RATIO (a file drawn in arbitrary units, as
+    CGAL's sample meshes are), the answer is a number: the metres per file unit that give the mesh
+    the category's typical size.
+    """
     typical = TYPICAL_SIZE.get(category, 0.08)
-    return min(METRES_PER_UNIT, key=lambda u: abs(math.log(extent * METRES_PER_UNIT[u] / typical)))
+    best = min(METRES_PER_UNIT, key=lambda u: abs(math.log(extent * METRES_PER_UNIT[u] / typical)))
+    if abs(math.log(extent * METRES_PER_UNIT[best] / typical)) <= math.log(UNITLESS_RATIO):
+        return best
+    return typical / extent
+
+
+def set_units(mesh, units: str | None = None, size: float | None = None) -> str | None:
+    """Give a mesh file its scale: `units` (m, cm, mm), or `size` (its largest extent in metres), or
+    else an inferred one; returns a note saying what was inferred (None when nothing was)."""
+    points = mesh.to_input_units(mesh.vertices)
+    extent = float((points.amax(0) - points.amin(0)).max())
+    if units is not None and size is not None:
+        raise SlipdiffError(f"{mesh.name}: give --units or --size, not both")
+    if size is not None:
+        if not size > 0:
+            raise SlipdiffError(f"{mesh.name}: --size must be a length in metres > 0, got {size}")
+        mesh.units = size / extent
+        return None
+    if units is not None:
+        mesh.units = units
+        return None
+    mesh.units = infer_units(extent, mesh.category)
+    if isinstance(mesh.units, str):
+        return f"units inferred as {mesh.units} (largest extent {extent:.4g})"
+    return (f"no length unit fits (largest extent {extent:.4g}): scaled to {extent * mesh.units * 100:.0f} cm, "
+            f"the typical {mesh.category or 'object'} size; pass --units or --size to choose")
 
 
 def _load(source: Source):
@@ -79,10 +112,7 @@ def _load(source: Source):
         return load_object(source.name), None
     mesh = load_object(source.path)
     mesh.name, mesh.category = source.name, source.category
-    extent = float((mesh.to_input_units(mesh.vertices).amax(0) - mesh.to_input_units(mesh.vertices).amin(0)).max())
-    mesh.units = source.units or infer_units(extent, source.category)
-    note = None if source.units else f"units inferred as {mesh.units} (largest extent {extent:.4g})"
-    return mesh, note
+    return mesh, set_units(mesh, source.units, source.size)
 
 
 def _atomic_npz(path: Path, **arrays) -> None:

@@ -4,15 +4,19 @@ Stage 1 warps the object path: offsets D_i = S(s_i)^-1 T_i from the unit-speed S
 between the demo's start and goal poses are re-applied along the variant's geodesic S', whose start
 and goal sit on the variant's own support (its lowest point stays on the table).
 Stage 2 carries the grasp: the contacts map through Phi, the grasp frame turns with the deformation's
-local frame at the contacts and then so that its closing axis meets the mapped contacts, the TCP
+local frame at the contacts and then so that its closing axis keeps its angles to the contact normals
+(it turns as the normals' bisector turns; on a thin wall the line between the mapped contacts is
+ill-conditioned, a 1 mm slide tilts it by 14 degrees on a 4 mm wall, while the normals are not), the TCP
 keeps its offset from the contacts' midpoint, and the opening follows the new width. The same
 correction C = G' G^-1 (object frame) moves every object-relative hand pose, so descent and retreat
 come along; g'_i = T'_i C T_i^-1 g_i. The approach leaves from the source's first hand pose, so every
 transferred demo starts where the robot stands.
 
 Beyond the paper, two failure causes are checked before any simulation: contact normals that leave
-the friction cone after the deformation (a curvature change) and hand-object collisions; where
-either occurs a nearby antipodal grasp on the variant is taken if one exists.
+the friction cone after the deformation (a curvature change) and hand-object collisions (the table
+included). A grasp whose fingertips would only meet the table is first raised along its approach,
+keeping the mapped contacts on the pads; where that does not do, a nearby antipodal grasp on the
+variant is taken if one exists.
 Stages 1 and 2 are torch ops, differentiable in the variant's vertices (and so in edit parameters).
 """
 
@@ -29,7 +33,7 @@ import trimesh
 from . import se3
 from .correspondence import face_normals, local_frames, map_points
 from .demo import APPROACH, PHASES, Demo, min_jerk
-from .grasp import (MAX_NORMAL_ANGLE, OPENING_MARGIN, antipodal_grasps, half_turn, hand_boxes, hand_points, lowest_hand_point,
+from .grasp import (MAX_NORMAL_ANGLE, OPENING_MARGIN, antipodal_grasps, clear_of_table, half_turn, hand_boxes, hand_points, lowest_hand_point,
                     hand_collides, pad_misses, points_in_boxes, points_in_fingers)
 from .ik import PathResult, solve_path
 from .mesh import Mesh
@@ -57,6 +61,7 @@ class Transfer:
     contact_barycentric: torch.Tensor  # (B, 2, 3)
     curvature_change: torch.Tensor  # (B,) bool: the mapped contacts left the friction cone
     adjusted: torch.Tensor  # (B,) bool: a nearby grasp replaced the mapped one
+    raised: torch.Tensor  # (B,) bool: the mapped grasp was raised along its approach to clear the table
     samples: tuple[torch.Tensor, torch.Tensor] | None = None  # canonical surface samples (face ids, barycentric)
     collision: torch.Tensor | None = None  # (B, T) bool, from `check_collisions`
     joints: PathResult | None = None  # from `solve_joints`
@@ -79,14 +84,17 @@ def _metric(mesh: Mesh, vertices: torch.Tensor, demo: Demo) -> torch.Tensor:
     return mesh.to_input_units(vertices.to(torch.float64)) * demo.metres_per_unit
 
 
-def _align(R: torch.Tensor, target_y: torch.Tensor) -> torch.Tensor:
-    """The smallest rotation of R (B, 3, 3) that turns its y axis onto target_y (B, 3)."""
-    y = R[..., 1]
-    axis = torch.linalg.cross(y, target_y, dim=-1)
-    s, c = axis.norm(dim=-1), (y * target_y).sum(-1)
-    angle = torch.atan2(s, c)
-    rotvec = axis / s.clamp_min(1e-12)[..., None] * angle[..., None]
-    return roma.rotvec_to_rotmat(rotvec) @ R
+def _turn(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """The smallest rotations (B, 3, 3) that turn unit vectors a (B, 3) onto b (B, 3)."""
+    axis = torch.linalg.cross(a, b, dim=-1)
+    s, c = axis.norm(dim=-1), (a * b).sum(-1)
+    return roma.rotvec_to_rotmat(axis / s.clamp_min(1e-12)[..., None] * torch.atan2(s, c)[..., None])
+
+
+def _bisector(normals: torch.Tensor) -> torch.Tensor:
+    """(B, 3) the closing direction that makes equal angles with both contact normals (B, 2, 3)."""
+    d = normals[:, 0] - normals[:, 1]
+    return d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
 
 def stage1(demo: Demo, support_shift: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -107,9 +115,10 @@ def stage2(demo: Demo, points: torch.Tensor, rotations: torch.Tensor, faces: tor
     c0 = map_points(canonical[None], faces, cf, cb)[0]
     c1 = map_points(points, faces, cf, cb)
     R_c = roma.special_procrustes(local_frames(rotations.to(dtype), faces, cf, cb).sum(1))
-    closing = c1[:, 0] - c1[:, 1]
-    width = closing.norm(dim=-1)
-    R = _align(R_c @ G[:3, :3], closing / width[:, None])
+    width = (c1[:, 0] - c1[:, 1]).norm(dim=-1)
+    turn = _turn(_bisector(face_normals(canonical[None], faces, cf)).expand_as(c1[:, 0]), _bisector(face_normals(points, faces, cf)))
+    R_g = R_c @ G[:3, :3]
+    R = _turn(R_g[..., 1], turn @ G[:3, 1]) @ R_g
     offset = G[:3, :3].T @ (G[:3, 3] - c0.mean(0))  # the TCP relative to the contacts' midpoint
     return se3.make(R, c1.mean(1) + (R @ offset[:, None])[..., 0]), c1, width
 
@@ -135,13 +144,18 @@ def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Te
     cones = torch.maximum(torch.arccos((normals[:, 0] * y).sum(-1).clamp(-1, 1)),
                           torch.arccos((-normals[:, 1] * y).sum(-1).clamp(-1, 1)))
     curvature = cones > MAX_NORMAL_ANGLE
-    adjusted = torch.zeros(B, dtype=torch.bool)
+    adjusted, raised = torch.zeros(B, dtype=torch.bool), torch.zeros(B, dtype=torch.bool)
     t2 = time.perf_counter()
     samples = _samples(mesh)
     if adjust:
         # A replacement grasp is a new choice, not a function of the edit: it carries no gradient.
         grasp, contacts, width = grasp.clone(), contacts.clone(), width.clone()
         collides = _grasp_collides(mesh, samples, points, grasp, width)
+        for b in torch.nonzero(collides & ~curvature)[:, 0].tolist():
+            higher = clear_of_table(grasp[b].detach().numpy(), float(width[b]), float(points[b, :, 2].amin()))
+            higher = None if higher is None else torch.as_tensor(higher, dtype=grasp.dtype)
+            if higher is not None and not _grasp_collides(mesh, samples, points[b:b + 1], higher[None], width[b:b + 1])[0]:
+                grasp[b], collides[b], raised[b] = higher, False, True
         for b in torch.nonzero(curvature | collides)[:, 0].tolist():
             found = _nearby_grasp(points[b].detach(), faces, grasp[b].detach())
             if found is not None:
@@ -158,7 +172,7 @@ def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Te
     tcp = _from_start(demo, objects @ correction[:, None] @ in_object)
     fingers = torch.as_tensor(demo.actions[:, 7], dtype=points.dtype)[None] + (width[:, None] - demo.width) / 2
     fingers = fingers.clamp(-GRIP_SQUEEZE, MAX_OPENING / 2)
-    out = Transfer(objects, tcp, fingers, grasp, width, contacts, start, goal, cf, cb, curvature, adjusted, samples)
+    out = Transfer(objects, tcp, fingers, grasp, width, contacts, start, goal, cf, cb, curvature, adjusted, raised, samples)
     out.seconds = {"stage1": t1 - t0, "stage2": (t2 - t1) + (time.perf_counter() - t3), "checks_and_adjust": t3 - t2}
     return out
 

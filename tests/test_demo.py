@@ -9,7 +9,7 @@ from slipdiff import prepare
 from slipdiff.correspondence import map_points
 from slipdiff.demo import Demo, object_points, record_demo
 from slipdiff.errors import SlipdiffError
-from slipdiff.grasp import MAX_NORMAL_ANGLE, antipodal_grasps, hand_collides
+from slipdiff.grasp import MAX_NORMAL_ANGLE, TABLE_CLEARANCE, antipodal_grasps, clear_of_table, hand_collides, lowest_hand_point
 from slipdiff.sim.criteria import LIFT_HEIGHT, PLACEMENT_TOLERANCE
 
 
@@ -61,3 +61,18 @@ def test_demo_file_round_trip_and_corrupt_file(nut_demo, tmp_path):
     bad.write_bytes(b"not a demo")
     with pytest.raises(SlipdiffError, match="not a slipdiff demo file"):
         Demo.load(bad)
+
+
+def test_a_grasp_over_a_low_contact_moves_back_along_its_tilted_approach():
+    tilt = np.radians(35)  # closing axis tilted like a plate's sloped side
+    pose = np.eye(4)
+    pose[:3, 1] = [0.0, np.cos(tilt), -np.sin(tilt)]
+    pose[:3, 2] = [0.0, -np.sin(tilt), -np.cos(tilt)]
+    pose[:3, 0] = np.cross(pose[:3, 1], pose[:3, 2])
+    low = lowest_hand_point(pose, 0.02)
+    raised = clear_of_table(pose, 0.01, low + 0.001)
+    assert lowest_hand_point(raised, 0.02) == pytest.approx(low + 0.001 + TABLE_CLEARANCE)
+    step = raised[:3, 3] - pose[:3, 3]
+    assert np.linalg.norm(np.cross(step, pose[:3, 2])) < 1e-12 and step @ pose[:3, 2] < 0  # back along the approach
+    assert clear_of_table(pose, 0.01, low - 1.0) is pose  # already clear
+    assert clear_of_table(pose, 0.01, low + 0.02) is None  # the contacts would leave the pads

@@ -148,3 +148,20 @@ def test_widened_mug_keeps_handle_and_wall_where_scaling_does_not(mug):
     rest = wall(mesh.vertices)
     assert wall(ours) == pytest.approx(rest, rel=0.01) and wall(scaled) == pytest.approx(1.2 * rest, rel=0.02)
     assert shape_change(mesh.vertices[handle], ours[handle]) < 0.5 * shape_change(mesh.vertices[handle], scaled[handle])
+
+
+def test_a_rim_around_the_axis_shifts_outward_everywhere_keeping_its_width():
+    ctx = edit_context("plate")
+    mesh, _, groups, frame = ctx
+    rim = torch.unique(torch.cat([r.vertices for r in groups["rim"]]))
+    c = _compile(ctx, Radial("rim", 0.85, shift_of="rim"))
+
+    def radius(p):
+        d = p - frame.origin
+        return (d - (d @ frame.axis)[:, None] * frame.axis).norm(dim=1)
+
+    handles = c.constraints.handles
+    on_rim = torch.isin(handles, rim)
+    assert int(on_rim.sum()) == len(rim)
+    moved = radius(c.targets[on_rim]) - radius(mesh.vertices[handles[on_rim]])
+    assert torch.allclose(moved, torch.full_like(moved, -0.15 * frame.extent_radius["rim"]), atol=1e-9)

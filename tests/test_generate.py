@@ -8,13 +8,17 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import trimesh
 
 from slipdiff.cli import main
+from slipdiff.demo import metres_per_unit, object_points
+from slipdiff.errors import SlipdiffError
 from slipdiff.lerobot_io import IMAGE_KEY, import_lerobot
-from slipdiff.pipeline import infer_units
+from slipdiff.objects import load_object
+from slipdiff.pipeline import TYPICAL_SIZE, infer_units, set_units
 
 EXE = str(Path(sys.executable).with_name("slipdiff"))
 
@@ -78,9 +82,23 @@ def test_kill_minus_nine_leaves_a_loadable_dataset_and_the_rerun_completes(tmp_p
 
 
 @pytest.mark.parametrize("extent,category,unit", [(95.0, "container", "mm"), (9.5, "container", "cm"),
-                                                  (0.06, "gear", "m"), (24.0, "fastener", "mm")])
+                                                  (0.06, "gear", "m"), (24.0, "fastener", "mm"),
+                                                  (1.0, "bracket", 0.08)])
 def test_units_are_inferred_from_size_and_category(extent, category, unit):
     assert infer_units(extent, category) == unit
+
+
+def test_a_file_without_a_length_unit_gets_its_categorys_size_or_the_one_given(shared_meshes):
+    anchor = load_object(shared_meshes / "bracket_anchor.off")  # CGAL sample data: largest extent 1.0
+    anchor.category = "bracket"
+    assert "no length unit fits" in set_units(anchor)
+    assert metres_per_unit(anchor) == pytest.approx(TYPICAL_SIZE["bracket"], rel=1e-6)
+    assert set_units(anchor, size=0.12) is None and np.ptp(object_points(anchor), 0).max() == pytest.approx(0.12)
+    assert set_units(anchor, units="cm") is None and metres_per_unit(anchor) == 0.01
+    with pytest.raises(SlipdiffError, match="not both"):
+        set_units(anchor, units="mm", size=0.1)
+    with pytest.raises(SlipdiffError, match="--size must be"):
+        set_units(anchor, size=-1.0)
 
 
 def test_push_goes_through_lerobot_up_to_the_network(tmp_path, monkeypatch, capsys):

@@ -5,7 +5,10 @@ import torch
 
 from conftest import scaled
 from slipdiff import se3
+from slipdiff.correspondence import face_normals
 from slipdiff.demo import object_points
+from slipdiff.grasp import OPENING_MARGIN, TABLE_CLEARANCE, lowest_hand_point
+from slipdiff.robot import MAX_OPENING
 from slipdiff.transfer import check_collisions, solve_joints, stage1, transfer
 
 
@@ -82,3 +85,39 @@ def test_transfer_is_differentiable_in_the_vertices(nut_demo):
     fd = (grasp_position(s.detach() + h) - grasp_position(s.detach() - h)) / (2 * h)
     assert torch.allclose(jac, fd, atol=1e-6)
     assert jac[3].abs() > 0.01  # the width grows with the scale
+
+
+def test_a_grasp_too_low_for_the_table_is_raised_keeping_the_mapped_contacts(nut_demo):
+    mesh, demo = nut_demo
+    vertices, frames = scaled(mesh, 1, 1, 0.6)  # a flat nut: the mapped grasp puts the fingertips into the table
+    mapped = transfer(demo, mesh, vertices, frames, adjust=False)
+    out = transfer(demo, mesh, vertices, frames)
+    assert bool(out.raised[0]) and not bool(out.adjusted[0])
+    assert torch.equal(out.contacts, mapped.contacts)
+    table = float(torch.as_tensor(object_points(mesh, vertices[0]))[:, 2].min())
+    opening = min(MAX_OPENING, float(out.width[0]) + OPENING_MARGIN)
+    assert lowest_hand_point(mapped.grasp[0].numpy(), opening) < table + 0.001
+    assert lowest_hand_point(out.grasp[0].numpy(), opening) >= table + TABLE_CLEARANCE - 1e-9
+    # moved straight back along the approach: the pads' plane and the closing axis are unchanged
+    step = out.grasp[0, :3, 3] - mapped.grasp[0, :3, 3]
+    assert torch.allclose(out.grasp[0, :3, :3], mapped.grasp[0, :3, :3])
+    assert torch.linalg.cross(step, mapped.grasp[0, :3, 2], dim=0).norm() < 1e-12 and step @ mapped.grasp[0, :3, 2] < 0
+
+
+def test_the_closing_axis_keeps_its_angles_to_the_contact_normals(nut_demo):
+    mesh, demo = nut_demo
+    v = mesh.vertices
+    shear = v.clone()
+    shear[:, 0] += 0.3 * (v[:, 1] - v[:, 1].mean())  # turns the flats' normals, not only their positions
+    frames = torch.eye(3, dtype=v.dtype).expand(1, v.shape[0], 3, 3)
+    out = transfer(demo, mesh, shear[None], frames, adjust=False)
+    faces = torch.as_tensor(demo.contact_faces)
+
+    def cones(points, y):
+        n = face_normals(points, mesh.faces, faces)[0]
+        return torch.stack([torch.arccos(n[0] @ y), torch.arccos(-n[1] @ y)])
+
+    before = cones(torch.as_tensor(object_points(mesh))[None], torch.as_tensor(demo.grasp[:3, 1]))
+    after = cones(torch.as_tensor(object_points(mesh, shear))[None], out.grasp[0, :3, 1])
+    assert torch.allclose(after.sum(), before.sum(), atol=1e-3)  # both within the cones as in the source
+    assert after.max() < np.radians(5)
