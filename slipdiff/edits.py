@@ -27,6 +27,7 @@ from .regions import Region
 
 
 MARGIN_RINGS = 1  # free vertices between a preserved feature and the handles of an edit around it
+DISK_HOLE = 0.25  # a piece around the axis whose innermost vertex is nearer than this share of its outermost is a disc
 
 
 class EditError(SlipdiffError):
@@ -38,7 +39,9 @@ class Radial:
     """Scale the radius of a region about its cylinder axis (r' = scale * r), the paper's radial edit.
 
     shift_of: instead of scaling, move every vertex outward by (scale - 1) times that group's radius,
-    which keeps widths: an inner wall given shift_of='wall' keeps the wall thickness.
+    which keeps widths: an inner wall given shift_of='wall' keeps the wall thickness, a plate's rim keeps
+    its lip. A disc around the axis (a plate's well) scales instead so that its edge moves that much,
+    which keeps the side between a shifted rim and the disc's edge as it was.
     keep_radius: scale about that group's radius instead of the axis (r' = r_k + scale (r - r_k)), so
     a gear body widens while its bore keeps its size.
     """
@@ -362,6 +365,7 @@ def _check(edit, group, groups, frame) -> None:
         r_ref = _radius_of(groups, edit.shift_of, frame)
         for region, _ in _parts(group, None):
             c, a, r = _cylinder_of(region, group, frame)
+            r = frame.extent_radius.get(edit.region) if r is None else r
             if r is not None and r + (_num(edit.scale) - 1) * r_ref <= 0:
                 raise EditError(f"{edit}: shifting {edit.region} by {(_num(edit.scale) - 1) * r_ref:.3g} collapses its radius {r:.3g}")
     if isinstance(edit, Offset) and abs(_num(edit.distance)) >= 0.5:
@@ -407,12 +411,17 @@ def _apply(edit, region, group, groups, frame, x: torch.Tensor, rest: torch.Tens
     if isinstance(edit, Radial):
         r_keep = _radius_of(groups, edit.keep_radius, frame) if edit.keep_radius else 0.0
         if edit.shift_of:
+            shift = (edit.scale - 1) * (_radius_of(groups, edit.shift_of, frame) - r_keep)
+            r = radial.norm(dim=1, keepdim=True)
             mid = radial.mean(dim=0, keepdim=True)
-            if region is None and mid.norm() > 0.5 * radial.norm(dim=1).mean():
-                # a piece off the axis (a gear tooth) moves as one, along the direction of its centre;
-                # one around the axis (a plate's rim) moves every vertex outward, keeping its width
+            if region is None and mid.norm() > 0.5 * r.mean():
+                # a piece off the axis (a gear tooth) moves as one, along the direction of its centre
                 unit = (mid / mid.norm().clamp_min(1e-12)).expand_as(radial)
-            return x + (edit.scale - 1) * (_radius_of(groups, edit.shift_of, frame) - r_keep) * unit
+            elif region is None and r.min() < DISK_HOLE * r.max():
+                # a disc (a plate's well) cannot keep its width: it scales so that its edge shifts
+                return x + shift * r / r.max() * unit
+            # else (a wall, a plate's rim around the axis) every vertex moves outward, keeping widths
+            return x + shift * unit
         return c + along + (r_keep + edit.scale * (radial.norm(dim=1, keepdim=True) - r_keep)) * unit
     # Bulge: Gaussian of the normalised axial position within the region
     z = d @ axis

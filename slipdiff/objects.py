@@ -183,8 +183,9 @@ def _plate(radius: float = 70 * MM, foot: float = 51 * MM, height: float = 30 * 
 
     def labels(p):
         r, z = _radius(p), p[:, 2]
-        return {"base": np.flatnonzero(_near(z, 0.0)), "well": np.flatnonzero(_near(z, thick) & (r < inner_foot)),
-                "rim": np.flatnonzero(_near(z, height))}
+        base, well, rim = _near(z, 0.0), _near(z, thick) & (r < inner_foot), _near(z, height)
+        return {"base": np.flatnonzero(base), "well": np.flatnonzero(well), "rim": np.flatnonzero(rim),
+                "side": np.flatnonzero(~(base | well | rim))}
 
     return solid, labels
 

@@ -45,16 +45,21 @@ def _cup(names):
     return sets
 
 
+def _widen(s, names):
+    """A plate widened s times at the rim: rim and side move out as they are (the side where a mesh
+    names it; elsewhere the solver carries it), well and base stretch."""
+    return tuple(Radial(region, s, shift_of="rim") for region in ("rim", "side", "well", "base") if region in names)
+
+
 def _plate(names):
     sets = []
     widen = (0.85, 0.9, 0.95, 1.05, 1.1, 1.15, 1.2, 1.25)
     for s in widen:
-        sets.append(EditSet(f"widen x{s}, rim kept", (Radial("rim", s, shift_of="rim"), Radial("well", s), Radial("base", s))))
+        sets.append(EditSet(f"widen x{s}, rim kept", _widen(s, names)))
     for d in (0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.08, 0.1):
         sets.append(EditSet(f"deepen {d} of height", (Offset("well", -d), Offset("base", -d), Preserve("rim", "fixed"))))
     for s, d in zip(widen, (0.02, 0.04, 0.06, 0.08, 0.02, 0.04, 0.06, 0.08)):
-        sets.append(EditSet(f"widen x{s} deepen {d}", (Radial("rim", s, shift_of="rim"), Radial("well", s), Radial("base", s),
-                                                      Offset("well", -d), Offset("base", -d))))
+        sets.append(EditSet(f"widen x{s} deepen {d}", _widen(s, names) + (Offset("well", -d), Offset("base", -d))))
     return sets
 
 

@@ -165,3 +165,26 @@ def test_a_rim_around_the_axis_shifts_outward_everywhere_keeping_its_width():
     assert int(on_rim.sum()) == len(rim)
     moved = radius(c.targets[on_rim]) - radius(mesh.vertices[handles[on_rim]])
     assert torch.allclose(moved, torch.full_like(moved, -0.15 * frame.extent_radius["rim"]), atol=1e-9)
+
+
+def test_a_widened_plate_keeps_its_side_and_stretches_its_well():
+    ctx = edit_context("plate")
+    mesh, _, groups, frame = ctx
+    widen = next(e for e in preset("container", set(groups)) if e.name == "widen x1.25, rim kept")
+    c = compile_edits(*ctx, widen)
+    handles = c.constraints.handles
+
+    def radius(p):
+        d = p - frame.origin
+        return (d - (d @ frame.axis)[:, None] * frame.axis).norm(dim=1)
+
+    shift = 0.25 * frame.extent_radius["rim"]
+    moved = radius(c.targets) - radius(mesh.vertices[handles])
+    for name in ("rim", "side"):  # the side's profile moves out as it is: wall thickness and slope kept
+        ids = torch.isin(handles, torch.unique(torch.cat([r.vertices for r in groups[name]])))
+        assert torch.allclose(moved[ids], torch.full_like(moved[ids], shift), atol=1e-9)
+    well = torch.isin(handles, torch.unique(torch.cat([r.vertices for r in groups["well"]])))
+    r_well = radius(mesh.vertices[handles[well]])
+    edge, centre = r_well.argmax(), r_well.argmin()
+    assert float(moved[well][edge]) == pytest.approx(shift, rel=1e-9)  # the well's edge meets the side
+    assert float(moved[well][centre]) == pytest.approx(shift * float(r_well[centre] / r_well[edge]), abs=1e-12)
