@@ -1,7 +1,8 @@
 """Quality figures of a deformed variant, and the baselines they are compared with.
 
 Figures (unit-frame lengths): handle_error, slippage_residual (refit of every plane, cylinder and
-sphere region that was edited, preserved or left free: RMS over radius or extent, the largest),
+sphere region that was edited, preserved or left free: RMS over radius or extent, less the same
+figure on the canonical mesh, the largest),
 preserved_error (largest relative change of a preserved attribute: radius of a preserved cylinder
 or sphere, shape of a preserved feature after rigid alignment, wall thickness kept by a shift edit),
 inverted_faces, self_intersections, watertight, triangle quality ratio.
@@ -49,15 +50,20 @@ def _relative_rms(kind: str, pts: torch.Tensor, normals: torch.Tensor) -> float:
 
 
 def slippage_residual(mesh: Mesh, regions: list[Region], compiled: Compiled, v: torch.Tensor) -> float:
-    """Largest relative RMS refit residual over the primitive regions the variant should keep."""
+    """Largest relative RMS refit residual over the primitive regions the variant should keep, beyond
+    the region's own residual on the canonical mesh (what the deformation added: a region the detector
+    accepted at 1 % on the canonical, a plate's conical side seen as small planes, is not counted
+    against the variant; on perfect primitives the two are the same)."""
     normals = face_normals(mesh.faces, v)  # area-weighted: they start each cylinder refit's axis
+    rest = face_normals(mesh.faces, mesh.vertices)
     bulged = {id(r) for r in regions if r.kind != "other"} - {id(r) for r in regions if _kept(r, compiled)}
     worst = 0.0
     total = sum(r.area for r in regions)
     for r in regions:
         if r.kind == "other" or id(r) in bulged or len(r.vertices) < 6 or r.area < 0.002 * total:
             continue
-        worst = max(worst, _relative_rms(r.kind, v[r.vertices], normals[r.faces]))
+        canonical = _relative_rms(r.kind, mesh.vertices[r.vertices], rest[r.faces])
+        worst = max(worst, _relative_rms(r.kind, v[r.vertices], normals[r.faces]) - canonical)
     return worst
 
 

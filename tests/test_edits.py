@@ -188,3 +188,18 @@ def test_a_widened_plate_keeps_its_side_and_stretches_its_well():
     edge, centre = r_well.argmax(), r_well.argmin()
     assert float(moved[well][edge]) == pytest.approx(shift, rel=1e-9)  # the well's edge meets the side
     assert float(moved[well][centre]) == pytest.approx(shift * float(r_well[centre] / r_well[edge]), abs=1e-12)
+
+
+def test_slippage_residual_counts_what_the_deformation_added(mug):
+    from slipdiff.augment import compile_all
+    from slipdiff.quality import slippage_residual
+
+    mesh, regions, groups, _ = mug
+    aug = augment(mesh, [EditSet("wider", (Radial("wall", 1.1),))], regions=regions)
+    compiled = compile_all(aug)[0]
+    assert abs(slippage_residual(mesh, regions, compiled, mesh.vertices)) < 1e-12
+    bent = mesh.vertices.clone()
+    wall = groups["wall"][0]
+    z = (bent @ wall.fit.axis)
+    bent[:, 0] += 0.3 * (z - z.mean()) ** 2  # the wall curves: no longer a cylinder
+    assert slippage_residual(mesh, regions, compiled, bent) > 0.01
