@@ -29,6 +29,7 @@ class Builtin:
     category: str
     build: Callable[[], tuple[mf.Manifold, Callable[[np.ndarray], dict[str, np.ndarray]]]]
     description: str
+    remesh: float | None = None  # m: isotropic remeshing to this edge length (flat faces with holes)
 
 
 def _near(x: np.ndarray, value: float, tol: float = 0.05 * MM) -> np.ndarray:
@@ -194,7 +195,7 @@ BUILTINS = {b.name: b for b in (
     Builtin("spur_gear", "gear", _spur_gear, "spur gear, 18 involute teeth, module 3 mm, 15 mm wide, 12 mm bore"),
     Builtin("hex_screw", "fastener", _hex_screw, "M12 x 50 hex-head screw with a helical thread"),
     Builtin("hex_nut", "fastener", _hex_nut, "M16 hex nut, 24 mm across flats"),
-    Builtin("l_bracket", "bracket", _l_bracket, "L-bracket 80 x 60 x 60 mm, 5 mm plate, four 8 mm holes"),
+    Builtin("l_bracket", "bracket", _l_bracket, "L-bracket 80 x 60 x 60 mm, 5 mm plate, four 8 mm holes", remesh=2 * MM),
     Builtin("mug", "container", _mug, "mug, 72 mm diameter, 95 mm tall, 4 mm wall, with handle"),
     Builtin("plate", "container", _plate, "deep plate, 140 mm diameter, 30 mm deep, steep side, flat lip"),
 )}
@@ -216,11 +217,28 @@ def _generate(name: str) -> Mesh:
     spec = BUILTINS[name]
     solid, labels = spec.build()
     out = solid.to_mesh64()
-    mesh = prepare((np.asarray(out.vert_properties)[:, :3], np.asarray(out.tri_verts, np.int64)), name=name)
+    vertices, faces = np.asarray(out.vert_properties)[:, :3], np.asarray(out.tri_verts, np.int64)
+    if spec.remesh:
+        vertices, faces = _remesh(vertices, faces, spec.remesh)
+    mesh = prepare((vertices, faces), name=name)
     mesh.units, mesh.category = "m", spec.category
     points = mesh.to_input_units(mesh.vertices).numpy()
     mesh.labels = {k: torch.from_numpy(v.astype(np.int64)) for k, v in labels(points).items()}
     return mesh
+
+
+def _remesh(vertices: np.ndarray, faces: np.ndarray, edge: float) -> tuple[np.ndarray, np.ndarray]:
+    """Isotropic remeshing (Botsch and Kobbelt, gpytoolbox) keeping creases sharper than 30 degrees.
+
+    A flat face with holes comes out of manifold3d as slivers fanned from the holes to the corners
+    (aspect ratios in the thousands), which any hole edit folds; remeshed, every triangle is near
+    equilateral and the vertices stay on the original surface.
+    """
+    import gpytoolbox
+
+    v, f = gpytoolbox.remesh_botsch(np.array(vertices, dtype=np.float64, order="C"), np.array(faces, dtype=np.int32, order="C"),
+                                    i=10, h=edge, project=True, detect_feature_edges=True, feature_dihedral_threshold=30.0)
+    return v, f.astype(np.int64)
 
 
 def load_object(source, **prepare_options) -> Mesh:
