@@ -111,13 +111,16 @@ def points_in_fingers(points: torch.Tensor, opening: torch.Tensor, margin: float
     """(..., P) bool: points (..., P, 3) in the TCP frame inside either finger (its collision mesh,
     grown by `margin`) at `opening` (...)."""
     n, d = (torch.as_tensor(x, dtype=points.dtype) for x in _finger_halfspaces())
+    corners = torch.as_tensor(_mesh_points("finger"), dtype=points.dtype)
+    lo, hi = corners.amin(0) - margin, corners.amax(0) + margin
     half = opening[..., None] / 2
     zero = torch.zeros_like(half)
     out = torch.zeros(points.shape[:-1], dtype=torch.bool)
     for sign in (1.0, -1.0):
         origin = torch.stack([zero, sign * half, zero + FINGER_JOINT_Z - TCP_Z], -1)  # (..., 1, 3)
         local = (points - origin) * points.new_tensor([sign, sign, 1.0])  # the -y finger is turned about z
-        out |= ((local @ n.T) <= d + margin).all(-1)
+        near = ((local >= lo) & (local <= hi)).all(-1)  # the finger's box first: most points are far
+        out[near] |= ((local[near] @ n.T) <= d + margin).all(-1)
     return out
 
 

@@ -56,3 +56,11 @@ def test_console_script_reports_missing_path_without_traceback(tmp_path):
     proc = subprocess.run([str(exe), "inspect", str(tmp_path / "missing.obj")], capture_output=True, text=True)
     assert proc.returncode == 2
     assert "no such file" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_demo_of_a_file_takes_units_or_a_size_not_both(capsys, shared_meshes):
+    anchor = str(shared_meshes / "bracket_anchor.off")
+    code, _, err = _run(capsys, "demo", anchor, "--units", "mm", "--size", "0.1")
+    assert code == 2 and "not both" in err and err.count("\n") == 1
+    code, _, err = _run(capsys, "demo", anchor, "--size", "0")
+    assert code == 2 and "--size must be" in err

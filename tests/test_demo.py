@@ -76,3 +76,16 @@ def test_a_grasp_over_a_low_contact_moves_back_along_its_tilted_approach():
     assert np.linalg.norm(np.cross(step, pose[:3, 2])) < 1e-12 and step @ pose[:3, 2] < 0  # back along the approach
     assert clear_of_table(pose, 0.01, low - 1.0) is pose  # already clear
     assert clear_of_table(pose, 0.01, low + 0.02) is None  # the contacts would leave the pads
+
+
+def test_points_in_fingers_match_the_fingers_collision_meshes():
+    from slipdiff.grasp import finger_points, points_in_fingers
+
+    opening = 0.03
+    hulls = [trimesh.convex.convex_hull(side) for side in np.split(finger_points(opening), 2)]
+    rng = np.random.default_rng(0)
+    lo, hi = finger_points(opening).min(0) - 0.005, finger_points(opening).max(0) + 0.005
+    points = rng.uniform(lo, hi, size=(4000, 3))
+    inside = points_in_fingers(torch.as_tensor(points), torch.tensor(opening)).numpy()
+    expected = hulls[0].contains(points) | hulls[1].contains(points)
+    assert inside.sum() > 100 and (inside == expected).mean() > 0.999
