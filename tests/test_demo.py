@@ -81,11 +81,13 @@ def test_a_grasp_over_a_low_contact_moves_back_along_its_tilted_approach():
 def test_points_in_fingers_match_the_fingers_collision_meshes():
     from slipdiff.grasp import finger_points, points_in_fingers
 
+    from scipy.spatial import Delaunay
+
     opening = 0.03
-    hulls = [trimesh.convex.convex_hull(side) for side in np.split(finger_points(opening), 2)]
+    hulls = [Delaunay(side) for side in np.split(finger_points(opening), 2)]  # each finger's convex hull
     rng = np.random.default_rng(0)
     lo, hi = finger_points(opening).min(0) - 0.005, finger_points(opening).max(0) + 0.005
     points = rng.uniform(lo, hi, size=(4000, 3))
     inside = points_in_fingers(torch.as_tensor(points), torch.tensor(opening)).numpy()
-    expected = hulls[0].contains(points) | hulls[1].contains(points)
+    expected = (hulls[0].find_simplex(points) >= 0) | (hulls[1].find_simplex(points) >= 0)
     assert inside.sum() > 100 and (inside == expected).mean() > 0.999
