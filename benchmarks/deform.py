@@ -100,28 +100,36 @@ def quality_table():
                            ("fastener_hex_nut.ply", "fastener"), ("gear_gearwheel.stl", "gear"),
                            ("bracket_anchor.off", "bracket"), ("bracket_joint.off", "bracket")):
         cases.append((file, prepare(SHARED / file, max_edge=0.05), category))
+    # the same CAD export remeshed (prepare's remesh option): its slivers fold under hole edits
+    cases.append(("bracket_anchor.off remeshed", prepare(SHARED / "bracket_anchor.off", max_edge=0.05, remesh=0.025), "bracket"))
     rows = []
     for name, mesh, category in cases:
-        aug = augment(mesh, category=category, compile=True)
-        compiled = compile_all(aug)
-        methods = {"slipdiff": [v.figures for v in aug.variants], "uniform": [], "axis": [], "arap": []}
-        data = arap_precompute(mesh, compiled[0], 60)
-        for c in compiled:
-            methods["uniform"].append(quality(mesh, aug.regions, aug.groups, c, uniform_scaling(mesh, c, aug.frame)))
-            methods["axis"].append(quality(mesh, aug.regions, aug.groups, c, axis_scaling(mesh, c, aug.frame)))
-            d = arap_precompute(mesh, c, 60) if c.constraints.key() != compiled[0].constraints.key() else data
-            methods["arap"].append(quality(mesh, aug.regions, aug.groups, c, torch.from_numpy(arap_solve(d, c.targets, mesh))))
-        row = {"object": name, "variants": len(compiled), "converged": sum(v.converged for v in aug.variants)}
-        for method, figs in methods.items():
-            row[method] = {"handle_error_max": max(f["handle_error"] for f in figs),
-                           "slippage_residual_max": max(f["slippage_residual"] for f in figs),
-                           "preserved_error_max": max(f["preserved_error"] for f in figs),
-                           "variants_with_inverted_faces": sum(f["inverted_faces"] > 0 for f in figs),
-                           "variants_meeting_1pct": sum(f["slippage_residual"] <= 0.01 and f["preserved_error"] <= 0.01
-                                                        and f["inverted_faces"] == 0 for f in figs)}
+        row = quality_row(name, mesh, category)
         rows.append(row)
         print(json.dumps(row), flush=True)
     return rows
+
+
+def quality_row(name, mesh, category):
+    """Figures over one object's preset for slipdiff and the three baselines."""
+    aug = augment(mesh, category=category, compile=True)
+    compiled = compile_all(aug)
+    methods = {"slipdiff": [v.figures for v in aug.variants], "uniform": [], "axis": [], "arap": []}
+    data = arap_precompute(mesh, compiled[0], 60)
+    for c in compiled:
+        methods["uniform"].append(quality(mesh, aug.regions, aug.groups, c, uniform_scaling(mesh, c, aug.frame)))
+        methods["axis"].append(quality(mesh, aug.regions, aug.groups, c, axis_scaling(mesh, c, aug.frame)))
+        d = arap_precompute(mesh, c, 60) if c.constraints.key() != compiled[0].constraints.key() else data
+        methods["arap"].append(quality(mesh, aug.regions, aug.groups, c, torch.from_numpy(arap_solve(d, c.targets, mesh))))
+    row = {"object": name, "variants": len(compiled), "converged": sum(v.converged for v in aug.variants)}
+    for method, figs in methods.items():
+        row[method] = {"handle_error_max": max(f["handle_error"] for f in figs),
+                       "slippage_residual_max": max(f["slippage_residual"] for f in figs),
+                       "preserved_error_max": max(f["preserved_error"] for f in figs),
+                       "variants_with_inverted_faces": sum(f["inverted_faces"] > 0 for f in figs),
+                       "variants_meeting_1pct": sum(f["slippage_residual"] <= 0.01 and f["preserved_error"] <= 0.01
+                                                    and f["inverted_faces"] == 0 for f in figs)}
+    return row
 
 
 if __name__ == "__main__":

@@ -37,6 +37,8 @@ def _parser() -> argparse.ArgumentParser:
     i.add_argument("--png", metavar="PATH", help="write a picture of the regions coloured by kind")
     i.add_argument("--max-faces", type=int, default=200_000, help="decimate larger meshes to this many faces")
     i.add_argument("--max-edge", type=float, help="split edges longer than this (unit-box length, e.g. 0.03)")
+    i.add_argument("--remesh", type=float, metavar="EDGE", help="remesh isotropically to this edge length (unit box, "
+                   "e.g. 0.025): for CAD exports whose sliver triangles fold under edits")
     i.set_defaults(run=_inspect)
 
     a = sub.add_parser("augment", help="make slippage-preserving shape variants of a mesh")
@@ -51,6 +53,8 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--seed", type=int, default=0, help="seed for choosing edit sets (default 0)")
     a.add_argument("--iterations", type=int, default=60, help="solver iterations at most (default 60)")
     a.add_argument("--max-edge", type=float, help="split edges longer than this (unit box) before deforming")
+    a.add_argument("--remesh", type=float, metavar="EDGE", help="remesh isotropically to this edge length (unit box) "
+                   "before deforming (sliver triangles fold)")
     a.add_argument("--compile", action="store_true", help="torch.compile the solver (a one-off compile; faster from a few dozen variants)")
     a.set_defaults(run=_augment)
 
@@ -71,6 +75,8 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--units", choices=["m", "cm", "mm"], help="the length unit of --mesh (default: inferred from its size)")
     g.add_argument("--size", type=float, metavar="METRES", help="instead of --units: the largest extent of --mesh in metres "
                    "(for a file drawn without a unit)")
+    g.add_argument("--remesh", type=float, metavar="EDGE", help="remesh --mesh isotropically to this edge length (unit box, "
+                   "e.g. 0.025): for CAD exports whose sliver triangles fold under edits")
     g.add_argument("--variants", type=int, default=24, help="shape variants per object from its preset (default 24)")
     g.add_argument("--out", default="out", help="output folder (default: out); a resumed run needs the same options")
     g.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)), help="simulation processes (default: the cores)")
@@ -107,7 +113,7 @@ def _inspect(args) -> int:
     from .objects import load_object
     from .regions import detect_regions, mesh_summary
 
-    mesh = load_object(args.mesh, max_faces=args.max_faces, max_edge=args.max_edge)
+    mesh = load_object(args.mesh, max_faces=args.max_faces, max_edge=args.max_edge, remesh=args.remesh)
     regions = detect_regions(mesh)
     summary = mesh_summary(mesh, regions)
     if args.png:
@@ -134,7 +140,7 @@ def _augment(args) -> int:
     from .edits import EditSet, parse_edit
     from .objects import load_object
 
-    mesh = load_object(args.mesh, max_edge=args.max_edge)
+    mesh = load_object(args.mesh, max_edge=args.max_edge, remesh=args.remesh)
     category = args.preset or mesh.category
     edit_sets = None
     if args.edit:
@@ -193,7 +199,7 @@ def _generate(args) -> int:
         print("slipdiff: error: --mesh needs --category", file=sys.stderr)
         return 2
     sources = [Source(n) for n in (args.objects or ([] if args.mesh else None) or _builtins())]
-    sources += [Source(Path(p).stem, p, args.category, args.units, args.size) for p in args.mesh or []]
+    sources += [Source(Path(p).stem, p, args.category, args.units, args.size, args.remesh) for p in args.mesh or []]
     summary = generate(sources, args.out, variants=args.variants, seed=args.seed, workers=args.workers,
                        keep_failures=args.keep_failures)
     for name, o in summary["objects"].items():

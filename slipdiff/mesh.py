@@ -76,6 +76,7 @@ def prepare(
     target_faces: int | None = None,
     max_edge: float | None = None,
     max_hole: float = SMALL_HOLE,
+    remesh: float | None = None,
 ) -> Mesh:
     """Load `source` and make it a closed, consistently wound mesh in the unit frame.
 
@@ -86,6 +87,8 @@ def prepare(
         interior vertices for deformation.
     max_hole: holes whose perimeter is at most this share of the bbox diagonal are filled; larger
         ones only where another part of the mesh covers the cap (a can and its lid).
+    remesh: remesh isotropically to this edge length (unit frame), creases kept: for CAD exports
+        whose sliver triangles (a flat face fanned from its holes) fold under edits.
     Raises `MeshError` naming the problem when the input cannot be made a closed solid.
     """
     tm, label = _load(source)
@@ -101,6 +104,8 @@ def prepare(
     unit = trimesh.Trimesh((tm.vertices - offset) / scale, tm.faces, process=False)
     if max_edge:
         unit = _refine(unit, max_edge, repairs)
+    if remesh:
+        unit = _remesh(unit, remesh, repairs)
     return Mesh(
         vertices=torch.tensor(np.array(unit.vertices), dtype=torch.float64),
         faces=torch.tensor(np.array(unit.faces), dtype=torch.int64),
@@ -353,3 +358,24 @@ def _refine(tm: trimesh.Trimesh, max_edge: float, repairs: list[str]) -> trimesh
     if len(refined.vertices) > before:
         repairs.append(f"split long edges: {before} -> {len(refined.vertices)} vertices")
     return refined
+
+
+def remesh(tm: trimesh.Trimesh, edge: float) -> trimesh.Trimesh:
+    """Isotropic remeshing (Botsch and Kobbelt, gpytoolbox) to `edge`, keeping creases sharper than
+    30 degrees; the vertices stay on the input surface, the triangles come out near equilateral."""
+    import gpytoolbox
+
+    if not edge > 0:
+        raise MeshError(f"remesh edge length must be > 0, got {edge}")
+    v, f = gpytoolbox.remesh_botsch(np.array(tm.vertices, dtype=np.float64, order="C"), np.array(tm.faces, dtype=np.int32, order="C"),
+                                    i=10, h=float(edge), project=True, detect_feature_edges=True, feature_dihedral_threshold=30.0)
+    out = trimesh.Trimesh(v, f.astype(np.int64), process=False)
+    if not out.is_watertight:
+        raise MeshError(f"remeshing to edge length {edge:g} opened the surface; try a smaller edge length")
+    return out
+
+
+def _remesh(tm: trimesh.Trimesh, edge: float, repairs: list[str]) -> trimesh.Trimesh:
+    out = remesh(tm, edge)
+    repairs.append(f"remeshed isotropically: {len(tm.vertices)} -> {len(out.vertices)} vertices")
+    return out

@@ -15,9 +15,10 @@ from typing import Callable
 import manifold3d as mf
 import numpy as np
 import torch
+import trimesh
 
 from .errors import SlipdiffError
-from .mesh import Mesh, prepare
+from .mesh import Mesh, prepare, remesh
 
 CATEGORIES = ("gear", "fastener", "bracket", "container")
 MM = 1e-3
@@ -29,7 +30,7 @@ class Builtin:
     category: str
     build: Callable[[], tuple[mf.Manifold, Callable[[np.ndarray], dict[str, np.ndarray]]]]
     description: str
-    remesh: float | None = None  # m: isotropic remeshing to this edge length (flat faces with holes)
+    remesh: float | None = None  # m: isotropic remeshing to this edge length (flat faces fanned from holes)
 
 
 def _near(x: np.ndarray, value: float, tol: float = 0.05 * MM) -> np.ndarray:
@@ -217,28 +218,12 @@ def _generate(name: str) -> Mesh:
     spec = BUILTINS[name]
     solid, labels = spec.build()
     out = solid.to_mesh64()
-    vertices, faces = np.asarray(out.vert_properties)[:, :3], np.asarray(out.tri_verts, np.int64)
-    if spec.remesh:
-        vertices, faces = _remesh(vertices, faces, spec.remesh)
-    mesh = prepare((vertices, faces), name=name)
+    surface = trimesh.Trimesh(np.asarray(out.vert_properties)[:, :3], np.asarray(out.tri_verts, np.int64), process=False)
+    mesh = prepare(remesh(surface, spec.remesh) if spec.remesh else surface, name=name)
     mesh.units, mesh.category = "m", spec.category
     points = mesh.to_input_units(mesh.vertices).numpy()
     mesh.labels = {k: torch.from_numpy(v.astype(np.int64)) for k, v in labels(points).items()}
     return mesh
-
-
-def _remesh(vertices: np.ndarray, faces: np.ndarray, edge: float) -> tuple[np.ndarray, np.ndarray]:
-    """Isotropic remeshing (Botsch and Kobbelt, gpytoolbox) keeping creases sharper than 30 degrees.
-
-    A flat face with holes comes out of manifold3d as slivers fanned from the holes to the corners
-    (aspect ratios in the thousands), which any hole edit folds; remeshed, every triangle is near
-    equilateral and the vertices stay on the original surface.
-    """
-    import gpytoolbox
-
-    v, f = gpytoolbox.remesh_botsch(np.array(vertices, dtype=np.float64, order="C"), np.array(faces, dtype=np.int32, order="C"),
-                                    i=10, h=edge, project=True, detect_feature_edges=True, feature_dihedral_threshold=30.0)
-    return v, f.astype(np.int64)
 
 
 def load_object(source, **prepare_options) -> Mesh:

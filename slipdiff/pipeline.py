@@ -69,6 +69,7 @@ class Source:
     category: str | None = None
     units: str | None = None
     size: float | None = None
+    remesh: float | None = None  # isotropic remeshing edge length (unit box), see `prepare`
 
 
 def infer_units(extent: float, category: str | None) -> str | float:
@@ -110,7 +111,7 @@ def set_units(mesh, units: str | None = None, size: float | None = None) -> str 
 def _load(source: Source):
     if source.path is None:
         return load_object(source.name), None
-    mesh = load_object(source.path)
+    mesh = load_object(source.path, remesh=source.remesh)
     mesh.name, mesh.category = source.name, source.category
     return mesh, set_units(mesh, source.units, source.size)
 

@@ -140,3 +140,25 @@ def test_non_manifold_edges_are_named():
     extra = np.array([[f[0][0], f[0][1], len(v)]])
     with pytest.raises(MeshError, match="non-manifold"):
         prepare((np.vstack([v, [[0.5, 0.5, 0.5]]]), np.vstack([f, extra])))
+
+
+def _aspect(mesh):
+    v, f = mesh.vertices, mesh.faces
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    longest = torch.stack([(b - a).norm(dim=1), (c - b).norm(dim=1), (a - c).norm(dim=1)], 1).max(1).values
+    return longest ** 2 / torch.linalg.cross(b - a, c - a).norm(dim=1)  # 1.15 for an equilateral triangle
+
+
+def test_remesh_turns_cad_slivers_into_even_triangles_on_the_same_surface(shared_meshes):
+    path = shared_meshes / "bracket_anchor.off"
+    plain = prepare(path, max_edge=0.05)
+    even = prepare(path, max_edge=0.05, remesh=0.025)
+    assert float(_aspect(plain).quantile(0.99)) > 50 and float(_aspect(even).quantile(0.99)) < 5
+    assert even.to_trimesh().is_watertight and any("remeshed" in r for r in even.repairs)
+    assert even.to_trimesh().volume == pytest.approx(plain.to_trimesh().volume, rel=0.005)
+    import igl
+
+    squared, _, _ = igl.point_mesh_squared_distance(even.vertices.numpy(), plain.vertices.numpy(), plain.faces.numpy())
+    assert np.sqrt(squared.max()) < 1e-3  # on the input surface (unit box)
+    with pytest.raises(MeshError, match="must be > 0"):
+        prepare(path, remesh=-1.0)
