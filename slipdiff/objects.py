@@ -41,6 +41,9 @@ def _radius(p: np.ndarray, centre=(0.0, 0.0), axes=(0, 1)) -> np.ndarray:
     return np.hypot(p[:, axes[0]] - centre[0], p[:, axes[1]] - centre[1])
 
 
+ROOT_BAND = 1.0 * MM
+
+
 def _spur_gear(teeth: int = 18, module: float = 3 * MM, width: float = 15 * MM, bore: float = 6 * MM):
     """Spur gear with involute teeth (20 degree pressure angle) and a central bore."""
     rp = module * teeth / 2
@@ -59,9 +62,10 @@ def _spur_gear(teeth: int = 18, module: float = 3 * MM, width: float = 15 * MM, 
     solid = (body - mf.Manifold.cylinder(3 * width, bore, circular_segments=48).translate([0, 0, -width])).refine_to_length(2.5 * MM)
 
     def labels(p):
+        # the teeth start a band above the root circle, so that no edge across the root land joins two
         r = _radius(p)
-        return {"bore": np.flatnonzero(_near(r, bore, 0.2 * MM)), "teeth": np.flatnonzero(r > rf + 0.2 * MM),
-                "body": np.flatnonzero((r <= rf + 0.2 * MM) & ~_near(r, bore, 0.2 * MM))}
+        return {"bore": np.flatnonzero(_near(r, bore, 0.2 * MM)), "teeth": np.flatnonzero(r > rf + ROOT_BAND),
+                "body": np.flatnonzero((r <= rf + ROOT_BAND) & ~_near(r, bore, 0.2 * MM))}
 
     return solid, labels
 
@@ -193,7 +197,7 @@ def _plate(radius: float = 70 * MM, foot: float = 51 * MM, height: float = 30 * 
 
 
 BUILTINS = {b.name: b for b in (
-    Builtin("spur_gear", "gear", _spur_gear, "spur gear, 18 involute teeth, module 3 mm, 15 mm wide, 12 mm bore"),
+    Builtin("spur_gear", "gear", _spur_gear, "spur gear, 18 involute teeth, module 3 mm, 15 mm wide, 12 mm bore", remesh=1.0 * MM),
     Builtin("hex_screw", "fastener", _hex_screw, "M12 x 50 hex-head screw with a helical thread"),
     Builtin("hex_nut", "fastener", _hex_nut, "M16 hex nut, 24 mm across flats"),
     Builtin("l_bracket", "bracket", _l_bracket, "L-bracket 80 x 60 x 60 mm, 5 mm plate, four 8 mm holes", remesh=2 * MM),
