@@ -42,8 +42,9 @@ class Radial:
     which keeps widths: an inner wall given shift_of='wall' keeps the wall thickness, a plate's rim keeps
     its lip. A disc around the axis (a plate's well) scales instead so that its edge moves that much,
     which keeps the side between a shifted rim and the disc's edge as it was.
-    keep_radius: scale about that group's radius instead of the axis (r' = r_k + scale (r - r_k)), so
-    a gear body widens while its bore keeps its size.
+    keep_radius: scale about that group's radius instead of the axis (r' = r_k + scale (r - r_k), and
+    r' = r inside it), so a gear body widens while its bore keeps its size, and a screw head narrows
+    while its underside stays clear of the shank.
     """
 
     region: str
@@ -422,7 +423,8 @@ def _apply(edit, region, group, groups, frame, x: torch.Tensor, rest: torch.Tens
                 return x + shift * r / r.max() * unit
             # else (a wall, a plate's rim around the axis) every vertex moves outward, keeping widths
             return x + shift * unit
-        return c + along + (r_keep + edit.scale * (radial.norm(dim=1, keepdim=True) - r_keep)) * unit
+        r = radial.norm(dim=1, keepdim=True)
+        return c + along + (r + (edit.scale - 1) * (r - r_keep).clamp_min(0)) * unit
     # Bulge: Gaussian of the normalised axial position within the region
     z = d @ axis
     t = (z - z.min()) / (z.max() - z.min()).clamp_min(1e-12)

@@ -31,7 +31,8 @@ class Mesh:
     vertices: (N, 3) float64, unit frame.  faces: (F, 3) int64, outward winding.
     scale, offset: ``p_input = p_unit * scale + offset``.  units: the input's length unit when known
     ("m" for built-in objects), metres per input unit (a number) for a file without a unit, else None.  labels: semantic region name -> vertex ids, for objects
-    whose generator knows them.  repairs: what `prepare` changed, in words.
+    whose generator knows them.  freeform: labels whose surface is no plane, cylinder or sphere
+    (a helical thread), so region detection fits no primitive there.  repairs: what `prepare` changed, in words.
     """
 
     vertices: torch.Tensor
@@ -42,6 +43,7 @@ class Mesh:
     name: str = "mesh"
     category: str | None = None
     labels: dict[str, torch.Tensor] = field(default_factory=dict)
+    freeform: tuple[str, ...] = ()
     repairs: list[str] = field(default_factory=list)
 
     @property

@@ -31,6 +31,7 @@ class Builtin:
     build: Callable[[], tuple[mf.Manifold, Callable[[np.ndarray], dict[str, np.ndarray]]]]
     description: str
     remesh: float | None = None  # m: isotropic remeshing to this edge length (flat faces fanned from holes)
+    freeform: tuple[str, ...] = ()  # labels with no primitive surface: a helicoid's flanks are no cylinders or spheres
 
 
 def _near(x: np.ndarray, value: float, tol: float = 0.05 * MM) -> np.ndarray:
@@ -198,7 +199,8 @@ def _plate(radius: float = 70 * MM, foot: float = 51 * MM, height: float = 30 * 
 
 BUILTINS = {b.name: b for b in (
     Builtin("spur_gear", "gear", _spur_gear, "spur gear, 18 involute teeth, module 3 mm, 15 mm wide, 12 mm bore", remesh=1.0 * MM),
-    Builtin("hex_screw", "fastener", _hex_screw, "M12 x 50 hex-head screw with a helical thread"),
+    Builtin("hex_screw", "fastener", _hex_screw, "M12 x 50 hex-head screw with a helical thread",
+            freeform=("thread",)),
     Builtin("hex_nut", "fastener", _hex_nut, "M16 hex nut, 24 mm across flats"),
     Builtin("l_bracket", "bracket", _l_bracket, "L-bracket 80 x 60 x 60 mm, 5 mm plate, four 8 mm holes", remesh=2 * MM),
     Builtin("mug", "container", _mug, "mug, 72 mm diameter, 95 mm tall, 4 mm wall, with handle"),
@@ -227,6 +229,7 @@ def _generate(name: str) -> Mesh:
     mesh.units, mesh.category = "m", spec.category
     points = mesh.to_input_units(mesh.vertices).numpy()
     mesh.labels = {k: torch.from_numpy(v.astype(np.int64)) for k, v in labels(points).items()}
+    mesh.freeform = spec.freeform
     return mesh
 
 

@@ -83,7 +83,8 @@ def _gear(names):
 def _screw(names):
     sets = []
     for s in (0.85, 0.9, 0.95, 1.05, 1.1, 1.2):
-        sets.append(EditSet(f"head x{s}", (Radial("head", s), Preserve("thread"), Preserve("shank"))))
+        # about the shank's radius, so the head's underside narrows without reaching into the shank
+        sets.append(EditSet(f"head x{s}", (Radial("head", s, keep_radius="shank"), Preserve("thread"), Preserve("shank"))))
     for s in (0.85, 0.9, 0.95, 1.05, 1.1, 1.15):
         sets.append(EditSet(f"thread and shank x{s}", (Radial("thread+shank", s), Preserve("head"))))
     for s in (0.85, 0.9, 0.95, 1.05, 1.1, 1.15):

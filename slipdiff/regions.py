@@ -6,7 +6,9 @@ a plane, a cylinder and a sphere are each grown across smooth edges (dihedral an
 and its normal agrees with the primitive's normal there, refitting as the patch grows. The primitive
 that covers the largest area wins (a cylinder must beat the plane clearly, since a narrow strip of a
 cylinder is also nearly flat); its faces leave the pool, and the next seed (the largest face left)
-starts. Faces no primitive explains are grouped into connected `other` regions.
+starts. Faces no primitive explains are grouped into connected `other` regions, and so are the faces
+of labels the mesh declares free-form (a thread: small patches of a helicoid pass for cylinders and
+spheres, and a radial edit of the thread would then seem to break them).
 
 These are exactly the surfaces whose rigid slippable motions the deformation must keep (Gelfand &
 Guibas 2004): a plane slips in 3 directions, a cylinder in 2, a sphere in 3.
@@ -81,7 +83,8 @@ def detect_regions(
     """
     surf = _surface(mesh, sharp_deg)
     total = surf.areas.sum()
-    free = np.ones(len(surf.faces), dtype=bool)
+    freeform = _freeform_faces(mesh)
+    free = ~freeform
     cos_tol = np.cos(np.radians(normal_deg))
     found: list[Region] = []
     order = np.argsort(-surf.areas, kind="stable")
@@ -98,8 +101,16 @@ def detect_regions(
         free[faces] = False
         found.append(_region(mesh, surf, kind, faces, _fit(surf, faces, kind, newton_iters=100) or fit))
     found.sort(key=lambda r: -r.area)
-    found += _leftovers(mesh, surf, free)
+    found += _leftovers(mesh, surf, free | freeform)
     return found
+
+
+def _freeform_faces(mesh: Mesh) -> np.ndarray:
+    """Faces whose three vertices all carry a label the mesh declares free-form."""
+    inside = np.zeros(mesh.num_vertices, dtype=bool)
+    for name in mesh.freeform:
+        inside[mesh.labels[name].numpy()] = True
+    return inside[mesh.faces.numpy()].all(axis=1)
 
 
 def _surface(mesh: Mesh, sharp_deg: float) -> _Surface:

@@ -203,3 +203,25 @@ def test_slippage_residual_counts_what_the_deformation_added(mug):
     z = (bent @ wall.fit.axis)
     bent[:, 0] += 0.3 * (z - z.mean()) ** 2  # the wall curves: no longer a cylinder
     assert slippage_residual(mesh, regions, compiled, bent) > 0.01
+
+
+def test_a_smaller_screw_head_narrows_about_the_shank_without_folding():
+    ctx = edit_context("hex_screw")
+    mesh, regions, groups, frame = ctx
+    head = next(e for e in preset("fastener", set(groups)) if e.name == "head x0.85")
+    aug = augment(mesh, [head], regions=regions)
+    figures = aug.variants[0].figures
+    assert figures["inverted_faces"] == 0 and figures["slippage_residual"] < 0.01
+    c = compile_edits(*ctx, head)
+    on_head = torch.isin(c.constraints.handles, mesh.labels["head"])
+
+    def radius(p):
+        d = p - frame.origin
+        return (d - (d @ frame.axis)[:, None] * frame.axis).norm(dim=1)
+
+    before, after = radius(mesh.vertices[c.constraints.handles[on_head]]), radius(c.targets[on_head])
+    shank = groups["shank"][0].fit.radius
+    outside = before > shank
+    # scaled about the shank's radius (inside it, on the top face, nothing moves): no vertex crosses it
+    assert torch.allclose(after[outside], shank + 0.85 * (before[outside] - shank), atol=1e-9)
+    assert torch.allclose(after[~outside], before[~outside], atol=1e-9)

@@ -111,3 +111,13 @@ def test_bracket_holes_are_inward_cylinders():
     holes = [r for r in detect_regions(mesh) if r.kind == "cylinder" and r.inward]
     assert len(holes) == 4
     assert all(h.fit.radius * mesh.scale * 1000 == pytest.approx(4.0, rel=0.005) and h.name == "holes" for h in holes)
+
+
+def test_a_free_form_label_gets_no_primitives():
+    """The screw's thread is a helicoid: small patches of it would pass for cylinders and spheres."""
+    screw = load_builtin("hex_screw")
+    regions = detect_regions(screw)
+    on_thread = [r for r in regions if r.name == "thread"]
+    assert on_thread and all(r.kind in ("other", "plane") for r in on_thread)
+    screw.freeform = ()
+    assert sum(r.kind in ("cylinder", "sphere") and r.name == "thread" for r in detect_regions(screw)) > 10
