@@ -32,11 +32,13 @@ import torch
 from .errors import SlipdiffError
 
 MAX_RHS = 128  # cholespy solves at most this many right-hand sides at once
+ANDERSON_DEPTH = 5  # iterates the acceleration mixes
 
 
 @dataclass
 class SlipRegion:
-    """A region the local step keeps of its kind: 'plane', 'cylinder', 'sphere' or 'rigid'."""
+    """A region the local step keeps of its kind: 'plane', 'cylinder', 'sphere', 'rigid', or 'support'
+    (a plane that stays where it is, its points free to slide in it: what the object stands on)."""
 
     kind: str
     vertices: torch.Tensor  # (n,) vertex ids
@@ -195,11 +197,16 @@ class SlippageSolver:
         eye = torch.eye(3, dtype=self.dtype, device=self.device)[None]
         return (pts - _PROJECT[region.kind](pts, eye, rest))[0]
 
-    def solve(self, targets: torch.Tensor, *, iterations: int = 50, tol: float = 1e-3) -> DeformResult:
+    def solve(self, targets: torch.Tensor, *, iterations: int = 50, tol: float = 1e-3,
+              accelerate: bool = True) -> DeformResult:
         """Deform to handle targets (B, H, 3) (unit frame); returns positions and local frames.
 
         A variant has converged when an iteration moves no vertex by more than `tol` times the
-        largest displacement of any vertex from rest (and 1e-7 absolute).
+        largest displacement of any vertex from rest (and 1e-7 absolute). accelerate: Anderson
+        acceleration of the local/global iteration (Peng et al. 2018): the next iterate mixes the
+        last ANDERSON_DEPTH ones so that their fixed-point residuals cancel, which removes the slow
+        creep of parts held by few handles; a step that makes the residual grow restarts it.
+        Off, every iteration is one plain local/global step (what libigl's ARAP does).
         """
         targets = targets.to(self.device, self.dtype)
         if targets.ndim == 2:
@@ -219,6 +226,7 @@ class SlippageSolver:
         residual = torch.zeros(B, dtype=self.dtype)
         turns = None
         spread = self.spread[:, None]
+        mixer = _Anderson(ANDERSON_DEPTH) if accelerate else None
         for it in range(iterations):
             # warm-started: one rotation step per iteration after the first
             q, R, columns, b0 = self._local(self._covariance(x), q, spread, self.spoke, 1 if it else 3,
@@ -234,7 +242,7 @@ class SlippageSolver:
                 x_new = self._global(b, None, t, self.factor, self.coupling)
             step = (x_new - x).detach().abs().amax(dim=(0, 2)).cpu()  # largest coordinate move
             reach = (x_new - self.rest[:, None]).detach().abs().amax(dim=(0, 2)).cpu()
-            x = x_new
+            x = mixer.next(x, x_new) if mixer is not None else x_new
             newly = (step < tol * reach + 1e-7) & (done_at == iterations)
             done_at[newly] = it + 1
             residual = step
@@ -288,6 +296,53 @@ class SlippageSolver:
         return total, turns
 
 
+class _Anderson:
+    """Anderson acceleration (type II) of a fixed-point iteration x <- G(x), per variant.
+
+    With the residuals f = G(x) - x of the last `depth` iterates, the next iterate is G(x_k) - dG gamma,
+    gamma minimising |f_k - dF gamma| (dF, dG: differences of successive f and G). Safeguarded: where a
+    mixed iterate's residual is larger than the last one's, that variant drops its history and goes
+    back to the plain step from the last iterate, which is taken without a check. Torch throughout,
+    so gradients flow through the mixing.
+    """
+
+    def __init__(self, depth: int):
+        self.depth = depth
+        self.dF: list[torch.Tensor] = []
+        self.dG: list[torch.Tensor] = []
+        self.live: list[torch.Tensor] = []  # (B,) bool per history pair
+        self.f = self.g = self.norm = self.plain = None
+
+    def next(self, x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        f = g - x  # (N, B, 3)
+        norm = f.detach().pow(2).sum(dim=(0, 2))
+        if self.f is None:
+            self.f, self.g, self.norm, self.plain = f, g, norm, torch.zeros_like(norm, dtype=torch.bool)
+            return g
+        worse = (norm > self.norm) & ~self.plain
+        self.dF.append(f - self.f)
+        self.dG.append(g - self.g)
+        self.live.append(~worse)
+        self.live = [live & ~worse for live in self.live]
+        if len(self.dF) > self.depth:
+            self.dF, self.dG, self.live = self.dF[1:], self.dG[1:], self.live[1:]
+        live = torch.stack(self.live).to(f.dtype)  # (m, B)
+        dF = torch.stack(self.dF) * live[:, None, :, None]
+        dG = torch.stack(self.dG) * live[:, None, :, None]
+        gram = torch.einsum("inbk,jnbk->bij", dF, dF)
+        scale = gram.diagonal(dim1=1, dim2=2).amax(dim=-1).clamp_min(1e-300)
+        gram = gram + torch.diag_embed(1e-8 * scale[:, None] + (1 - live.T) * scale[:, None])
+        gamma = torch.linalg.solve(gram, torch.einsum("inbk,nbk->bi", dF, f))  # (B, m)
+        mixed = g - torch.einsum("inbk,bi->nbk", dG, gamma)
+        back = worse[None, :, None]
+        keep = ~worse
+        self.f = torch.where(keep[None, :, None], f, self.f)
+        self.g = torch.where(keep[None, :, None], g, self.g)
+        self.norm = torch.where(keep, norm, self.norm)
+        self.plain = worse
+        return torch.where(back, self.g, mixed)
+
+
 def _sparse(m: sp.spmatrix, dtype, device) -> torch.Tensor:
     m = m.tocsr()
     with warnings.catch_warnings():  # torch flags CSR tensors as beta on every construction
@@ -302,7 +357,7 @@ def _csr(m, dtype, device) -> torch.Tensor:
 
 def _rest_frame(rest, region: SlipRegion, dtype, device) -> dict:
     pts = rest[region.vertices.to(device)]
-    out = {"centred": pts - pts.mean(dim=0)}
+    out = {"centred": pts - pts.mean(dim=0), "mean": pts.mean(dim=0)}
     if region.direction is not None:
         a = region.direction.to(device, dtype)
         out["direction"] = a
@@ -319,6 +374,11 @@ def _project_plane(pts, turn, rest):
     n = n / n.norm(dim=-1, keepdim=True)
     h = (pts * n[:, None]).sum(-1)
     return pts - (h - h.mean(dim=1, keepdim=True))[..., None] * n[:, None]
+
+
+def _project_support(pts, turn, rest):
+    n = rest["direction"]
+    return pts - ((pts - rest["mean"]) @ n)[..., None] * n
 
 
 def _project_cylinder(pts, turn, rest):
@@ -353,7 +413,8 @@ def _project_rigid(pts, turn, rest):
     return pts.mean(dim=1, keepdim=True) + torch.einsum("bij,nj->bni", turn, rest["centred"])
 
 
-_PROJECT = {"plane": _project_plane, "cylinder": _project_cylinder, "sphere": _project_sphere, "rigid": _project_rigid}
+_PROJECT = {"plane": _project_plane, "cylinder": _project_cylinder, "sphere": _project_sphere, "rigid": _project_rigid,
+            "support": _project_support}
 
 
 def _quat_to_matrix(q: torch.Tensor) -> torch.Tensor:

@@ -27,6 +27,7 @@ from .regions import Region
 
 
 MARGIN_RINGS = 1  # free vertices between a preserved feature and the handles of an edit around it
+TEETH_FROM = 0.15  # on a gear without labels, teeth start this share of the tooth height above the root circle
 DISK_HOLE = 0.25  # a piece around the axis whose innermost vertex is nearer than this share of its outermost is a disc
 
 
@@ -55,10 +56,15 @@ class Radial:
 
 @dataclass(frozen=True)
 class Height:
-    """Stretch a region along the object's axis from its support end (h' = scale * h)."""
+    """Stretch a region along the object's axis from its support end (h' = scale * h).
+
+    keep_height: stretch from that group's highest point instead (h' = h_k + scale (h - h_k), and
+    h' = h below it), so a bracket's flange grows while the base plate it stands on stays as it is.
+    """
 
     region: str
     scale: float
+    keep_height: str | None = None
 
 
 @dataclass(frozen=True)
@@ -286,9 +292,17 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
         if bool(handles_mask[r.vertices].all()):
             continue
         direction = r.fit.axis if isinstance(r.fit, CylinderFit) else r.fit.normal if isinstance(r.fit, PlaneFit) else None
-        slip.append(SlipRegion(r.kind, r.vertices, direction))
+        slip.append(SlipRegion("support" if _supports(r, frame) else r.kind, r.vertices, direction))
     slip += [SlipRegion("rigid", piece) for piece in rigid_pieces if not bool(carried[piece].all())]
     return Compiled(edit_set, Constraints(handles, slip), targets[handles], dict(rigid))
+
+
+def _supports(region: Region, frame: ObjectFrame) -> bool:
+    """A plane the object stands on: facing down the axis at its support end. The solver keeps it in
+    place (its points slide in it), so no variant lifts off or tilts on the table."""
+    if not isinstance(region.fit, PlaneFit) or float(region.fit.normal @ frame.axis) > -0.99:
+        return False
+    return abs(float((region.fit.point - frame.origin) @ frame.axis)) < 1e-3
 
 
 def _group(groups, name, edit) -> list[Region]:
@@ -397,7 +411,12 @@ def _apply(edit, region, group, groups, frame, x: torch.Tensor, rest: torch.Tens
     """Map the current targets x (n, 3) of one region of the group by `edit`."""
     a, origin = frame.axis.to(x), frame.origin.to(x)
     if isinstance(edit, Height):
-        return x + (edit.scale - 1) * ((x - origin) @ a)[:, None] * a
+        h = (x - origin) @ a
+        h_keep = 0.0
+        if edit.keep_height:
+            group_ids = torch.unique(torch.cat([r.vertices for r in _group(groups, edit.keep_height, edit)]))
+            h_keep = float(((rest[group_ids] - origin) @ a).max())
+        return x + (edit.scale - 1) * (h - h_keep).clamp_min(0)[:, None] * a
     if isinstance(edit, Offset):
         return x + edit.distance * frame.height * a
     if isinstance(edit, Stretch):
@@ -468,7 +487,8 @@ def _container_roles(mesh, regions):
     wall = outer[0]
     a = wall.fit.axis
     groups = {"wall": [wall]}
-    inner = [r for r in cyl if r.inward and abs(float(r.fit.axis @ a)) > 0.99]
+    # the inside of a cup spans most of its height; a closed can's recessed lid or base does not
+    inner = [r for r in cyl if r.inward and abs(float(r.fit.axis @ a)) > 0.99 and r.fit.height > 0.5 * wall.fit.height]
     if inner:
         groups["inner_wall"] = [inner[0]]
     ends = _perpendicular_planes(planes, a)
@@ -485,14 +505,49 @@ def _container_roles(mesh, regions):
 
 
 def _gear_roles(mesh, regions):
+    """Bore, body and teeth, the way a built-in gear labels them: the teeth are what lies more than
+    TEETH_FROM of the tooth height above the root circle, so each tooth is a piece of its own and
+    moves as one in a 'teeth kept' edit; the rest is the body. The root circle is the least radius of
+    the outer boundary of the gear's largest face."""
     cyl, planes = _axis_rules(mesh, regions)
     bores = [r for r in cyl if r.inward]
-    if not bores:
+    faces = _perpendicular_planes(planes, bores[0].fit.axis)[:2] if bores else []
+    if not faces:
         return {}
     bore = bores[0]
-    body = _perpendicular_planes(planes, bore.fit.axis)[:2]
-    teeth = [r for r in regions if r is not bore and all(r is not b for b in body)]
-    return {"bore": [bore], "body": body, "teeth": teeth}
+    d = mesh.vertices - bore.fit.center
+    r = (d - (d @ bore.fit.axis)[:, None] * bore.fit.axis).norm(dim=1)
+    outline = _outer_boundary(mesh, faces[0], r)
+    root, tip = float(r[outline].min()), float(r.max())
+    teeth = r > root + TEETH_FROM * (tip - root)
+    body = ~teeth
+    body[bore.vertices] = False
+    return {"bore": [bore], "body": [_vertex_region(mesh, body)], "teeth": [_vertex_region(mesh, teeth)]}
+
+
+def _outer_boundary(mesh: Mesh, region: Region, r: torch.Tensor) -> torch.Tensor:
+    """Vertex ids of the boundary loop of a planar region that reaches farthest from the axis (radii r)."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    f = mesh.faces[region.faces]
+    edges = torch.sort(torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), dim=1).values
+    unique, count = torch.unique(edges, dim=0, return_counts=True)
+    boundary = unique[count == 1].numpy()
+    n = mesh.num_vertices
+    _, label = connected_components(sp.coo_matrix((np.ones(len(boundary)), (boundary[:, 0], boundary[:, 1])), shape=(n, n)),
+                                    directed=False)
+    ids = np.unique(boundary)
+    far = ids[int(np.argmax(r[ids].numpy()))]
+    return torch.from_numpy(ids[label[ids] == label[far]])
+
+
+def _vertex_region(mesh: Mesh, inside: torch.Tensor) -> Region:
+    """An `other` region made of the vertices in the mask `inside` (and the faces among them)."""
+    faces = torch.nonzero(inside[mesh.faces].all(dim=1)).squeeze(1)
+    t = mesh.vertices[mesh.faces[faces]]
+    area = float(torch.linalg.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0], dim=1).norm(dim=1).sum() / 2)
+    return Region("other", faces, torch.nonzero(inside).squeeze(1), None, 0.0, area)
 
 
 def _fastener_roles(mesh, regions):

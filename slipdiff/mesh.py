@@ -363,15 +363,17 @@ def _refine(tm: trimesh.Trimesh, max_edge: float, repairs: list[str]) -> trimesh
 
 
 def remesh(tm: trimesh.Trimesh, edge: float) -> trimesh.Trimesh:
-    """Isotropic remeshing (Botsch and Kobbelt, gpytoolbox) to `edge`, keeping creases sharper than
-    30 degrees; the vertices stay on the input surface, the triangles come out near equilateral."""
-    import gpytoolbox
+    """Isotropic remeshing (MeshLab's explicit remeshing, pymeshlab) to `edge`, keeping creases sharper
+    than 30 degrees; the vertices stay on the input surface, the triangles come out near equilateral."""
+    import pymeshlab
 
     if not edge > 0:
         raise MeshError(f"remesh edge length must be > 0, got {edge}")
-    v, f = gpytoolbox.remesh_botsch(np.array(tm.vertices, dtype=np.float64, order="C"), np.array(tm.faces, dtype=np.int32, order="C"),
-                                    i=10, h=float(edge), project=True, detect_feature_edges=True, feature_dihedral_threshold=30.0)
-    out = trimesh.Trimesh(v, f.astype(np.int64), process=False)
+    meshes = pymeshlab.MeshSet()
+    meshes.add_mesh(pymeshlab.Mesh(np.asarray(tm.vertices, dtype=np.float64), np.asarray(tm.faces, dtype=np.int32)))
+    meshes.meshing_isotropic_explicit_remeshing(iterations=10, targetlen=pymeshlab.PureValue(float(edge)), featuredeg=30.0)
+    m = meshes.current_mesh()
+    out = trimesh.Trimesh(m.vertex_matrix(), m.face_matrix().astype(np.int64), process=False)
     if not out.is_watertight:
         raise MeshError(f"remeshing to edge length {edge:g} opened the surface; try a smaller edge length")
     return out

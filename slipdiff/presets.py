@@ -39,9 +39,23 @@ def _cup(names):
     for a in (-0.05, 0.04, 0.07, 0.1):
         sets.append(EditSet(f"bulge {a:+}", (Bulge("wall", a), Bulge("inner_wall", a, reference="wall")) + keep))
     depth = ("inner_bottom",) if "inner_bottom" in names else ()
+    # the outside stays as it is (else the inner bottom would carry the whole cup with it)
+    outside = tuple(Preserve(name, "fixed") for name in ("wall", "bottom") if name in names)
     for d in (-0.04, -0.02, 0.02, 0.04):
         edits = (Offset("inner_bottom", d),) if depth else (Height("inner_wall", 1 - d),)
-        sets.append(EditSet(f"depth {-d:+} of height", edits + keep))
+        sets.append(EditSet(f"depth {-d:+} of height", edits + outside + keep))
+    return sets
+
+
+def _can(names):
+    """A closed container (a can, a bottle): radius, height, both, and bulges of its wall."""
+    ends = "".join(f"+{name}" for name in ("rim", "bottom") if name in names)  # the lid and base scale with the wall
+    top = "+rim" if "rim" in names else ""
+    sets = [EditSet(f"radius x{s}", (Radial("wall" + ends, s),)) for s in (0.85, 0.9, 0.95, 1.05, 1.1, 1.15)]
+    sets += [EditSet(f"height x{h}", (Height("wall" + top, h),)) for h in (0.8, 0.9, 0.95, 1.05, 1.1, 1.2)]
+    for r, h in ((0.9, 1.15), (1.1, 0.85), (1.12, 1.12), (0.88, 0.88), (0.95, 1.1), (1.05, 0.9)):
+        sets.append(EditSet(f"radius x{r} height x{h}", (Radial("wall" + ends, r), Height("wall" + top, h))))
+    sets += [EditSet(f"bulge {a:+}", (Bulge("wall", a),)) for a in (-0.05, -0.03, 0.03, 0.05, 0.07, 0.1)]
     return sets
 
 
@@ -114,12 +128,14 @@ def _bracket(names):
         sets.append(EditSet(f"holes x{s}, base kept", (Radial("holes", s),)))
     for h in (0.8, 0.85, 0.9, 0.95, 1.05, 1.1, 1.2, 1.3):
         region = "flange" if "flange" in names else "base"
-        sets.append(EditSet(f"{region} taller x{h}, holes kept", (Height(region, h), Preserve("holes"))))
+        # a flange grows above the base plate, which stays as it is
+        keep = "base" if region == "flange" else None
+        sets.append(EditSet(f"{region} taller x{h}, holes kept", (Height(region, h, keep_height=keep), Preserve("holes"))))
     return sets
 
 
 _FAMILIES = {
-    "container": [({"wall", "inner_wall"}, _cup), ({"rim", "well", "base"}, _plate)],
+    "container": [({"wall", "inner_wall"}, _cup), ({"rim", "well", "base"}, _plate), ({"wall"}, _can)],
     "gear": [({"teeth", "body", "bore"}, _gear)],
     "fastener": [({"head", "shank", "thread"}, _screw), ({"bore", "flats"}, _nut)],
     "bracket": [({"base", "holes"}, _bracket)],

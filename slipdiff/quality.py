@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .edits import Compiled, ObjectFrame, Radial, pieces
+from .edits import Bulge, Compiled, ObjectFrame, Radial, pieces
 from .fit import CylinderFit, SphereFit, fit_cylinder, fit_plane, fit_sphere
 from .mesh import Mesh
 from .regions import Region
@@ -29,7 +29,7 @@ def quality(mesh: Mesh, regions: list[Region], groups: dict, compiled: Compiled,
     h = compiled.constraints.handles
     return {
         "handle_error": float((v[h] - compiled.targets.detach()).norm(dim=1).max()),
-        "slippage_residual": slippage_residual(mesh, regions, compiled, v),
+        "slippage_residual": slippage_residual(mesh, regions, groups, compiled, v),
         "preserved_error": preserved_error(mesh, groups, compiled, v),
         "inverted_faces": inverted_faces(mesh, v),
         "self_intersections": self_intersections(mesh, v),
@@ -49,14 +49,15 @@ def _relative_rms(kind: str, pts: torch.Tensor, normals: torch.Tensor) -> float:
     return fit.rms / max(fit.radius, 1e-12)
 
 
-def slippage_residual(mesh: Mesh, regions: list[Region], compiled: Compiled, v: torch.Tensor) -> float:
-    """Largest relative RMS refit residual over the primitive regions the variant should keep, beyond
-    the region's own residual on the canonical mesh (what the deformation added: a region the detector
-    accepted at 1 % on the canonical, a plate's conical side seen as small planes, is not counted
-    against the variant; on perfect primitives the two are the same)."""
+def slippage_residual(mesh: Mesh, regions: list[Region], groups: dict, compiled: Compiled, v: torch.Tensor) -> float:
+    """Largest relative RMS refit residual over the primitive regions the variant should keep (all but
+    the bulged ones), beyond the region's own residual on the canonical mesh (what the deformation
+    added: a region the detector accepted at 1 % on the canonical, a plate's conical side seen as
+    small planes, is not counted against the variant; on perfect primitives the two are the same)."""
     normals = face_normals(mesh.faces, v)  # area-weighted: they start each cylinder refit's axis
     rest = face_normals(mesh.faces, mesh.vertices)
-    bulged = {id(r) for r in regions if r.kind != "other"} - {id(r) for r in regions if _kept(r, compiled)}
+    bulged = {id(r) for e in compiled.edit_set.edits if isinstance(e, Bulge)
+              for part in e.region.split("+") for r in groups.get(part, [])}
     worst = 0.0
     total = sum(r.area for r in regions)
     for r in regions:
@@ -65,14 +66,6 @@ def slippage_residual(mesh: Mesh, regions: list[Region], compiled: Compiled, v: 
         canonical = _relative_rms(r.kind, mesh.vertices[r.vertices], rest[r.faces])
         worst = max(worst, _relative_rms(r.kind, v[r.vertices], normals[r.faces]) - canonical)
     return worst
-
-
-def _kept(region: Region, compiled: Compiled) -> bool:
-    """Whether a primitive region is meant to stay of its kind (everything but bulged regions)."""
-    from .edits import Bulge
-
-    bulge_names = {e.region for e in compiled.edit_set.edits if isinstance(e, Bulge)}
-    return region.name not in bulge_names
 
 
 def preserved_error(mesh: Mesh, groups: dict, compiled: Compiled, v: torch.Tensor) -> float:

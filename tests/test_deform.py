@@ -80,7 +80,7 @@ def test_gradcheck_on_a_small_mesh():
     weights = torch.randn(len(rest), 3, dtype=torch.float64, generator=gen)
 
     def f(t):
-        return (solver.solve(t, iterations=3, tol=0).vertices[0] * weights).sum()
+        return (solver.solve(t, iterations=3, tol=0, accelerate=False).vertices[0] * weights).sum()
 
     assert torch.autograd.gradcheck(f, (base.clone().requires_grad_(),), eps=1e-6, atol=1e-5)
 
@@ -100,3 +100,31 @@ def test_gradient_of_an_edit_parameter_matches_finite_differences(nut):
     fd = (loss(torch.tensor(1.1 + h, dtype=torch.float64)) - loss(torch.tensor(1.1 - h, dtype=torch.float64))) / (2 * h)
     assert float(grad) == pytest.approx(float(fd), rel=1e-4)
     assert abs(float(grad)) > 1e-3
+
+
+def test_anderson_acceleration_reaches_the_same_fixed_point_sooner(nut):
+    mesh = nut[0]
+    c = _compile(nut, Radial("bore", 1.2), Preserve("flats", "fixed"))
+    solver = SlippageSolver(mesh.vertices, mesh.faces, c.constraints)
+    limit = solver.solve(c.targets, iterations=400, tol=0, accelerate=False).vertices[0]
+    plain = solver.solve(c.targets, iterations=5, tol=0, accelerate=False).vertices[0]
+    mixed = solver.solve(c.targets, iterations=5, tol=0).vertices[0]
+    assert float((mixed - limit).norm(dim=1).max()) < 0.5 * float((plain - limit).norm(dim=1).max())
+    accelerated_limit = solver.solve(c.targets, iterations=400, tol=0).vertices[0]
+    assert torch.allclose(accelerated_limit, limit, atol=1e-6)
+
+
+def test_gradcheck_through_the_accelerated_iteration():
+    ball = trimesh.creation.icosphere(subdivisions=1, radius=0.5)
+    rest = torch.tensor(ball.vertices, dtype=torch.float64)
+    faces = torch.tensor(ball.faces, dtype=torch.int64)
+    handles = torch.tensor([0, 3, 7, 11, 20])
+    solver = SlippageSolver(rest, faces, Constraints(handles, [SlipRegion("sphere", torch.arange(len(rest)))]))
+    gen = torch.Generator().manual_seed(1)
+    base = rest[handles] + 0.05 * torch.randn(len(handles), 3, dtype=torch.float64, generator=gen)
+    weights = torch.randn(len(rest), 3, dtype=torch.float64, generator=gen)
+
+    def f(t):
+        return (solver.solve(t, iterations=6, tol=0, accelerate=True).vertices[0] * weights).sum()
+
+    assert torch.autograd.gradcheck(f, (base.clone().requires_grad_(),), eps=1e-6, atol=1e-5)

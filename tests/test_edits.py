@@ -197,12 +197,12 @@ def test_slippage_residual_counts_what_the_deformation_added(mug):
     mesh, regions, groups, _ = mug
     aug = augment(mesh, [EditSet("wider", (Radial("wall", 1.1),))], regions=regions)
     compiled = compile_all(aug)[0]
-    assert abs(slippage_residual(mesh, regions, compiled, mesh.vertices)) < 1e-12
+    assert abs(slippage_residual(mesh, regions, groups, compiled, mesh.vertices)) < 1e-12
     bent = mesh.vertices.clone()
     wall = groups["wall"][0]
     z = (bent @ wall.fit.axis)
     bent[:, 0] += 0.3 * (z - z.mean()) ** 2  # the wall curves: no longer a cylinder
-    assert slippage_residual(mesh, regions, compiled, bent) > 0.01
+    assert slippage_residual(mesh, regions, groups, compiled, bent) > 0.01
 
 
 def test_a_smaller_screw_head_narrows_about_the_shank_without_folding():
@@ -225,3 +225,52 @@ def test_a_smaller_screw_head_narrows_about_the_shank_without_folding():
     # scaled about the shank's radius (inside it, on the top face, nothing moves): no vertex crosses it
     assert torch.allclose(after[outside], shank + 0.85 * (before[outside] - shank), atol=1e-9)
     assert torch.allclose(after[~outside], before[~outside], atol=1e-9)
+
+
+def test_a_deeper_cup_keeps_its_outside_and_stands_where_it_stood(mug):
+    mesh, regions, groups, frame = mug
+    deeper = next(e for e in preset("container", set(groups)) if e.name == "depth +0.04 of height")
+    v = augment(mesh, [deeper], regions=regions).variants[0].vertices
+    z = lambda p: p @ frame.axis  # noqa: E731
+    inner = groups["inner_bottom"][0].vertices
+    assert float((z(v[inner]) - z(mesh.vertices[inner])).mean()) == pytest.approx(-0.04 * frame.height, rel=1e-6)
+    for name in ("wall", "bottom"):  # the outside is fixed: the cup only gets deeper inside
+        ids = torch.cat([r.vertices for r in groups[name]])
+        assert torch.allclose(v[ids], mesh.vertices[ids])
+
+
+def test_the_support_plane_stays_on_the_table_while_the_rest_deforms(mug):
+    mesh, regions, groups, frame = mug
+    c = _compile(mug, Height("wall+inner_wall", 1.2))
+    assert [r.kind for r in c.constraints.regions].count("support") == 1
+    support = next(r for r in c.constraints.regions if r.kind == "support")
+    v = augment(mesh, [EditSet("taller", (Height("wall+inner_wall", 1.2),))], regions=regions).variants[0].vertices
+    free = ~torch.isin(support.vertices, c.constraints.handles)
+    heights = (v[support.vertices[free]] - frame.origin) @ frame.axis
+    assert float(heights.abs().max()) < 1e-4 * frame.height
+
+
+def test_a_gear_without_labels_gets_one_piece_per_tooth(shared_meshes):
+    """Teeth start above the root circle (the outer boundary of the face), as on the built-in gear."""
+    from slipdiff.edits import pieces
+
+    for options in ({"max_edge": 0.05}, {"max_edge": 0.05, "remesh": 0.02}):
+        mesh = prepare(shared_meshes / "gear_gearwheel.stl", **options)
+        groups = name_regions(mesh, detect_regions(mesh), "gear")
+        assert len(pieces(mesh, groups["teeth"][0].vertices)) == 40
+        assert not bool(torch.isin(groups["teeth"][0].vertices, groups["body"][0].vertices).any())
+
+
+def test_a_bulge_on_a_cup_without_labels_is_not_counted_as_slippage(shared_meshes):
+    mesh = prepare(shared_meshes / "container_cup.stl", max_edge=0.05)
+    bulge = EditSet("bulge", (Bulge("wall", 0.07), Bulge("inner_wall", 0.07, reference="wall")))
+    figures = augment(mesh, [bulge], category="container").variants[0].figures
+    assert figures["slippage_residual"] < 0.01 and figures["inverted_faces"] == 0
+
+
+def test_a_closed_can_gets_the_closed_container_preset(shared_meshes):
+    mesh = prepare(shared_meshes / "container_can.stl", max_edge=0.05)
+    groups = name_regions(mesh, detect_regions(mesh), "container")
+    assert "inner_wall" not in groups  # its recessed lid is no inside
+    sets = preset("container", set(groups))
+    assert len(sets) == 24 and not any("thickness" in s.name or "depth" in s.name for s in sets)
