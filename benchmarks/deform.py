@@ -2,7 +2,8 @@
 
 Speed: the built-in mug (about 10k vertices), 24 radial variants sharing one handle set, a fixed
 number of iterations: our solver in ARAP mode against libigl's ARAP (same handles, targets,
-iterations), measured in the same run; also the full slippage solver. `ours` is the solver with
+iterations, plain local/global iterations in both), measured in the same run; also the full slippage
+solver, plain and with its Anderson acceleration (the library's default). `ours` is the solver with
 torch.compile (float64; its one-off compile is reported as setup); eager and float32 runs beside it. Time against vertex count on
 the mug at about 1k, 10k and 100k vertices. Quality: every preset of every built-in object and of
 the real meshes, with uniform scaling, axis-aligned scaling and libigl ARAP on the same edits.
@@ -42,16 +43,17 @@ def radial_batch(mesh, variants=24):
     return [compile_edits(mesh, regions, groups, frame, es) for es in sets]
 
 
-def time_ours(mesh, compiled, mode, dtype=torch.float64, compile=False):
-    """(setup seconds, solve seconds) for all variants at once; a compiled solver is warmed up first."""
+def time_ours(mesh, compiled, mode, dtype=torch.float64, compile=False, accelerate=False):
+    """(setup seconds, solve seconds) for all variants at once; a compiled solver is warmed up first.
+    accelerate off: plain local/global iterations, the same algorithm libigl runs."""
     t = time.perf_counter()
     solver = SlippageSolver(mesh.vertices, mesh.faces, compiled[0].constraints, mode=mode, dtype=dtype, compile=compile)
     targets = torch.stack([c.targets for c in compiled])
     if compile:
-        solver.solve(targets, iterations=2, tol=0)  # the one-off compile
+        solver.solve(targets, iterations=2, tol=0, accelerate=accelerate)  # the one-off compile
     setup = time.perf_counter() - t
     t = time.perf_counter()
-    solver.solve(targets, iterations=ITERATIONS, tol=0)
+    solver.solve(targets, iterations=ITERATIONS, tol=0, accelerate=accelerate)
     return setup, time.perf_counter() - t
 
 
@@ -71,11 +73,13 @@ def speed():
     time_ours(mug, compiled[:2], "arap")  # warm-up
     n = len(compiled)
     runs = {}
-    for label, mode, dtype, comp in (("arap_eager_f64", "arap", torch.float64, False), ("arap_compiled_f64", "arap", torch.float64, True),
-                                     ("arap_compiled_f32", "arap", torch.float32, True),
-                                     ("slippage_eager_f64", "slippage", torch.float64, False),
-                                     ("slippage_compiled_f64", "slippage", torch.float64, True)):
-        setup, solve = time_ours(mug, compiled, mode, dtype, comp)
+    for label, mode, dtype, comp, acc in (("arap_eager_f64", "arap", torch.float64, False, False),
+                                          ("arap_compiled_f64", "arap", torch.float64, True, False),
+                                          ("arap_compiled_f32", "arap", torch.float32, True, False),
+                                          ("slippage_eager_f64", "slippage", torch.float64, False, False),
+                                          ("slippage_compiled_f64", "slippage", torch.float64, True, False),
+                                          ("slippage_compiled_f64_accelerated", "slippage", torch.float64, True, True)):
+        setup, solve = time_ours(mug, compiled, mode, dtype, comp, acc)
         runs[label] = {"s_per_variant": solve / n, "setup_s": setup}
     igl_setup, igl = time_libigl(mug, compiled)
     scaling = []
@@ -90,6 +94,7 @@ def speed():
     return {"vertices": mug.num_vertices, "variants": n, "iterations": ITERATIONS,
             "ours_s_per_variant": ours, "libigl_arap_s_per_variant": igl / n, "speedup": igl / n / ours,
             "slippage_s_per_variant": runs["slippage_compiled_f64"]["s_per_variant"],
+            "slippage_accelerated_s_per_variant": runs["slippage_compiled_f64_accelerated"]["s_per_variant"],
             "speedup_eager_f64": igl / n / runs["arap_eager_f64"]["s_per_variant"],
             "runs": runs, "libigl_setup_s": igl_setup, "scaling": scaling, "loglog_slope": slope}
 
@@ -100,8 +105,9 @@ def quality_table():
                            ("fastener_hex_nut.ply", "fastener"), ("gear_gearwheel.stl", "gear"),
                            ("bracket_anchor.off", "bracket"), ("bracket_joint.off", "bracket")):
         cases.append((file, prepare(SHARED / file, max_edge=0.05), category))
-    # the same CAD export remeshed (prepare's remesh option): its slivers fold under hole edits
-    cases.append(("bracket_anchor.off remeshed", prepare(SHARED / "bracket_anchor.off", max_edge=0.05, remesh=0.025), "bracket"))
+    # the CAD exports that prepare remeshes by default (remesh="auto"), as they come: their slivers fold
+    for file, category in (("gear_gearwheel.stl", "gear"), ("bracket_anchor.off", "bracket"), ("bracket_joint.off", "bracket")):
+        cases.append((f"{file} remesh off", prepare(SHARED / file, max_edge=0.05, remesh=None), category))
     rows = []
     for name, mesh, category in cases:
         row = quality_row(name, mesh, category)

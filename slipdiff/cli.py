@@ -23,6 +23,23 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
 
+REMESH_HELP = ("remesh isotropically to this edge length (unit box, e.g. 0.02), creases kept; 'auto' (default) does so "
+               "where most triangles are slivers (CAD exports: they fold under edits), 'off' never")
+
+
+def _remesh(value: str):
+    """--remesh: an edge length, 'auto' or 'off'."""
+    if value in ("auto", "off"):
+        return None if value == "off" else value
+    try:
+        edge = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{value!r} is not an edge length, 'auto' or 'off'") from None
+    if not edge > 0:
+        raise argparse.ArgumentTypeError(f"the edge length must be > 0, got {value}")
+    return edge
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="slipdiff", description="Geometry-aware demonstration augmentation for robot learning.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -37,8 +54,7 @@ def _parser() -> argparse.ArgumentParser:
     i.add_argument("--png", metavar="PATH", help="write a picture of the regions coloured by kind")
     i.add_argument("--max-faces", type=int, default=200_000, help="decimate larger meshes to this many faces")
     i.add_argument("--max-edge", type=float, help="split edges longer than this (unit-box length, e.g. 0.03)")
-    i.add_argument("--remesh", type=float, metavar="EDGE", help="remesh isotropically to this edge length (unit box, "
-                   "e.g. 0.025): for CAD exports whose sliver triangles fold under edits")
+    i.add_argument("--remesh", type=_remesh, default="auto", metavar="EDGE|auto|off", help=REMESH_HELP)
     i.set_defaults(run=_inspect)
 
     a = sub.add_parser("augment", help="make slippage-preserving shape variants of a mesh")
@@ -53,8 +69,7 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--seed", type=int, default=0, help="seed for choosing edit sets (default 0)")
     a.add_argument("--iterations", type=int, default=60, help="solver iterations at most (default 60)")
     a.add_argument("--max-edge", type=float, help="split edges longer than this (unit box) before deforming")
-    a.add_argument("--remesh", type=float, metavar="EDGE", help="remesh isotropically to this edge length (unit box) "
-                   "before deforming (sliver triangles fold)")
+    a.add_argument("--remesh", type=_remesh, default="auto", metavar="EDGE|auto|off", help=REMESH_HELP)
     a.add_argument("--compile", action="store_true", help="torch.compile the solver (a one-off compile; faster from a few dozen variants)")
     a.set_defaults(run=_augment)
 
@@ -75,8 +90,7 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--units", choices=["m", "cm", "mm"], help="the length unit of --mesh (default: inferred from its size)")
     g.add_argument("--size", type=float, metavar="METRES", help="instead of --units: the largest extent of --mesh in metres "
                    "(for a file drawn without a unit)")
-    g.add_argument("--remesh", type=float, metavar="EDGE", help="remesh --mesh isotropically to this edge length (unit box, "
-                   "e.g. 0.025): for CAD exports whose sliver triangles fold under edits")
+    g.add_argument("--remesh", type=_remesh, default="auto", metavar="EDGE|auto|off", help=REMESH_HELP)
     g.add_argument("--variants", type=int, default=24, help="shape variants per object from its preset (default 24)")
     g.add_argument("--out", default="out", help="output folder (default: out); a resumed run needs the same options")
     g.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)), help="simulation processes (default: the cores)")

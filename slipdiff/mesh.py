@@ -22,6 +22,8 @@ FORMATS = (".obj", ".stl", ".ply", ".off", ".glb", ".gltf")
 DEFAULT_MAX_FACES = 200_000
 # A hole is filled without further checks when its perimeter is at most this share of the bbox diagonal.
 SMALL_HOLE = 0.1
+SLIVER_ASPECT = 6.0  # remesh="auto" remeshes a mesh whose median triangle has a longer longest edge than this
+AUTO_EDGE = 0.02  # ... to this edge length (unit box): finer than the root gap of a gear's teeth
 
 
 @dataclass
@@ -78,7 +80,7 @@ def prepare(
     target_faces: int | None = None,
     max_edge: float | None = None,
     max_hole: float = SMALL_HOLE,
-    remesh: float | None = None,
+    remesh: float | str | None = "auto",
 ) -> Mesh:
     """Load `source` and make it a closed, consistently wound mesh in the unit frame.
 
@@ -90,7 +92,9 @@ def prepare(
     max_hole: holes whose perimeter is at most this share of the bbox diagonal are filled; larger
         ones only where another part of the mesh covers the cap (a can and its lid).
     remesh: remesh isotropically to this edge length (unit frame), creases kept: for CAD exports
-        whose sliver triangles (a flat face fanned from its holes) fold under edits.
+        whose sliver triangles (a flat face fanned from its holes) fold under edits. "auto" (the
+        default) does so, to AUTO_EDGE, when the median triangle is a sliver (longest edge squared
+        over twice the area above SLIVER_ASPECT; an equilateral triangle has 1.15); None: never.
     Raises `MeshError` naming the problem when the input cannot be made a closed solid.
     """
     tm, label = _load(source)
@@ -104,10 +108,14 @@ def prepare(
     offset = (lo + hi) / 2.0
     scale = float((hi - lo).max())
     unit = trimesh.Trimesh((tm.vertices - offset) / scale, tm.faces, process=False)
-    if max_edge:
-        unit = _refine(unit, max_edge, repairs)
-    if remesh:
+    if remesh == "auto":
+        remesh = AUTO_EDGE if sliver_aspect(unit) > SLIVER_ASPECT else None
+    elif isinstance(remesh, str):
+        raise MeshError(f"remesh must be an edge length, 'auto' or None, not {remesh!r}")
+    if remesh:  # even triangles: splitting edges first would only make more of them
         unit = _remesh(unit, remesh, repairs)
+    elif max_edge:
+        unit = _refine(unit, max_edge, repairs)
     return Mesh(
         vertices=torch.tensor(np.array(unit.vertices), dtype=torch.float64),
         faces=torch.tensor(np.array(unit.faces), dtype=torch.int64),
@@ -380,6 +388,15 @@ def remesh(tm: trimesh.Trimesh, edge: float) -> trimesh.Trimesh:
 
 
 def _remesh(tm: trimesh.Trimesh, edge: float, repairs: list[str]) -> trimesh.Trimesh:
+    aspect = sliver_aspect(tm)
     out = remesh(tm, edge)
-    repairs.append(f"remeshed isotropically: {len(tm.vertices)} -> {len(out.vertices)} vertices")
+    repairs.append(f"remeshed isotropically to edge {edge:g} (median triangle aspect {aspect:.1f}): "
+                   f"{len(tm.vertices)} -> {len(out.vertices)} vertices")
     return out
+
+
+def sliver_aspect(tm: trimesh.Trimesh) -> float:
+    """Median over triangles of longest edge squared / (2 area): 1.15 equilateral, large for slivers."""
+    t = np.asarray(tm.vertices)[np.asarray(tm.faces)]
+    longest = np.square(t - t[:, [1, 2, 0]]).sum(axis=2).max(axis=1)
+    return float(np.median(longest / np.maximum(2 * np.asarray(tm.area_faces), 1e-300)))

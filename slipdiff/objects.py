@@ -225,7 +225,8 @@ def _generate(name: str) -> Mesh:
     solid, labels = spec.build()
     out = solid.to_mesh64()
     surface = trimesh.Trimesh(np.asarray(out.vert_properties)[:, :3], np.asarray(out.tri_verts, np.int64), process=False)
-    mesh = prepare(remesh(surface, spec.remesh) if spec.remesh else surface, name=name)
+    # remeshed (or not) here, in metres, as each built-in is designed; the screw's grid follows its helix
+    mesh = prepare(remesh(surface, spec.remesh) if spec.remesh else surface, name=name, remesh=None)
     mesh.units, mesh.category = "m", spec.category
     points = mesh.to_input_units(mesh.vertices).numpy()
     mesh.labels = {k: torch.from_numpy(v.astype(np.int64)) for k, v in labels(points).items()}

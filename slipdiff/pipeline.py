@@ -69,7 +69,7 @@ class Source:
     category: str | None = None
     units: str | None = None
     size: float | None = None
-    remesh: float | None = None  # isotropic remeshing edge length (unit box), see `prepare`
+    remesh: float | str | None = "auto"  # isotropic remeshing edge length (unit box), "auto" or None: see `prepare`
 
 
 def infer_units(extent: float, category: str | None) -> str | float:

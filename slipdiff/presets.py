@@ -111,7 +111,8 @@ def _screw(names):
 def _nut(names):
     sets = []
     for s in (0.9, 0.95, 1.05, 1.1, 1.15, 1.2, 1.25, 1.3):
-        sets.append(EditSet(f"flats x{s}, bore kept", (Radial("flats", s, keep_radius="bore"), Preserve("bore"))))
+        # the nut grows around its bore, which stays where it is (a rigid bore would be pulled open)
+        sets.append(EditSet(f"flats x{s}, bore kept", (Radial("flats", s, keep_radius="bore"), Preserve("bore", "fixed"))))
     for s in (0.8, 0.85, 0.9, 0.95, 1.05, 1.1, 1.15, 1.2):
         sets.append(EditSet(f"bore x{s}, flats kept", (Radial("bore", s), Preserve("flats", "fixed"))))
     for h in (0.7, 0.8, 0.9, 0.95, 1.05, 1.1, 1.2, 1.3):

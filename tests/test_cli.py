@@ -64,3 +64,14 @@ def test_demo_of_a_file_takes_units_or_a_size_not_both(capsys, shared_meshes):
     assert code == 2 and "not both" in err and err.count("\n") == 1
     code, _, err = _run(capsys, "demo", anchor, "--size", "0")
     assert code == 2 and "--size must be" in err
+
+
+def test_inspect_remeshes_a_cad_export_unless_told_off(capsys, shared_meshes):
+    path = str(shared_meshes / "bracket_joint.off")
+    code, out, _ = _run(capsys, "inspect", path, "--json")
+    assert code == 0 and any("remeshed" in r for r in json.loads(out)["repairs"])
+    code, out, _ = _run(capsys, "inspect", path, "--json", "--remesh", "off")
+    assert code == 0 and json.loads(out)["repairs"] == [] and json.loads(out)["vertices"] == 221
+    with pytest.raises(SystemExit):
+        main(["inspect", path, "--remesh", "fine"])
+    assert "not an edge length" in capsys.readouterr().err

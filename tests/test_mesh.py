@@ -151,7 +151,7 @@ def _aspect(mesh):
 
 def test_remesh_turns_cad_slivers_into_even_triangles_on_the_same_surface(shared_meshes):
     path = shared_meshes / "bracket_anchor.off"
-    plain = prepare(path, max_edge=0.05)
+    plain = prepare(path, max_edge=0.05, remesh=None)
     even = prepare(path, max_edge=0.05, remesh=0.025)
     assert float(_aspect(plain).quantile(0.99)) > 50 and float(_aspect(even).quantile(0.99)) < 5
     assert even.to_trimesh().is_watertight and any("remeshed" in r for r in even.repairs)
@@ -162,3 +162,13 @@ def test_remesh_turns_cad_slivers_into_even_triangles_on_the_same_surface(shared
     assert np.sqrt(squared.max()) < 1e-3  # on the input surface (unit box)
     with pytest.raises(MeshError, match="must be > 0"):
         prepare(path, remesh=-1.0)
+
+
+def test_auto_remesh_takes_cad_slivers_and_leaves_even_meshes_alone(shared_meshes):
+    anchor = prepare(shared_meshes / "bracket_anchor.off")  # remesh="auto" is the default
+    assert any("remeshed" in r and "aspect 12.0" in r for r in anchor.repairs)
+    assert float(_aspect(anchor).quantile(0.99)) < 5
+    cup = prepare(shared_meshes / "container_cup.stl", max_edge=0.05)
+    assert not any("remeshed" in r for r in cup.repairs) and any("split long edges" in r for r in cup.repairs)
+    with pytest.raises(MeshError, match="'auto' or None"):
+        prepare(shared_meshes / "container_cup.stl", remesh="yes")
