@@ -30,6 +30,9 @@ from slipdiff.edits import EditSet, Preserve, Radial, compile_edits, name_region
 from slipdiff.quality import arap_precompute, arap_solve, axis_scaling, quality, uniform_scaling
 
 warnings.filterwarnings("ignore")
+# every mesh size, batch size, dtype and mode compiles the local step anew; past torch's default of 8
+# compiles per function it would fall back to eager without a word, and the timings would mix the two
+torch._dynamo.config.recompile_limit = 256
 ITERATIONS = 20
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
 

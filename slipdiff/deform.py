@@ -306,15 +306,17 @@ class _Anderson:
     With the residuals f = G(x) - x of the last `depth` iterates, the next iterate is G(x_k) - dG gamma,
     gamma minimising |f_k - dF gamma| (dF, dG: differences of successive f and G). Safeguarded: where a
     mixed iterate's residual is larger than the last one's, that variant drops its history and goes
-    back to the plain step from the last iterate, which is taken without a check. Torch throughout,
-    so gradients flow through the mixing.
+    back to the plain step from the last iterate, which is taken without a check. The normal equations
+    (dF^T dF, dF^T f) are updated by one new row each iteration, so each pass reads the history once.
+    Torch throughout, without in-place writes, so gradients flow through the mixing.
     """
 
     def __init__(self, depth: int):
         self.depth = depth
         self.dF: list[torch.Tensor] = []
         self.dG: list[torch.Tensor] = []
-        self.live: list[torch.Tensor] = []  # (B,) bool per history pair
+        self.live: torch.Tensor | None = None  # (B, m) history pairs still in use
+        self.gram = self.rhs = None  # (B, m, m) dF^T dF and (B, m) dF^T f
         self.f = self.g = self.norm = self.plain = None
 
     def next(self, x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
@@ -324,27 +326,40 @@ class _Anderson:
             self.f, self.g, self.norm, self.plain = f, g, norm, torch.zeros_like(norm, dtype=torch.bool)
             return g
         worse = (norm > self.norm) & ~self.plain
-        self.dF.append(f - self.f)
-        self.dG.append(g - self.g)
-        self.live.append(~worse)
-        self.live = [live & ~worse for live in self.live]
+        df, dg = f - self.f, g - self.g
+        row = [(df * old).sum(dim=(0, 2)) for old in self.dF]  # dF_i . df
+        new = (df * df).sum(dim=(0, 2))
+        if self.dF:  # f = f_last + df, so dF_i . f = (dF_i . f_last) + dF_i . df
+            row_t = torch.stack(row, dim=-1)
+            self.gram = torch.cat([torch.cat([self.gram, row_t[:, :, None]], dim=2),
+                                   torch.cat([row_t, new[:, None]], dim=1)[:, None, :]], dim=1)
+            self.rhs = torch.cat([self.rhs + row_t, (df * f).sum(dim=(0, 2))[:, None]], dim=1)
+            self.live = torch.cat([self.live, torch.ones_like(worse)[:, None]], dim=1) & ~worse[:, None]
+        else:
+            self.gram, self.rhs = new[:, None, None], (df * f).sum(dim=(0, 2))[:, None]
+            self.live = ~worse[:, None]
+        self.dF.append(df)
+        self.dG.append(dg)
         if len(self.dF) > self.depth:
-            self.dF, self.dG, self.live = self.dF[1:], self.dG[1:], self.live[1:]
-        live = torch.stack(self.live).to(f.dtype)  # (m, B)
-        dF = torch.stack(self.dF) * live[:, None, :, None]
-        dG = torch.stack(self.dG) * live[:, None, :, None]
-        gram = torch.einsum("inbk,jnbk->bij", dF, dF)
-        scale = gram.diagonal(dim1=1, dim2=2).amax(dim=-1).clamp_min(1e-300)
-        gram = gram + torch.diag_embed(1e-8 * scale[:, None] + (1 - live.T) * scale[:, None])
-        gamma = torch.linalg.solve(gram, torch.einsum("inbk,nbk->bi", dF, f))  # (B, m)
-        mixed = g - torch.einsum("inbk,bi->nbk", dG, gamma)
-        back = worse[None, :, None]
-        keep = ~worse
-        self.f = torch.where(keep[None, :, None], f, self.f)
-        self.g = torch.where(keep[None, :, None], g, self.g)
-        self.norm = torch.where(keep, norm, self.norm)
+            self.dF, self.dG = self.dF[1:], self.dG[1:]
+            self.gram, self.rhs, self.live = self.gram[:, 1:, 1:], self.rhs[:, 1:], self.live[:, 1:]
+        live = self.live.to(f.dtype)
+        scale = self.gram.diagonal(dim1=1, dim2=2).amax(dim=-1).clamp_min(1e-300)[:, None]
+        mask = live[:, :, None] * live[:, None, :]
+        system = self.gram * mask + torch.diag_embed(1e-8 * scale + (1 - live) * scale)
+        gamma = torch.linalg.solve(system, self.rhs * live)  # (B, m); 0 for pairs out of use
+        mixed = g
+        for k, old in enumerate(self.dG):
+            mixed = mixed - gamma[:, k][None, :, None] * old
         self.plain = worse
-        return torch.where(back, self.g, mixed)
+        if bool(worse.any()):
+            keep = ~worse
+            self.f = torch.where(keep[None, :, None], f, self.f)
+            self.g = torch.where(keep[None, :, None], g, self.g)
+            self.norm = torch.where(keep, norm, self.norm)
+            return torch.where(worse[None, :, None], self.g, mixed)
+        self.f, self.g, self.norm = f, g, norm
+        return mixed
 
 
 def _sparse(m: sp.spmatrix, dtype, device) -> torch.Tensor:

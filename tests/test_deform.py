@@ -67,7 +67,9 @@ def test_float32_matches_float64(nut):
     assert torch.allclose(r32.vertices.double(), r64.vertices, atol=1e-4)
 
 
-def test_gradcheck_on_a_small_mesh():
+@pytest.mark.parametrize("accelerate, iterations", [(False, 3), (True, 6)])
+def test_gradcheck_on_a_small_mesh(accelerate, iterations):
+    """Through plain iterations, and through the Anderson mixing (which starts at the second)."""
     ball = trimesh.creation.icosphere(subdivisions=1, radius=0.5)
     rest = torch.tensor(ball.vertices, dtype=torch.float64)
     faces = torch.tensor(ball.faces, dtype=torch.int64)
@@ -80,7 +82,7 @@ def test_gradcheck_on_a_small_mesh():
     weights = torch.randn(len(rest), 3, dtype=torch.float64, generator=gen)
 
     def f(t):
-        return (solver.solve(t, iterations=3, tol=0, accelerate=False).vertices[0] * weights).sum()
+        return (solver.solve(t, iterations=iterations, tol=0, accelerate=accelerate).vertices[0] * weights).sum()
 
     assert torch.autograd.gradcheck(f, (base.clone().requires_grad_(),), eps=1e-6, atol=1e-5)
 
@@ -113,18 +115,3 @@ def test_anderson_acceleration_reaches_the_same_fixed_point_sooner(nut):
     accelerated_limit = solver.solve(c.targets, iterations=400, tol=0).vertices[0]
     assert torch.allclose(accelerated_limit, limit, atol=1e-6)
 
-
-def test_gradcheck_through_the_accelerated_iteration():
-    ball = trimesh.creation.icosphere(subdivisions=1, radius=0.5)
-    rest = torch.tensor(ball.vertices, dtype=torch.float64)
-    faces = torch.tensor(ball.faces, dtype=torch.int64)
-    handles = torch.tensor([0, 3, 7, 11, 20])
-    solver = SlippageSolver(rest, faces, Constraints(handles, [SlipRegion("sphere", torch.arange(len(rest)))]))
-    gen = torch.Generator().manual_seed(1)
-    base = rest[handles] + 0.05 * torch.randn(len(handles), 3, dtype=torch.float64, generator=gen)
-    weights = torch.randn(len(rest), 3, dtype=torch.float64, generator=gen)
-
-    def f(t):
-        return (solver.solve(t, iterations=6, tol=0, accelerate=True).vertices[0] * weights).sum()
-
-    assert torch.autograd.gradcheck(f, (base.clone().requires_grad_(),), eps=1e-6, atol=1e-5)

@@ -274,3 +274,17 @@ def test_a_closed_can_gets_the_closed_container_preset(shared_meshes):
     assert "inner_wall" not in groups  # its recessed lid is no inside
     sets = preset("container", set(groups))
     assert len(sets) == 24 and not any("thickness" in s.name or "depth" in s.name for s in sets)
+
+
+def test_a_taller_flange_grows_above_the_base_plate():
+    ctx = edit_context("l_bracket")
+    mesh, _, groups, frame = ctx
+    taller = next(e for e in preset("bracket", set(groups)) if e.name == "flange taller x1.3, holes kept")
+    c = compile_edits(*ctx, taller)
+    h = lambda p: (p - frame.origin) @ frame.axis  # noqa: E731
+    top_of_base = float(h(mesh.vertices[torch.cat([r.vertices for r in groups["base"]])]).max())
+    on_flange = ~torch.isin(c.constraints.handles, mesh.labels["holes"])  # the holes move as they are
+    before, after = h(mesh.vertices[c.constraints.handles[on_flange]]), h(c.targets[on_flange])
+    below = before <= top_of_base
+    assert bool(below.any()) and torch.allclose(after[below], before[below])  # the base plate stays
+    assert torch.allclose(after[~below], top_of_base + 1.3 * (before[~below] - top_of_base))
