@@ -30,10 +30,13 @@ from .mesh import Mesh
 from .robot import GRIP_SQUEEZE, MAX_OPENING, load_panda
 from .sim import ObjectModel, build_scene, convex_parts, replay
 from .sim.collision import cache_dir
-from .sim.criteria import Phases, judge
+from .sim.criteria import CONTACT_TOLERANCE, Phases, judge
 
 METRES_PER_UNIT = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 FPS = 20.0
+# a source demo's pads touch within this share of the contact tolerance of its planned contacts, so
+# that its variants, whose contacts move a little more, still meet it (else the best grasp that held)
+DEMO_CONTACT_MARGIN = 0.5
 APPROACH = 0.10  # m above the grasp, along the approach axis
 LIFT = 0.20  # m
 # Phase name and duration (s); 15 s in all, 300 steps at 20 Hz.
@@ -212,6 +215,7 @@ def record_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), atte
     panda = load_panda()
     home_tcp = panda.fk(panda.home).numpy()
     causes = Counter()
+    held = []  # (contact offset, demo) of grasps that held
     for grasp in _distinct([_oriented(g, start) for g in grasps], attempts):
         plan = plan_pick_and_place(start, goal, grasp.pose, grasp.width, home_tcp, fps)
         path = solve_path(panda, torch.as_tensor(plan.tcp)[None])
@@ -225,16 +229,22 @@ def record_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), atte
             causes[verdict.cause] += 1
             continue
         actions = np.concatenate([q, np.repeat(plan.fingers[:, None], 2, 1)], 1)
-        return Demo(mesh.name, fps, rollout.object_poses, rollout.tcp_poses, rollout.qpos[:, 7:].sum(1),
+        demo = Demo(mesh.name, fps, rollout.object_poses, rollout.tcp_poses, rollout.qpos[:, 7:].sum(1),
                     rollout.qpos, actions, plan.phase, plan.phases, grasp.pose, grasp.width, grasp.faces,
                     grasp.barycentric, grasp.contacts, start, goal, centre, metres_per_unit(mesh),
-                    {"grasps_tried": sum(causes.values()) + 1, **verdict.figures})
+                    {"grasps_tried": sum(causes.values()) + len(held) + 1, **verdict.figures})
+        offset = verdict.figures["contact_offset_m"]
+        if offset <= DEMO_CONTACT_MARGIN * CONTACT_TOLERANCE:
+            return demo
+        held.append((offset, demo))  # it held, but its pads touch far from the planned contacts
+    if held:
+        return min(held, key=lambda h: h[0])[1]
     raise SlipdiffError(f"{mesh.name}: none of the {sum(causes.values())} best grasps held in simulation "
                         f"({', '.join(f'{k}: {v}' for k, v in causes.items())})")
 
 
 # Bump when recording changes, so cached demos are recorded again.
-DEMO_FORMAT = 5
+DEMO_FORMAT = 6
 
 
 def cached_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), seed: int = 0) -> Demo:

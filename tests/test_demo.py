@@ -7,10 +7,10 @@ import trimesh
 
 from slipdiff import prepare
 from slipdiff.correspondence import map_points
-from slipdiff.demo import Demo, object_points, record_demo
+from slipdiff.demo import DEMO_CONTACT_MARGIN, Demo, object_points, record_demo
 from slipdiff.errors import SlipdiffError
 from slipdiff.grasp import MAX_NORMAL_ANGLE, TABLE_CLEARANCE, antipodal_grasps, clear_of_table, hand_collides, lowest_hand_point
-from slipdiff.sim.criteria import LIFT_HEIGHT, PLACEMENT_TOLERANCE
+from slipdiff.sim.criteria import CONTACT_TOLERANCE, LIFT_HEIGHT, PLACEMENT_TOLERANCE
 
 
 def test_antipodal_grasps_on_a_box_pinch_opposite_faces():
@@ -39,6 +39,7 @@ def test_scripted_demo_of_the_nut_lifts_and_places(nut_demo):
     assert demo.steps == 300 and demo.fps == 20
     assert demo.figures["lift_m"] >= LIFT_HEIGHT - 0.01
     assert demo.figures["placement_error_m"] <= PLACEMENT_TOLERANCE
+    assert demo.figures["contact_offset_m"] <= DEMO_CONTACT_MARGIN * CONTACT_TOLERANCE  # variants inherit a margin
     assert demo.width <= 0.07
     # contacts are surface points of the canonical mesh
     points = torch.as_tensor(object_points(mesh))
