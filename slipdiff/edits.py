@@ -14,7 +14,7 @@ which assigns the same names to detected regions by category rules; so presets a
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 import torch
@@ -26,8 +26,9 @@ from .mesh import Mesh
 from .regions import Region
 
 
-MARGIN_RINGS = 1  # free vertices between a preserved feature and the handles of an edit around it
+MARGIN_RINGS = 3  # free vertices between a preserved feature and the handles of an edit around it
 TEETH_FROM = 0.15  # on a gear without labels, teeth start this share of the tooth height above the root circle
+SNAP_DEGREES = 20  # a stretch's principal direction within this of one of its faces' directions takes that one
 DISK_HOLE = 0.25  # a piece around the axis whose innermost vertex is nearer than this share of its outermost is a disc
 
 
@@ -77,7 +78,10 @@ class Offset:
 
 @dataclass(frozen=True)
 class Stretch:
-    """Stretch a region along a direction ('long' or 'short' principal direction, or 'axis') about the centre."""
+    """Stretch a region along a direction about the centre: its 'long' or 'short' principal direction,
+    the object's 'axis', or 'free': whichever principal direction the set's rigid features (preserved
+    cylinders across it) leave more free length along, so that a narrower part still has room for its
+    holes (a block with a bore narrows along the bore, which keeps its diameter and gets shorter)."""
 
     region: str
     scale: float
@@ -181,6 +185,7 @@ class Compiled:
     constraints: Constraints
     targets: torch.Tensor  # (H, 3) unit frame
     preserved: dict[str, torch.Tensor]  # preserved group name -> vertex ids (for quality figures)
+    reference: torch.Tensor  # (N, 3) the shape each preserved vertex keeps up to a rigid motion
 
 
 def name_regions(mesh: Mesh, regions: list[Region], category: str | None) -> dict[str, list[Region]]:
@@ -234,6 +239,7 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
     fixed = torch.zeros(n, dtype=torch.bool)
     rigid: dict[str, torch.Tensor] = {}
     bulged: set[int] = set()
+    stretches: list[tuple[Stretch, list[Region]]] = []
     done: dict[type, torch.Tensor] = {}
     for edit in edit_set.edits:
         group = _group(groups, edit.region, edit)
@@ -247,6 +253,9 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
                 rigid[edit.region] = ids
             continue
         _check(edit, group, groups, frame)
+        if isinstance(edit, Stretch) and edit.direction == "free":
+            edit = replace(edit, direction=_freer(edit, group, frame, p, [r for e in edit_set.edits if isinstance(e, Preserve)
+                                                                          and e.mode == "rigid" for r in _group(groups, e.region, e)]))
         # each vertex once per kind of edit: where two radial edits meet (teeth on a body) the first
         # wins; edits of different kinds compose (radial, then height)
         mapped = done.setdefault(type(edit), torch.zeros(n, dtype=torch.bool))
@@ -257,7 +266,19 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
             mapped[vid] = True
         if isinstance(edit, Bulge):
             bulged.update(id(r) for r in group)
+        if isinstance(edit, Stretch):
+            stretches.append((edit, group))
         owned[ids] = True
+    preserved = dict(rigid)
+    reference = p.clone()
+    for name in list(rigid):
+        follow = _follow_stretches(groups[name], stretches, frame, p)
+        if follow is not None:
+            targets[follow] = reference[follow] = _stretched(stretches, frame, p, p[follow])
+            owned[follow] = True
+            rigid[name] = rigid[name][~torch.isin(rigid[name], follow)]
+            if len(rigid[name]) == 0:
+                del rigid[name]
     # A preserved feature that an edit touches moves with it, unchanged: each connected piece (each
     # hole of a set of holes) translates by the mean displacement the edits give the vertices it
     # shares with them (a hole in a widened plate, a mug's handle); untouched pieces stay rigid.
@@ -268,6 +289,11 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
         if len(shared):
             targets[piece] = p[piece] + (targets[shared] - p[shared]).mean(dim=0)
             carried[piece] = True
+    # where an edit moves part of a fixed region (a hole that grows in a plate that stays), the edit
+    # wins, and the fixed region lets go of a margin around it, which slides in its own surface
+    moved = fixed & owned
+    if bool(moved.any()):
+        fixed &= ~_grow_ring(mesh, moved, MARGIN_RINGS)
     keep = torch.zeros(n, dtype=torch.bool)
     for ids in rigid.values():
         keep[ids] = True
@@ -294,7 +320,24 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
         direction = r.fit.axis if isinstance(r.fit, CylinderFit) else r.fit.normal if isinstance(r.fit, PlaneFit) else None
         slip.append(SlipRegion("support" if _supports(r, frame) else r.kind, r.vertices, direction))
     slip += [SlipRegion("rigid", piece) for piece in rigid_pieces if not bool(carried[piece].all())]
-    return Compiled(edit_set, Constraints(handles, slip), targets[handles], dict(rigid))
+    return Compiled(edit_set, Constraints(handles, slip), targets[handles], preserved, reference)
+
+
+def _follow_stretches(group: list[Region], stretches, frame: ObjectFrame, rest: torch.Tensor) -> torch.Tensor | None:
+    """Vertices of the preserved cylinders in `group` that lie along a stretch's direction (a bore
+    through a block that gets longer): such a stretch keeps their diameter, so they follow it and
+    lengthen with the part; held rigid they would stick out of it or sink into it."""
+    directions = [_stretch_direction(edit, g, frame, rest) for edit, g in stretches]
+    along = [r.vertices for r in group if isinstance(r.fit, CylinderFit)
+             and any(abs(float(r.fit.axis @ d)) > 0.99 for d in directions)]
+    return torch.unique(torch.cat(along)) if along else None
+
+
+def _stretched(stretches, frame: ObjectFrame, rest: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """x mapped by every stretch edit of a set, in order."""
+    for edit, group in stretches:
+        x = _apply(edit, None, group, {}, frame, x, rest)
+    return x
 
 
 def _supports(region: Region, frame: ObjectFrame) -> bool:
@@ -385,8 +428,8 @@ def _check(edit, group, groups, frame) -> None:
                 raise EditError(f"{edit}: shifting {edit.region} by {(_num(edit.scale) - 1) * r_ref:.3g} collapses its radius {r:.3g}")
     if isinstance(edit, Offset) and abs(_num(edit.distance)) >= 0.5:
         raise EditError(f"{edit}: |distance| must be below 0.5 of the object's height")
-    if isinstance(edit, Stretch) and edit.direction not in ("long", "short", "axis"):
-        raise EditError(f"{edit}: direction must be 'long', 'short' or 'axis'")
+    if isinstance(edit, Stretch) and edit.direction not in ("long", "short", "axis", "free"):
+        raise EditError(f"{edit}: direction must be 'long', 'short', 'axis' or 'free'")
     if isinstance(edit, Bulge):
         if not (0 < edit.width <= 1 and 0 <= edit.center <= 1):
             raise EditError(f"{edit}: center must be in [0, 1] and width in (0, 1]")
@@ -420,7 +463,7 @@ def _apply(edit, region, group, groups, frame, x: torch.Tensor, rest: torch.Tens
     if isinstance(edit, Offset):
         return x + edit.distance * frame.height * a
     if isinstance(edit, Stretch):
-        d = a if edit.direction == "axis" else _principal(rest[torch.unique(torch.cat([r.vertices for r in group]))], a, edit.direction)
+        d = _stretch_direction(edit, group, frame, rest).to(x)
         return x + (edit.scale - 1) * (x @ d)[:, None] * d
     c, axis, _ = _cylinder_of(region, group, frame)
     c, axis = c.to(x), axis.to(x)
@@ -452,6 +495,43 @@ def _apply(edit, region, group, groups, frame, x: torch.Tensor, rest: torch.Tens
     return x + bump[:, None] * unit
 
 
+def _stretch_direction(edit: Stretch, group: list[Region], frame: ObjectFrame, rest: torch.Tensor) -> torch.Tensor:
+    """The direction a stretch maps along: the object's axis, or the group's principal direction
+    snapped to the nearest direction of its own faces (a plane's normal or its cross with the axis, a
+    cylinder's axis) within SNAP_DEGREES. Unsnapped, an uneven group (a base plate and one side face)
+    tilts the direction by a few degrees, and the stretch then shears the part."""
+    a = frame.axis
+    if edit.direction == "axis":
+        return a
+    d = _principal(rest[torch.unique(torch.cat([r.vertices for r in group]))], a, edit.direction)
+    candidates = []
+    for r in group:
+        n = r.fit.normal if isinstance(r.fit, PlaneFit) else r.fit.axis if isinstance(r.fit, CylinderFit) else None
+        if n is not None:
+            candidates += [n - (n @ a) * a, torch.linalg.cross(a, n)]
+    candidates = [c / c.norm() for c in candidates if float(c.norm()) > 0.5]
+    best = max(candidates, key=lambda c: abs(float(c @ d)), default=None)
+    if best is None or abs(float(best @ d)) < np.cos(np.radians(SNAP_DEGREES)):
+        return d
+    return best * torch.sign(best @ d)
+
+
+def _freer(edit: Stretch, group: list[Region], frame: ObjectFrame, rest: torch.Tensor, rigid: list[Region]) -> str:
+    """'long' or 'short': the one along which more of the group's length is free of rigid cylinders
+    lying across it (those along it follow the stretch)."""
+    def free(which):
+        d = _stretch_direction(replace(edit, direction=which), group, frame, rest)
+        t = rest[torch.unique(torch.cat([r.vertices for r in group]))] @ d
+        spans = sorted((float((rest[r.vertices] @ d).min()), float((rest[r.vertices] @ d).max())) for r in rigid
+                       if isinstance(r.fit, CylinderFit) and abs(float(r.fit.axis @ d)) <= 0.99)
+        covered, end = 0.0, -np.inf
+        for lo, hi in spans:
+            covered += max(0.0, hi - max(lo, end))
+            end = max(end, hi)
+        return float(t.max() - t.min()) - covered
+    return "long" if free("long") >= free("short") else "short"
+
+
 def _principal(points: torch.Tensor, axis: torch.Tensor, which: str) -> torch.Tensor:
     """Largest ('long') or smallest ('short') principal direction of points, perpendicular to axis."""
     d = points - points.mean(dim=0)
@@ -473,6 +553,14 @@ def _axis_rules(mesh, regions):
     cyl = sorted((r for r in regions if r.kind == "cylinder"), key=lambda r: -r.area)
     planes = sorted((r for r in regions if r.kind == "plane"), key=lambda r: -r.area)
     return cyl, planes
+
+
+def _coaxial(outer: Region, inner: Region) -> bool:
+    """outer is a wider cylinder about the same axis as inner (the wall around a hole)."""
+    a = inner.fit.axis
+    d = outer.fit.center - inner.fit.center
+    off_axis = float((d - (d @ a) * a).norm())
+    return abs(float(outer.fit.axis @ a)) > 0.99 and outer.fit.radius > inner.fit.radius and off_axis < 0.1 * outer.fit.radius
 
 
 def _perpendicular_planes(planes, axis, tol=0.99):
@@ -577,12 +665,15 @@ def _fastener_roles(mesh, regions):
 def _bracket_roles(mesh, regions):
     cyl, planes = _axis_rules(mesh, regions)
     groups = {"holes": [r for r in cyl if r.inward]}
+    groups["bosses"] = [r for r in cyl if not r.inward and any(_coaxial(r, h) for h in groups["holes"])]
     if planes:
+        # a plate is every face parallel to its largest one (both sides, steps), the way the built-in
+        # bracket labels them: one face alone is a poor handle, and the faces beside it fold
         base = planes[0]
-        groups["base"] = [base]
-        flange = [p for p in planes[1:] if abs(float(p.fit.normal @ base.fit.normal)) < 0.1]
+        groups["base"] = [p for p in planes if abs(float(p.fit.normal @ base.fit.normal)) > 0.99]
+        flange = [p for p in planes if abs(float(p.fit.normal @ base.fit.normal)) < 0.1]
         if flange:
-            groups["flange"] = [flange[0]]
+            groups["flange"] = [p for p in flange if abs(float(p.fit.normal @ flange[0].fit.normal)) > 0.99]
     return {k: v for k, v in groups.items() if v}
 
 

@@ -121,17 +121,23 @@ def _nut(names):
 
 
 def _bracket(names):
+    # a boss (the wall around a hole) moves with its hole, as it is, and stays where it is while the
+    # hole inside it grows or shrinks
+    bosses = "bosses" in names
+    keep = (Preserve("holes"),) + ((Preserve("bosses"),) if bosses else ())
+    plates = "base+flange" if "flange" in names else "base"
     sets = []
     for s in (0.8, 0.85, 0.9, 0.95, 1.05, 1.1, 1.2, 1.3):
-        edits = (Stretch("base+flange", s),) if "flange" in names else (Stretch("base", s),)
-        sets.append(EditSet(f"base wider x{s}, holes kept", edits + (Preserve("holes"),)))
+        edits = (Stretch(plates, s, "free"),)
+        sets.append(EditSet(f"base wider x{s}, holes kept", edits + keep))
     for s in (0.7, 0.8, 0.85, 0.9, 1.1, 1.15, 1.2, 1.3):
-        sets.append(EditSet(f"holes x{s}, base kept", (Radial("holes", s),)))
+        sets.append(EditSet(f"holes x{s}, base kept", (Radial("holes", s), Preserve(plates, "fixed"))
+                            + ((Preserve("bosses", "fixed"),) if bosses else ())))
     for h in (0.8, 0.85, 0.9, 0.95, 1.05, 1.1, 1.2, 1.3):
         region = "flange" if "flange" in names else "base"
         # a flange grows above the base plate, which stays as it is
-        keep = "base" if region == "flange" else None
-        sets.append(EditSet(f"{region} taller x{h}, holes kept", (Height(region, h, keep_height=keep), Preserve("holes"))))
+        above = "base" if region == "flange" else None
+        sets.append(EditSet(f"{region} taller x{h}, holes kept", (Height(region, h, keep_height=above),) + keep))
     return sets
 
 

@@ -80,7 +80,7 @@ def preserved_error(mesh: Mesh, groups: dict, compiled: Compiled, v: torch.Tenso
             elif isinstance(r.fit, SphereFit) and len(r.vertices) >= 6:
                 worst = max(worst, abs(fit_sphere(v[r.vertices], max_iter=20).radius / r.fit.radius - 1))
         for piece in pieces(mesh, ids):  # each hole of a set keeps its shape; they may move apart
-            worst = max(worst, shape_change(p[piece], v[piece]))
+            worst = max(worst, shape_change(compiled.reference[piece], v[piece]))
     for edit in compiled.edit_set.edits:  # wall thickness kept by a shift edit
         if isinstance(edit, Radial) and edit.shift_of and edit.shift_of in groups:
             before = _thickness(groups[edit.shift_of], groups[edit.region], p, normals["rest"])
