@@ -23,6 +23,8 @@ DEFAULT_MAX_FACES = 200_000
 # A hole is filled without further checks when its perimeter is at most this share of the bbox diagonal.
 SMALL_HOLE = 0.1
 SLIVER_ASPECT = 6.0  # remesh="auto" remeshes a mesh whose median triangle has a longer longest edge than this
+SLIVER = 20.0  # ... or whose triangles of an aspect above this (a fan of needles across a flat face) are
+SLIVER_SHARE = 0.02  # ... more than this share of all: a few of them already fold under edits
 AUTO_EDGE = 0.02  # ... to this edge length (unit box): finer than the root gap of a gear's teeth
 
 
@@ -94,7 +96,8 @@ def prepare(
     remesh: remesh isotropically to this edge length (unit frame), creases kept: for CAD exports
         whose sliver triangles (a flat face fanned from its holes) fold under edits. "auto" (the
         default) does so, to AUTO_EDGE, when the median triangle is a sliver (longest edge squared
-        over twice the area above SLIVER_ASPECT; an equilateral triangle has 1.15); None: never.
+        over twice the area above SLIVER_ASPECT; an equilateral triangle has 1.15), or when more than
+        SLIVER_SHARE of the triangles are needles (aspect above SLIVER); None: never.
     Raises `MeshError` naming the problem when the input cannot be made a closed solid.
     """
     tm, label = _load(source)
@@ -109,7 +112,8 @@ def prepare(
     scale = float((hi - lo).max())
     unit = trimesh.Trimesh((tm.vertices - offset) / scale, tm.faces, process=False)
     if remesh == "auto":
-        remesh = AUTO_EDGE if sliver_aspect(unit) > SLIVER_ASPECT else None
+        aspect = triangle_aspects(unit)
+        remesh = AUTO_EDGE if np.median(aspect) > SLIVER_ASPECT or (aspect > SLIVER).mean() > SLIVER_SHARE else None
     elif isinstance(remesh, str):
         raise MeshError(f"remesh must be an edge length, 'auto' or None, not {remesh!r}")
     if remesh:  # even triangles: splitting edges first would only make more of them
@@ -388,15 +392,15 @@ def remesh(tm: trimesh.Trimesh, edge: float) -> trimesh.Trimesh:
 
 
 def _remesh(tm: trimesh.Trimesh, edge: float, repairs: list[str]) -> trimesh.Trimesh:
-    aspect = sliver_aspect(tm)
+    aspect = triangle_aspects(tm)
     out = remesh(tm, edge)
-    repairs.append(f"remeshed isotropically to edge {edge:g} (median triangle aspect {aspect:.1f}): "
-                   f"{len(tm.vertices)} -> {len(out.vertices)} vertices")
+    repairs.append(f"remeshed isotropically to edge {edge:g} (median triangle aspect {np.median(aspect):.1f}, "
+                   f"{100 * (aspect > SLIVER).mean():.1f} % needles): {len(tm.vertices)} -> {len(out.vertices)} vertices")
     return out
 
 
-def sliver_aspect(tm: trimesh.Trimesh) -> float:
-    """Median over triangles of longest edge squared / (2 area): 1.15 equilateral, large for slivers."""
+def triangle_aspects(tm: trimesh.Trimesh) -> np.ndarray:
+    """Per triangle, longest edge squared / (2 area): 1.15 equilateral, large for slivers."""
     t = np.asarray(tm.vertices)[np.asarray(tm.faces)]
     longest = np.square(t - t[:, [1, 2, 0]]).sum(axis=2).max(axis=1)
-    return float(np.median(longest / np.maximum(2 * np.asarray(tm.area_faces), 1e-300)))
+    return longest / np.maximum(2 * np.asarray(tm.area_faces), 1e-300)

@@ -10,7 +10,7 @@ from conftest import edit_context
 from slipdiff import BUILTINS, detect_regions, load_builtin, prepare
 from slipdiff.augment import augment
 from slipdiff.cli import main
-from slipdiff.edits import (Bulge, EditError, EditSet, Height, Preserve, Radial, compile_edits, name_regions,
+from slipdiff.edits import (Bulge, EditError, EditSet, Height, Preserve, Radial, Stretch, compile_edits, name_regions,
                             object_frame, parse_edit)
 from slipdiff.fit import fit_cylinder
 from slipdiff.presets import preset
@@ -288,3 +288,70 @@ def test_a_taller_flange_grows_above_the_base_plate():
     below = before <= top_of_base
     assert bool(below.any()) and torch.allclose(after[below], before[below])  # the base plate stays
     assert torch.allclose(after[~below], top_of_base + 1.3 * (before[~below] - top_of_base))
+
+
+@pytest.fixture(scope="module")
+def joint(shared_meshes):
+    """The CGAL joint: a block with a bore through a boss flush with its faces, and a small hole."""
+    mesh = prepare(shared_meshes / "bracket_joint.off", max_edge=0.05)
+    regions = detect_regions(mesh)
+    groups = name_regions(mesh, regions, "bracket")
+    return mesh, regions, groups, object_frame(mesh, groups, regions)
+
+
+def test_bracket_roles_take_whole_plates_and_the_boss_around_the_bore(joint):
+    mesh, _, groups, frame = joint
+    base, flange = groups["base"], groups["flange"]
+    assert len(base) > 1 and all(abs(float(r.fit.normal @ base[0].fit.normal)) > 0.99 for r in base)
+    assert len(flange) > 1 and all(abs(float(r.fit.normal @ base[0].fit.normal)) < 0.1 for r in flange)
+    bore = max(groups["holes"], key=lambda r: r.fit.radius)
+    (boss,) = groups["bosses"]
+    assert abs(float(boss.fit.axis @ bore.fit.axis)) > 0.99 and boss.fit.radius > bore.fit.radius
+
+
+def test_a_stretch_runs_exactly_along_a_face_direction(joint):
+    """The principal direction of an uneven group is a few degrees off; unsnapped it shears the part."""
+    from slipdiff.edits import _stretch_direction
+
+    mesh, _, groups, frame = joint
+    for which in ("long", "short"):
+        d = _stretch_direction(Stretch("base+flange", 1.2, which), groups["base"] + groups["flange"], frame, mesh.vertices)
+        assert float(d.abs().max()) == pytest.approx(1.0, abs=1e-4)
+
+
+def test_a_narrower_joint_shortens_its_bore_and_keeps_its_diameter(joint):
+    """'free' picks the direction with room for the rigid holes: along the bore, which follows the
+    stretch (same diameter, shorter) instead of sticking out of the narrower block."""
+    mesh, regions, groups, frame = joint
+    narrower = next(e for e in preset("bracket", set(groups)) if e.name == "base wider x0.8, holes kept")
+    bore = max(groups["holes"], key=lambda r: r.fit.radius)
+    c = compile_edits(*joint, narrower)
+    at = torch.searchsorted(c.constraints.handles, bore.vertices)
+    assert bool((c.constraints.handles[at] == bore.vertices).all())  # the bore is a handle, not a rigid piece
+    target = c.targets[at]
+    length = lambda x: float((x @ bore.fit.axis).max() - (x @ bore.fit.axis).min())  # noqa: E731
+    assert length(target) == pytest.approx(0.8 * length(mesh.vertices[bore.vertices]), rel=1e-5)
+    assert fit_cylinder(target, max_iter=20).radius == pytest.approx(bore.fit.radius, rel=1e-3)
+    figures = augment(mesh, [narrower], category="bracket", regions=regions).variants[0].figures
+    assert figures["preserved_error"] < 1e-3 and figures["inverted_faces"] == 0
+
+
+def test_a_fixed_plate_lets_go_around_a_hole_that_grows_in_it():
+    """Holes grow while the plates stay: the plate's vertices next to a hole slide, the rest stay put."""
+    ctx = edit_context("l_bracket")
+    mesh, regions, groups, _ = ctx
+    bigger = next(e for e in preset("bracket", set(groups)) if e.name == "holes x1.3, base kept")
+    c = compile_edits(*ctx, bigger)
+    holes = mesh.labels["holes"]
+    plates = torch.unique(torch.cat([r.vertices for name in ("base", "flange") for r in groups[name]]))
+    handle = torch.zeros(mesh.num_vertices, dtype=torch.bool)
+    handle[c.constraints.handles] = True
+    near = torch.isin(mesh.faces, holes).any(dim=1)
+    next_to_holes = torch.unique(mesh.faces[near])
+    assert not bool(handle[next_to_holes[~torch.isin(next_to_holes, holes)]].any())  # the margin slides
+    far = plates[~torch.isin(plates, next_to_holes)]
+    assert bool(handle[far].float().mean() > 0.8)
+    variant = augment(mesh, [bigger], category="bracket", regions=regions).variants[0]
+    fixed = c.constraints.handles[~torch.isin(c.constraints.handles, holes)]
+    assert torch.allclose(variant.vertices[fixed], mesh.vertices[fixed], atol=1e-9)
+    assert variant.figures["inverted_faces"] == 0 and variant.figures["slippage_residual"] < 0.01

@@ -170,5 +170,8 @@ def test_auto_remesh_takes_cad_slivers_and_leaves_even_meshes_alone(shared_meshe
     assert float(_aspect(anchor).quantile(0.99)) < 5
     cup = prepare(shared_meshes / "container_cup.stl", max_edge=0.05)
     assert not any("remeshed" in r for r in cup.repairs) and any("split long edges" in r for r in cup.repairs)
+    can = prepare(shared_meshes / "container_can.stl")  # even on the whole, but its lid is a fan of needles
+    assert any("remeshed" in r and "aspect 3.6, 3.8 % needles" in r for r in can.repairs)
+    assert float(_aspect(can).quantile(0.99)) < 5
     with pytest.raises(MeshError, match="'auto' or None"):
         prepare(shared_meshes / "container_cup.stl", remesh="yes")
