@@ -141,10 +141,12 @@ class SlippageSolver:
             raise ValueError(f"mode must be 'slippage' or 'arap', not {mode!r}")
         device = torch.device(device or rest.device)
         self.dtype, self.device, self.mode = dtype, device, mode
-        # torch.compile fuses the elementwise local step and covariance assembly (the solver runs
-        # about 2x faster on CPU after a one-off compile of seconds); off so short runs start at once
+        # torch.compile fuses the elementwise local step, the covariance assembly and the convergence
+        # check (the solver runs about 2x faster on CPU after a one-off compile of seconds); off so
+        # short runs start at once
         self._local = torch.compile(_local_step, dynamic=False) if compile else _local_step
         self._assemble = torch.compile(_assemble_covariance, dynamic=False) if compile else _assemble_covariance
+        self._moves = torch.compile(_moves, dynamic=False) if compile else _moves
         p = rest.detach().cpu().numpy().astype(np.float64)
         n = len(p)
         w = cotangent_weights(p, faces.cpu().numpy())
@@ -232,25 +234,25 @@ class SlippageSolver:
         mixer = _Anderson(ANDERSON_DEPTH) if accelerate else None
         for it in range(iterations):
             # warm-started: one rotation step per iteration after the first
-            q, R, columns, b0 = self._local(self._covariance(x), q, spread, self.spoke, 1 if it else 3,
-                                            self.mode == "slippage")
+            q, columns, b0 = self._local(self._covariance(x), q, spread, self.spoke, 1 if it else 3,
+                                         self.mode == "slippage")
             b = self._arap_rhs(columns, b0)
             if self.regions:
                 # predictor without region terms, then project its positions: projecting the old x
                 # would hold every region back from sliding along itself
                 pred = self._global(b, None, t, *self.plain)
-                proj, turns = self._projections(pred, R, turns)
+                proj, turns = self._projections(pred, q, turns)
                 x_new = self._global(b, proj, t, self.factor, self.coupling)
             else:
                 x_new = self._global(b, None, t, self.factor, self.coupling)
-            step = (x_new - x).detach().abs().amax(dim=(0, 2)).cpu()  # largest coordinate move
-            reach = (x_new - self.rest[:, None]).detach().abs().amax(dim=(0, 2)).cpu()
+            step, reach = (m.cpu() for m in self._moves(x_new.detach(), x.detach(), self.rest))
             x = mixer.next(x, x_new) if mixer is not None else x_new
             newly = (step < tol * reach + 1e-7) & (done_at == iterations)
             done_at[newly] = it + 1
             residual = step
             if bool((done_at < iterations).all()):
                 break
+        R = _quat_to_matrix(q)  # the last local step's rotations, as the loop used them
         return DeformResult(x.transpose(0, 1), R.transpose(0, 1), done_at, residual, done_at < iterations)
 
     def _covariance(self, x: torch.Tensor) -> torch.Tensor:
@@ -262,7 +264,8 @@ class SlippageSolver:
     def _arap_rhs(self, columns: torch.Tensor, b0: torch.Tensor) -> torch.Tensor:
         """b_i = 1/2 sum_j w_ij (T_i + T_j)(p_i - p_j), from the local transforms' columns (3, N, B, 3)."""
         n, B = b0.shape[:2]
-        return b0 + 1e-9 * self.rest[:, None] + 0.5 * torch.sparse.mm(self.K_cols, columns.reshape(3 * n, 3 * B)).reshape(n, B, 3)
+        base = (b0 + 1e-9 * self.rest[:, None]).reshape(n, 3 * B)
+        return torch.addmm(base, self.K_cols, columns.reshape(3 * n, 3 * B), alpha=0.5).reshape(n, B, 3)
 
     def _global(self, b, proj, t, factor, coupling) -> torch.Tensor:
         """Solve for the free vertices given the ARAP right-hand side b (N, B, 3), region targets
@@ -270,13 +273,15 @@ class SlippageSolver:
         n, B = b.shape[:2]
         if proj is not None:
             b = b + self.weight * proj
-        rhs = b[self.free].reshape(len(self.free), 3 * B) - torch.sparse.mm(coupling, t.reshape(len(self.handles), 3 * B))
+        rhs = torch.addmm(b[self.free].reshape(len(self.free), 3 * B), coupling, t.reshape(len(self.handles), 3 * B), alpha=-1)
         sol = _Solve.apply(rhs, factor).reshape(len(self.free), B, 3)
         x = torch.empty(n, B, 3, dtype=self.dtype, device=self.device)
-        return x.index_copy(0, self.free, sol).index_copy(0, self.handles, t)
+        x.index_copy_(0, self.free, sol)  # in place into a fresh tensor: autograd records both
+        return x.index_copy_(0, self.handles, t)
 
-    def _projections(self, x: torch.Tensor, R: torch.Tensor, turns: torch.Tensor | None):
-        """Per-vertex sum over regions of closest-primitive positions (N, B, 3), and the region rotations."""
+    def _projections(self, x: torch.Tensor, q: torch.Tensor, turns: torch.Tensor | None):
+        """Per-vertex sum over regions of closest-primitive positions (N, B, 3), and the region rotations
+        (started, on the first call, from the mean of the vertex rotations q)."""
         B = x.shape[1]
         k, ids = self._member_region, self._member_ids
         pts = x[ids]
@@ -286,7 +291,7 @@ class SlippageSolver:
         cov = torch.zeros(len(self.regions), B, 3, 3, dtype=self.dtype, device=self.device)
         cov = cov.index_add(0, k, cur[..., :, None] * self._member_rest[:, None, None, :])
         if turns is None:
-            guess = torch.zeros_like(cov).index_add(0, k, R[ids])
+            guess = torch.zeros_like(cov).index_add(0, k, _quat_to_matrix(q[ids]))
             turns = _matrix_to_quat_guess(guess / size[..., None])
         turns = _rotation_part(cov, turns, steps=6)
         turn_m = _quat_to_matrix(turns)  # (K, B, 3, 3)
@@ -461,7 +466,12 @@ def _local_step(M: torch.Tensor, q: torch.Tensor, spread: torch.Tensor, spoke: t
         scale = ((R * M).sum(dim=(-1, -2)) / spread.clamp_min(1e-30)).clamp(0.2, 5.0)
         T = scale[..., None, None] * R
     columns = T.permute(3, 0, 1, 2).contiguous()
-    return q, R, columns, 0.5 * (T * spoke[:, None, None, :]).sum(dim=-1)
+    return q, columns, 0.5 * (T * spoke[:, None, None, :]).sum(dim=-1)
+
+
+def _moves(x_new: torch.Tensor, x: torch.Tensor, rest: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per variant, the largest coordinate move of an iteration and the largest from rest."""
+    return (x_new - x).abs().amax(dim=(0, 2)), (x_new - rest[:, None]).abs().amax(dim=(0, 2))
 
 
 def _assemble_covariance(x: torch.Tensor, spoke: torch.Tensor, k0, k1, k2) -> torch.Tensor:
