@@ -24,7 +24,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 REMESH_HELP = ("remesh isotropically to this edge length (unit box, e.g. 0.02), creases kept; 'auto' (default) does so "
-               "where most triangles are slivers (CAD exports: they fold under edits), 'off' never")
+               "where most triangles are slivers or many are needles (CAD exports: they fold under edits) and else "
+               "splits edges longer than 0.05, 'off' leaves the triangles as they are")
 
 
 def _remesh(value: str):

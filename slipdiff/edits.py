@@ -61,6 +61,9 @@ class Height:
 
     keep_height: stretch from that group's highest point instead (h' = h_k + scale (h - h_k), and
     h' = h below it), so a bracket's flange grows while the base plate it stands on stays as it is.
+    A region that hangs below that group (a flange under its base plate, standing on its end) grows
+    downward instead: its part below the group's largest face stretches from the support end, and
+    what lies above moves up with it, unchanged.
     """
 
     region: str
@@ -455,11 +458,17 @@ def _apply(edit, region, group, groups, frame, x: torch.Tensor, rest: torch.Tens
     a, origin = frame.axis.to(x), frame.origin.to(x)
     if isinstance(edit, Height):
         h = (x - origin) @ a
-        h_keep = 0.0
-        if edit.keep_height:
-            group_ids = torch.unique(torch.cat([r.vertices for r in _group(groups, edit.keep_height, edit)]))
-            h_keep = float(((rest[group_ids] - origin) @ a).max())
-        return x + (edit.scale - 1) * (h - h_keep).clamp_min(0)[:, None] * a
+        if not edit.keep_height:
+            return x + (edit.scale - 1) * h[:, None] * a
+        kept = _group(groups, edit.keep_height, edit)
+        top = float(((rest[torch.cat([r.vertices for r in kept])] - origin) @ a).max())
+        own = (rest[torch.unique(torch.cat([r.vertices for r in group]))] - origin) @ a
+        if float(own.max()) > top + 1e-9:  # the region rises above the kept group: it grows upward from its top
+            return x + (edit.scale - 1) * (h - top).clamp_min(0)[:, None] * a
+        # it hangs below it (a flange under its base plate, the part standing on the flange's end):
+        # what lies below the kept group's main face stretches, and everything above moves up with it
+        below = float(((rest[max(kept, key=lambda r: r.area).vertices] - origin) @ a).min())
+        return x + (edit.scale - 1) * (h.clamp_max(below) - float(own.min()))[:, None] * a
     if isinstance(edit, Offset):
         return x + edit.distance * frame.height * a
     if isinstance(edit, Stretch):

@@ -26,6 +26,7 @@ SLIVER_ASPECT = 6.0  # remesh="auto" remeshes a mesh whose median triangle has a
 SLIVER = 20.0  # ... or whose triangles of an aspect above this (a fan of needles across a flat face) are
 SLIVER_SHARE = 0.02  # ... more than this share of all: a few of them already fold under edits
 AUTO_EDGE = 0.02  # ... to this edge length (unit box): finer than the root gap of a gear's teeth
+AUTO_MAX_EDGE = 0.05  # else remesh="auto" splits edges longer than this, so that every face has vertices to move
 
 
 @dataclass
@@ -97,7 +98,9 @@ def prepare(
         whose sliver triangles (a flat face fanned from its holes) fold under edits. "auto" (the
         default) does so, to AUTO_EDGE, when the median triangle is a sliver (longest edge squared
         over twice the area above SLIVER_ASPECT; an equilateral triangle has 1.15), or when more than
-        SLIVER_SHARE of the triangles are needles (aspect above SLIVER); None: never.
+        SLIVER_SHARE of the triangles are needles (aspect above SLIVER), and else splits edges
+        longer than `max_edge` or AUTO_MAX_EDGE (a cup's wall made of tall triangles from rim to
+        foot has no vertex halfway up for a bulge to move); None: never (and `max_edge` as given).
     Raises `MeshError` naming the problem when the input cannot be made a closed solid.
     """
     tm, label = _load(source)
@@ -114,6 +117,7 @@ def prepare(
     if remesh == "auto":
         aspect = triangle_aspects(unit)
         remesh = AUTO_EDGE if np.median(aspect) > SLIVER_ASPECT or (aspect > SLIVER).mean() > SLIVER_SHARE else None
+        max_edge = max_edge or AUTO_MAX_EDGE
     elif isinstance(remesh, str):
         raise MeshError(f"remesh must be an edge length, 'auto' or None, not {remesh!r}")
     if remesh:  # even triangles: splitting edges first would only make more of them

@@ -90,12 +90,17 @@ def test_every_builtin_preset_has_24_edit_sets_that_compile(name):
     sets = preset(mesh.category, set(groups))
     assert len(sets) == 24 and len({s.name for s in sets}) == 24
     for es in sets:
-        c = compile_edits(mesh, regions, groups, frame, es)
-        assert len(c.constraints.handles) > 0
+        assert _moves_something(mesh, compile_edits(mesh, regions, groups, frame, es)), es.name
+
+
+def _moves_something(mesh, compiled) -> bool:
+    """Some handle's target is 0.1 % of the box away from rest: the edit set is not a no-op."""
+    return float((compiled.targets - mesh.vertices[compiled.constraints.handles]).norm(dim=1).max()) > 1e-3
 
 
 @pytest.mark.parametrize("file, category", [("container_cup.stl", "container"), ("fastener_hex_nut.ply", "fastener"),
-                                            ("gear_gearwheel.stl", "gear"), ("bracket_anchor.off", "bracket")])
+                                            ("gear_gearwheel.stl", "gear"), ("bracket_anchor.off", "bracket"),
+                                            ("bracket_joint.off", "bracket"), ("container_can.stl", "container")])
 def test_presets_apply_to_real_meshes_through_detected_regions(shared_meshes, file, category):
     mesh = prepare(shared_meshes / file)
     regions = detect_regions(mesh)
@@ -103,7 +108,8 @@ def test_presets_apply_to_real_meshes_through_detected_regions(shared_meshes, fi
     sets = preset(category, set(groups))
     frame = object_frame(mesh, groups, regions)
     assert len(sets) == 24
-    assert all(len(compile_edits(mesh, regions, groups, frame, es).constraints.handles) for es in sets)
+    for es in sets:  # a flange that hangs below its base (the anchor) grows downward rather than not at all
+        assert _moves_something(mesh, compile_edits(mesh, regions, groups, frame, es)), es.name
 
 
 def test_augment_cli_writes_variants_with_the_canonical_connectivity(tmp_path, capsys):

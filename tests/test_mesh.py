@@ -13,7 +13,7 @@ def _box(extents=(0.04, 0.02, 0.01)):
 def test_normalises_to_unit_box_and_maps_back_to_input_units():
     box = _box()
     box.apply_translation([1.0, 2.0, 3.0])
-    mesh = prepare(box)
+    mesh = prepare(box, remesh=None)  # as it is: the vertices map back one to one
     lo, hi = mesh.vertices.min(0).values, mesh.vertices.max(0).values
     assert torch.allclose((lo + hi) / 2, torch.zeros(3, dtype=torch.float64), atol=1e-12)
     assert float((hi - lo).max()) == pytest.approx(1.0)
@@ -27,7 +27,7 @@ def test_loads_every_format(tmp_path, ext):
     sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
     path = tmp_path / f"ball{ext}"
     sphere.export(path)
-    mesh = prepare(path)
+    mesh = prepare(path, remesh=None)  # as loaded: no edge split
     assert mesh.watertight
     assert mesh.num_vertices == len(sphere.vertices)
     assert mesh.scale == pytest.approx(0.1, rel=1e-3)
@@ -45,7 +45,7 @@ def test_obj_split_along_texture_seams_is_merged(tmp_path):
     lines += [f"f {3 * k + 1}/{3 * k + 1} {3 * k + 2}/{3 * k + 2} {3 * k + 3}/{3 * k + 3}" for k in range(len(box.faces))]
     path = tmp_path / "seams.obj"
     path.write_text("\n".join(lines) + "\n")
-    mesh = prepare(path)
+    mesh = prepare(path, remesh=None)
     assert mesh.watertight and mesh.num_vertices == 8
     assert any("merged" in r for r in mesh.repairs)
 
@@ -168,8 +168,11 @@ def test_auto_remesh_takes_cad_slivers_and_leaves_even_meshes_alone(shared_meshe
     anchor = prepare(shared_meshes / "bracket_anchor.off")  # remesh="auto" is the default
     assert any("remeshed" in r and "aspect 12.0" in r for r in anchor.repairs)
     assert float(_aspect(anchor).quantile(0.99)) < 5
-    cup = prepare(shared_meshes / "container_cup.stl", max_edge=0.05)
+    cup = prepare(shared_meshes / "container_cup.stl")
     assert not any("remeshed" in r for r in cup.repairs) and any("split long edges" in r for r in cup.repairs)
+    longest = lambda m: float((m.vertices[m.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)].diff(dim=1)).norm(dim=2).max())  # noqa: E731
+    as_is = prepare(shared_meshes / "container_cup.stl", remesh=None)
+    assert longest(as_is) > 0.3 and longest(cup) < 0.1  # every face now has vertices for an edit to move
     can = prepare(shared_meshes / "container_can.stl")  # even on the whole, but its lid is a fan of needles
     assert any("remeshed" in r and "aspect 3.6, 3.8 % needles" in r for r in can.repairs)
     assert float(_aspect(can).quantile(0.99)) < 5
