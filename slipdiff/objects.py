@@ -116,7 +116,7 @@ def _threaded_rod(major, pitch, depth, length, thread_length, columns: int = 32,
     k = np.roll(np.arange(columns), -1)
     caps = np.concatenate([np.column_stack([ring_lo[k], ring_lo, np.full(columns, bottom)]),
                            np.column_stack([ring_hi, ring_hi[k], np.full(columns, top)])])
-    rod = prepare((verts, np.concatenate([faces, caps])))
+    rod = prepare((verts, np.concatenate([faces, caps])), remesh=None)  # cleaned only: its grid follows the helix
     v = rod.to_input_units(rod.vertices).numpy()
     return mf.Manifold(mf.Mesh64(vert_properties=v, tri_verts=rod.faces.numpy().astype(np.uint32)))
 
