@@ -88,7 +88,7 @@ def speed():
     scaling = []
     tm = mug.to_trimesh()
     for options in ({"target_faces": 2_000}, {}, {"max_edge": 0.0095}):
-        mesh = prepare(tm, **options)
+        mesh = prepare(tm, remesh=None, **options)  # sizes as asked: no automatic remeshing or edge split
         c = radial_batch(mesh)
         _, t = time_ours(mesh, c, "slippage", compile=True)
         scaling.append({"vertices": mesh.num_vertices, "s_per_variant": t / n})

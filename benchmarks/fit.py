@@ -50,7 +50,7 @@ def bench_regions():
     mug = load_builtin("mug").to_trimesh()
     out = []
     for options in ({"target_faces": 2_000}, {}, {"max_edge": 0.0095}):  # about 1k, 10k, 100k vertices
-        mesh = prepare(mug, **options)
+        mesh = prepare(mug, remesh=None, **options)  # sizes as asked: no automatic remeshing or edge split
         t = time.perf_counter()
         regions = detect_regions(mesh)
         out.append({"vertices": mesh.num_vertices, "seconds": time.perf_counter() - t, "regions": len(regions)})
