@@ -361,3 +361,24 @@ def test_a_fixed_plate_lets_go_around_a_hole_that_grows_in_it():
     fixed = c.constraints.handles[~torch.isin(c.constraints.handles, holes)]
     assert torch.allclose(variant.vertices[fixed], mesh.vertices[fixed], atol=1e-9)
     assert variant.figures["inverted_faces"] == 0 and variant.figures["slippage_residual"] < 0.01
+
+
+def test_a_flange_hanging_below_its_base_grows_downward(shared_meshes):
+    """The anchor stands on the end of a flange that hangs below its base plate: 'flange taller'
+    stretches the flange below the plate's underside and lifts the plate with it, unchanged."""
+    mesh = prepare(shared_meshes / "bracket_anchor.off")
+    regions = detect_regions(mesh)
+    groups = name_regions(mesh, regions, "bracket")
+    frame = object_frame(mesh, groups, regions)
+    taller = next(e for e in preset("bracket", set(groups)) if e.name == "flange taller x1.3, holes kept")
+    c = compile_edits(mesh, regions, groups, frame, taller)
+    h = lambda p: (p - frame.origin) @ frame.axis  # noqa: E731
+    underside = float(h(mesh.vertices[max(groups["base"], key=lambda r: r.area).vertices]).min())
+    flange = torch.cat([r.vertices for r in groups["flange"]])
+    features = torch.cat([r.vertices for name in ("holes", "bosses") for r in groups[name]])
+    on = torch.isin(c.constraints.handles, flange) & ~torch.isin(c.constraints.handles, features)  # holes move as they are
+    before, after = h(mesh.vertices[c.constraints.handles[on]]), h(c.targets[on])
+    low, high = before < underside - 1e-6, before > underside + 1e-6
+    assert bool(low.any()) and bool(high.any())
+    assert torch.allclose(after[low], before[low] * 1.3, atol=1e-9)  # from the support end (h = 0)
+    assert torch.allclose(after[high] - before[high], torch.full_like(before[high], 0.3 * underside), atol=1e-9)
