@@ -128,16 +128,15 @@ def _bracket(names):
     plates = "base+flange" if "flange" in names else "base"
     sets = []
     for s in (0.8, 0.85, 0.9, 0.95, 1.05, 1.1, 1.2, 1.3):
-        edits = (Stretch(plates, s, "free"),)
-        sets.append(EditSet(f"base wider x{s}, holes kept", edits + keep))
+        sets.append(EditSet(f"base wider x{s}, holes kept", (Stretch(plates, s, "free"),) + keep))
     for s in (0.7, 0.8, 0.85, 0.9, 1.1, 1.15, 1.2, 1.3):
         sets.append(EditSet(f"holes x{s}, base kept", (Radial("holes", s), Preserve(plates, "fixed"))
                             + ((Preserve("bosses", "fixed"),) if bosses else ())))
     for h in (0.8, 0.85, 0.9, 0.95, 1.05, 1.1, 1.2, 1.3):
         region = "flange" if "flange" in names else "base"
-        # a flange grows above the base plate, which stays as it is
-        above = "base" if region == "flange" else None
-        sets.append(EditSet(f"{region} taller x{h}, holes kept", (Height(region, h, keep_height=above),) + keep))
+        # a flange grows away from the base plate, which keeps its shape
+        plate = "base" if region == "flange" else None
+        sets.append(EditSet(f"{region} taller x{h}, holes kept", (Height(region, h, keep_height=plate),) + keep))
     return sets
 
 
