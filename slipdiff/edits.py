@@ -27,6 +27,7 @@ from .regions import Region
 
 
 MARGIN_RINGS = 3  # free vertices between a preserved feature and the handles of an edit around it
+BLEND_STRAIN = 0.2  # at most this strain in the margin where a carried feature and its surroundings disagree
 TEETH_FROM = 0.15  # on a gear without labels, teeth start this share of the tooth height above the root circle
 SNAP_DEGREES = 20  # a stretch's principal direction within this of one of its faces' directions takes that one
 DISK_HOLE = 0.25  # a piece around the axis whose innermost vertex is nearer than this share of its outermost is a disc
@@ -285,12 +286,25 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
     # A preserved feature that an edit touches moves with it, unchanged: each connected piece (each
     # hole of a set of holes) translates by the mean displacement the edits give the vertices it
     # shares with them (a hole in a widened plate, a mug's handle); untouched pieces stay rigid.
+    # A stretch (linear) moves a piece by its value at the piece's centre rather than at the shared
+    # vertices: a boss standing on one end of its footprint would otherwise lag behind the part
+    # around it, and the faces between them fold.
+    # Where the piece then disagrees with the edit at the shared vertices, the edit lets go of a
+    # margin wide enough (`_blend_rings`) that the free vertices in it are strained by BLEND_STRAIN at most.
     carried = torch.zeros(n, dtype=torch.bool)
+    margins: list[tuple[torch.Tensor, int]] = []
     rigid_pieces = [piece for ids in rigid.values() for piece in pieces(mesh, ids)]
     for piece in rigid_pieces:
         shared = piece[owned[piece]]
         if len(shared):
-            targets[piece] = p[piece] + (targets[shared] - p[shared]).mean(dim=0)
+            move = (targets[shared] - p[shared]).mean(dim=0)
+            if stretches:
+                ends = torch.stack([p[shared].mean(dim=0), p[piece].mean(dim=0)])
+                along = _stretched(stretches, frame, p, ends) - ends
+                lag = along[1] - along[0]
+                move = move + lag
+                margins.append((piece, _blend_rings(mesh, float(lag.norm()))))
+            targets[piece] = p[piece] + move
             carried[piece] = True
     # where an edit moves part of a fixed region (a hole that grows in a plate that stays), the edit
     # wins, and the fixed region lets go of a margin around it, which slides in its own surface
@@ -303,6 +317,11 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
     keep |= fixed
     if bool((keep & owned).any()):
         owned &= ~_grow_ring(mesh, keep, MARGIN_RINGS)  # preserved features win, with a margin to blend in
+    for piece, rings in margins:
+        if rings > MARGIN_RINGS:
+            mask = torch.zeros(n, dtype=torch.bool)
+            mask[piece] = True
+            owned &= ~_grow_ring(mesh, mask, rings)
     handles_mask = owned | fixed | carried
     targets[fixed] = p[fixed]
     if rigid:
@@ -547,6 +566,13 @@ def _principal(points: torch.Tensor, axis: torch.Tensor, which: str) -> torch.Te
     d = d - (d @ axis)[:, None] * axis
     _, vecs = torch.linalg.eigh(d.T @ d)
     return vecs[:, 2] if which == "long" else vecs[:, 1]
+
+
+def _blend_rings(mesh: Mesh, gap: float) -> int:
+    """Rings of free vertices over which a preserved piece `gap` away from where an edit would put
+    its surroundings blends in with strain BLEND_STRAIN at most (MARGIN_RINGS at least)."""
+    e = mesh.vertices[mesh.faces[:, [0, 1, 2]]] - mesh.vertices[mesh.faces[:, [1, 2, 0]]]
+    return max(MARGIN_RINGS, int(np.ceil(gap / (BLEND_STRAIN * float(e.norm(dim=-1).mean())))))
 
 
 def _grow_ring(mesh: Mesh, mask: torch.Tensor, rings: int) -> torch.Tensor:

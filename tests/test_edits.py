@@ -11,7 +11,7 @@ from slipdiff import BUILTINS, detect_regions, load_builtin, prepare
 from slipdiff.augment import augment
 from slipdiff.cli import main
 from slipdiff.edits import (Bulge, EditError, EditSet, Height, Preserve, Radial, Stretch, compile_edits, name_regions,
-                            object_frame, parse_edit)
+                            object_frame, parse_edit, pieces)
 from slipdiff.fit import fit_cylinder
 from slipdiff.presets import preset
 
@@ -363,13 +363,19 @@ def test_a_fixed_plate_lets_go_around_a_hole_that_grows_in_it():
     assert variant.figures["inverted_faces"] == 0 and variant.figures["slippage_residual"] < 0.01
 
 
-def test_a_flange_hanging_below_its_base_grows_downward(shared_meshes):
-    """The anchor stands on the end of a flange that hangs below its base plate: 'flange taller'
-    stretches the flange below the plate's underside and lifts the plate with it, unchanged."""
+@pytest.fixture(scope="module")
+def anchor(shared_meshes):
+    """The CGAL anchor: a base plate, a flange hanging below it, and a tilted boss on a wedge."""
     mesh = prepare(shared_meshes / "bracket_anchor.off")
     regions = detect_regions(mesh)
     groups = name_regions(mesh, regions, "bracket")
-    frame = object_frame(mesh, groups, regions)
+    return mesh, regions, groups, object_frame(mesh, groups, regions)
+
+
+def test_a_flange_hanging_below_its_base_grows_downward(anchor):
+    """The anchor stands on the end of a flange that hangs below its base plate: 'flange taller'
+    stretches the flange below the plate's underside and lifts the plate with it, unchanged."""
+    mesh, regions, groups, frame = anchor
     taller = next(e for e in preset("bracket", set(groups)) if e.name == "flange taller x1.3, holes kept")
     c = compile_edits(mesh, regions, groups, frame, taller)
     h = lambda p: (p - frame.origin) @ frame.axis  # noqa: E731
@@ -382,3 +388,30 @@ def test_a_flange_hanging_below_its_base_grows_downward(shared_meshes):
     assert bool(low.any()) and bool(high.any())
     assert torch.allclose(after[low], before[low] * 1.3, atol=1e-9)  # from the support end (h = 0)
     assert torch.allclose(after[high] - before[high], torch.full_like(before[high], 0.3 * underside), atol=1e-9)
+
+
+def test_a_boss_carried_by_a_stretch_moves_with_its_centre_and_blends_in(anchor):
+    """The anchor's tilted boss meets the base plate at one end of its length. Moved like the plate
+    at that footprint, it lagged behind the block beside its other end when the part got wider, and
+    the narrow notch between them folded. It moves as the stretch moves its centre, and the plate lets
+    go around it far enough to take up the difference."""
+    mesh, regions, groups, _ = anchor
+    sets = [e for e in preset("bracket", set(groups)) if e.name in ("base wider x0.8, holes kept", "base wider x1.3, holes kept")]
+    bosses = torch.unique(torch.cat([r.vertices for r in groups["bosses"]]))
+    tilted = max(groups["bosses"], key=lambda r: r.area)
+    boss = next(piece for piece in pieces(mesh, bosses) if bool(torch.isin(tilted.vertices, piece).all()))
+    assert len(sets) == 2
+    for es in sets:
+        c = compile_edits(*anchor, es)
+        at = torch.searchsorted(c.constraints.handles, boss)
+        assert bool((c.constraints.handles[at.clamp_max(len(c.constraints.handles) - 1)] == boss).all())  # a handle
+        move = c.targets - mesh.vertices[c.constraints.handles]
+        shift = move[at]
+        assert torch.allclose(shift, shift[0].expand_as(shift), atol=1e-12)  # rigidly
+        # the stretch maps x to x + (s - 1)(x.d)d; d from the most displaced handle
+        d = move[move.norm(dim=1).argmax()]
+        d = d / d.norm()
+        centre = mesh.vertices[boss].mean(dim=0)
+        assert torch.allclose(shift[0], (es.edits[0].scale - 1) * (centre @ d) * d, atol=1e-9)
+        variant = augment(mesh, [es], category="bracket", regions=regions).variants[0]
+        assert variant.figures["inverted_faces"] == 0 and variant.figures["slippage_residual"] < 0.01
