@@ -15,10 +15,11 @@ import json
 import os
 import tempfile
 from collections import Counter
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+import roma
 import torch
 import trimesh
 
@@ -38,6 +39,7 @@ FPS = 20.0
 # that its variants, whose contacts move a little more, still meet it (else the best grasp that held)
 DEMO_CONTACT_MARGIN = 0.5
 APPROACH = 0.10  # m above the grasp, along the approach axis
+REST_TOLERANCE_DEGREES = 1.0  # a mesh whose nearest resting pose is within this of its own stands as given
 LIFT = 0.20  # m
 # Phase name and duration (s); 15 s in all, 300 steps at 20 Hz.
 PHASES = (("approach", 3.0), ("descend", 1.5), ("close", 1.2), ("lift", 2.0), ("carry", 3.0), ("lower", 2.0),
@@ -70,6 +72,38 @@ def object_points(mesh: Mesh, vertices: torch.Tensor | None = None) -> np.ndarra
     """Vertices (unit frame; default the canonical ones) in the object's frame, in metres."""
     v = mesh.vertices if vertices is None else vertices
     return (mesh.to_input_units(v.detach().to(torch.float64)) * metres_per_unit(mesh)).cpu().numpy()
+
+
+def resting_turn(mesh: Mesh) -> np.ndarray:
+    """The smallest rotation (3, 3) that brings `mesh` from its own orientation to the nearest pose it
+    rests in on a flat table (identity when it stands as given).
+
+    Quasi-static: trimesh's stable poses of the convex hull about the centre of mass; the one whose
+    downward direction is nearest the mesh's -z is the pose it tips into (MuJoCo lets the CGAL anchor
+    fall 20.3 degrees; this gives 20.4).
+    """
+    poses, _ = trimesh.poses.compute_stable_poses(mesh.to_trimesh())
+    down = np.array([T[:3, :3].T @ [0.0, 0.0, -1.0] for T in poses])
+    nearest = down[int(np.argmax(-down[:, 2]))]
+    if -nearest[2] >= np.cos(np.radians(REST_TOLERANCE_DEGREES)):
+        return np.eye(3)
+    # about nearest x (-z): the turn that tips it over onto that face, without any spin about z
+    axis = np.cross(nearest, [0.0, 0.0, -1.0])
+    rotvec = axis / np.linalg.norm(axis) * np.arccos(np.clip(-nearest[2], -1, 1))
+    return roma.rotvec_to_rotmat(torch.as_tensor(rotvec)).numpy()
+
+
+def turned_to_rest(mesh: Mesh) -> tuple[Mesh, float]:
+    """`mesh` turned (about its unit frame's origin) into the pose it rests in, and the angle in
+    degrees (0: it stands as given, and is returned unchanged). A demo of an object that tips over as
+    it is put down would plan its grasp on a pose the object is not in."""
+    turn = resting_turn(mesh)
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(turn) - 1) / 2, -1, 1))))
+    if angle == 0.0:
+        return mesh, 0.0
+    turned = replace(mesh, vertices=mesh.vertices @ torch.as_tensor(turn).T)
+    turned.repairs = mesh.repairs + [f"turned {angle:.1f} degrees into the pose it rests in (as given, it tips over)"]
+    return turned, angle
 
 
 def rest_pose(points: np.ndarray, xy, yaw: float) -> np.ndarray:
@@ -201,6 +235,9 @@ def _distinct(grasps: list[Grasp], count: int) -> list[Grasp]:
 def record_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), attempts: int = 6,
                 seed: int = 0) -> Demo:
     """Record one successful pick-and-place of `mesh` (at its real size) with the scripted expert."""
+    if not np.allclose(resting_turn(mesh), np.eye(3)):
+        raise SlipdiffError(f"{mesh.name}: the mesh does not rest as it is oriented (it would tip over on the table); "
+                            "turn it first with slipdiff.demo.turned_to_rest")
     points = object_points(mesh)
     faces = mesh.faces.cpu().numpy()
     surface = trimesh.Trimesh(points, faces, process=False)

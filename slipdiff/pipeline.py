@@ -29,7 +29,7 @@ import torch
 from tqdm import tqdm
 
 from .augment import augment, write_variants
-from .demo import METRES_PER_UNIT, cached_demo, object_points
+from .demo import METRES_PER_UNIT, cached_demo, object_points, turned_to_rest
 from .errors import SlipdiffError
 from .lerobot_io import pose_to_vector, write_episodes
 from .objects import builtin_names, load_object
@@ -113,7 +113,11 @@ def _load(source: Source):
         return load_object(source.name), None
     mesh = load_object(source.path, remesh=source.remesh)
     mesh.name, mesh.category = source.name, source.category
-    return mesh, set_units(mesh, source.units, source.size)
+    note = set_units(mesh, source.units, source.size)
+    mesh, angle = turned_to_rest(mesh)
+    if angle:
+        note = "; ".join(filter(None, [note, f"turned {angle:.0f} degrees into the pose it rests in (as given, it tips over)"]))
+    return mesh, note
 
 
 def _atomic_npz(path: Path, **arrays) -> None:

@@ -7,8 +7,9 @@ import trimesh
 
 from slipdiff import prepare
 from slipdiff.correspondence import map_points
-from slipdiff.demo import DEMO_CONTACT_MARGIN, Demo, object_points, record_demo
+from slipdiff.demo import DEMO_CONTACT_MARGIN, Demo, object_points, record_demo, resting_turn, turned_to_rest
 from slipdiff.errors import SlipdiffError
+from slipdiff.pipeline import Source, _load
 from slipdiff.grasp import MAX_NORMAL_ANGLE, TABLE_CLEARANCE, antipodal_grasps, clear_of_table, hand_collides, lowest_hand_point
 from slipdiff.sim.criteria import CONTACT_TOLERANCE, LIFT_HEIGHT, PLACEMENT_TOLERANCE
 
@@ -92,3 +93,28 @@ def test_points_in_fingers_match_the_fingers_collision_meshes():
     inside = points_in_fingers(torch.as_tensor(points), torch.tensor(opening)).numpy()
     expected = (hulls[0].find_simplex(points) >= 0) | (hulls[1].find_simplex(points) >= 0)
     assert inside.sum() > 100 and (inside == expected).mean() > 0.999
+
+
+def test_a_mesh_that_would_tip_over_is_refused_and_turned_into_the_pose_it_rests_in():
+    box = trimesh.creation.box([0.04, 0.03, 0.02])
+    box.apply_transform(trimesh.transformations.rotation_matrix(np.radians(30), [1, 0, 0]))
+    mesh = prepare(box, name="tilted_box", remesh=None)
+    mesh.units = "m"
+    with pytest.raises(SlipdiffError, match="tilted_box: the mesh does not rest as it is oriented"):
+        record_demo(mesh)
+    turned, angle = turned_to_rest(mesh)
+    assert angle == pytest.approx(30.0, abs=0.1)  # back onto the face it stood nearest to, not the side at 60
+    extent = turned.vertices.max(0).values - turned.vertices.min(0).values
+    assert sorted((extent / extent.max()).tolist()) == pytest.approx([0.5, 0.75, 1.0], abs=1e-6)  # flat on a face again
+    assert "turned 30.0 degrees" in turned.repairs[-1]
+    assert turned_to_rest(turned) == (turned, 0.0)
+
+
+def test_the_real_anchor_is_turned_to_rest_on_the_table_before_its_demo(shared_meshes):
+    """As given, the CGAL anchor stands on the end of its flange and falls 20 degrees onto its plate's
+    edge when put down (MuJoCo agrees), so its demo grasped where the part no longer was."""
+    mesh, note = _load(Source("bracket_anchor", str(shared_meshes / "bracket_anchor.off"), "bracket"))
+    assert "turned 20 degrees into the pose it rests in" in note
+    assert np.allclose(resting_turn(mesh), np.eye(3))
+    joint, note = _load(Source("bracket_joint", str(shared_meshes / "bracket_joint.off"), "bracket"))
+    assert "turned" not in (note or "")  # it stands as given
