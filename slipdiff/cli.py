@@ -181,7 +181,7 @@ def _demo(args) -> int:
 
     from .demo import cached_demo
     from .objects import builtin_names, load_object
-    from .pipeline import set_units
+    from .pipeline import ready_for_the_table
 
     if args.all == bool(args.mesh):
         print("slipdiff: error: name one mesh or pass --all", file=sys.stderr)
@@ -191,7 +191,7 @@ def _demo(args) -> int:
     for name in tqdm(names, desc="demos", disable=len(names) == 1, leave=False):
         mesh = load_object(name)
         if mesh.units is None:
-            note = set_units(mesh, args.units, args.size)
+            mesh, note = ready_for_the_table(mesh, args.units, args.size)
             if note:
                 tqdm.write(f"{mesh.name}: {note}")
         demo = cached_demo(mesh, seed=args.seed)

@@ -108,16 +108,22 @@ def set_units(mesh, units: str | None = None, size: float | None = None) -> str 
             f"the typical {mesh.category or 'object'} size; pass --units or --size to choose")
 
 
+def ready_for_the_table(mesh, units: str | None = None, size: float | None = None):
+    """A mesh file as the simulation needs it: its scale set (`set_units`) and, if it would tip over
+    as drawn, turned into the pose it rests in. Returns the mesh and a note of what was assumed."""
+    note = set_units(mesh, units, size)
+    mesh, angle = turned_to_rest(mesh)
+    if angle:
+        note = "; ".join(filter(None, [note, f"turned {angle:.0f} degrees into the pose it rests in (as given, it tips over)"]))
+    return mesh, note
+
+
 def _load(source: Source):
     if source.path is None:
         return load_object(source.name), None
     mesh = load_object(source.path, remesh=source.remesh)
     mesh.name, mesh.category = source.name, source.category
-    note = set_units(mesh, source.units, source.size)
-    mesh, angle = turned_to_rest(mesh)
-    if angle:
-        note = "; ".join(filter(None, [note, f"turned {angle:.0f} degrees into the pose it rests in (as given, it tips over)"]))
-    return mesh, note
+    return ready_for_the_table(mesh, source.units, source.size)
 
 
 def _atomic_npz(path: Path, **arrays) -> None:
