@@ -1,9 +1,9 @@
 # Set-up and the main commands. `make demo` and `make test` each create the environment first.
 VENV ?= .venv
 PY := $(VENV)/bin/python
-# The CPU build that lies on disk here; on a GPU machine use e.g.
-#   make setup TORCH="torch==2.13.0 --index-url https://download.pytorch.org/whl/cu128"
-TORCH ?= torch==2.13.0
+# torch and torchvision first, as a pair that imports together (PyPI's torchvision links CUDA and does not
+# load beside the CPU-only torch build); both run on CPUs, and on GPUs where there are.
+TORCH ?= torch==2.14.1 torchvision==0.29.1
 OUT ?= out
 
 .PHONY: setup demo test bench clean

@@ -31,6 +31,15 @@ class Variant:
     converged: bool
     figures: dict = field(default_factory=dict)
 
+    @property
+    def problem(self) -> str | None:
+        """Why the variant is no valid shape (its surface folds over or runs into itself), or None."""
+        inverted, inside = self.figures.get("inverted_faces", 0), self.figures.get("self_intersections", 0)
+        if inverted or inside:
+            return (f"edit set {self.edit_set.name!r} folds the surface over or makes it intersect itself "
+                    f"({inverted} inverted faces, {inside} faces inside the solid); use milder values")
+        return None
+
     def summary(self) -> dict:
         return {**self.edit_set.to_dict(), "iterations": self.iterations, "residual": self.residual,
                 "converged": self.converged, **self.figures}
@@ -97,24 +106,12 @@ def write_variants(aug: Augmentation, out) -> dict:
     """Write canonical.ply, variant_NNN.ply (input units, canonical vertex order and faces),
     variants.json and variants.png into `out`; every file is written atomically."""
     import json
-    import os
-    import tempfile
     from pathlib import Path
 
+    from .atomic import write_atomic as atomic
     from .render import save_panels
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-
-    def atomic(path: Path, write):
-        fd, tmp = tempfile.mkstemp(suffix=path.suffix, dir=out)
-        os.close(fd)
-        try:
-            write(tmp)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
 
     mesh = aug.mesh
     atomic(out / "canonical.ply", lambda p: mesh.to_trimesh(input_units=True).export(p, file_type="ply"))

@@ -1,4 +1,4 @@
-"""The `slipdiff` command line: objects, inspect, augment, demo, generate, push."""
+"""The `slipdiff` command line: objects, inspect, augment, demo, generate, replay, push."""
 
 from __future__ import annotations
 
@@ -12,7 +12,10 @@ from .errors import SlipdiffError
 
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, or a bad argument (already said in one line)
+        return int(exc.code or 0)
     try:
         return args.run(args)
     except SlipdiffError as exc:
@@ -26,6 +29,36 @@ def main(argv: list[str] | None = None) -> int:
 REMESH_HELP = ("remesh isotropically to this edge length (unit box, e.g. 0.02), creases kept; 'auto' (default) does so "
                "where most triangles are slivers or many are needles (CAD exports: they fold under edits) and else "
                "splits edges longer than 0.05, 'off' leaves the triangles as they are")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (`slipdiff generate: error: ...`), exit code 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _count(least: int):
+    """An argparse type: an integer of at least `least`."""
+    def parse(value: str) -> int:
+        try:
+            n = int(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{value!r} is not a whole number") from None
+        if n < least:
+            raise argparse.ArgumentTypeError(f"must be at least {least}, got {n}")
+        return n
+    return parse
+
+
+def _positive(value: str) -> float:
+    try:
+        x = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{value!r} is not a number") from None
+    if not x > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return x
 
 
 def _remesh(value: str):
@@ -42,8 +75,8 @@ def _remesh(value: str):
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="slipdiff", description="Geometry-aware demonstration augmentation for robot learning.")
-    sub = p.add_subparsers(dest="command", required=True)
+    p = _Parser(prog="slipdiff", description="Geometry-aware demonstration augmentation for robot learning.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     o = sub.add_parser("objects", help="list the built-in canonical objects")
     o.add_argument("--json", action="store_true", help="print a JSON list")
@@ -60,7 +93,7 @@ def _parser() -> argparse.ArgumentParser:
 
     a = sub.add_parser("augment", help="make slippage-preserving shape variants of a mesh")
     a.add_argument("mesh", metavar="MESH_OR_NAME", help="a mesh file or a built-in name")
-    a.add_argument("--variants", type=int, default=24, help="how many of the preset's 24 edit sets (default 24)")
+    a.add_argument("--variants", type=_count(1), default=24, help="how many of the preset's 24 edit sets (default 24)")
     a.add_argument("--out", required=True, help="output folder")
     a.add_argument("--preset", metavar="CATEGORY", choices=["gear", "fastener", "bracket", "container"],
                    help="the category whose preset to use (default: the built-in's category)")
@@ -68,7 +101,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="one edit, e.g. radial:wall:1.2 or bulge:region=wall,amplitude=0.05; "
                         "all --edit options form one variant (instead of the preset)")
     a.add_argument("--seed", type=int, default=0, help="seed for choosing edit sets (default 0)")
-    a.add_argument("--iterations", type=int, default=60, help="solver iterations at most (default 60)")
+    a.add_argument("--iterations", type=_count(1), default=60, help="solver iterations at most (default 60)")
     a.add_argument("--max-edge", type=float, help="split edges longer than this (unit box) before deforming")
     a.add_argument("--remesh", type=_remesh, default="auto", metavar="EDGE|auto|off", help=REMESH_HELP)
     a.add_argument("--compile", action="store_true", help="torch.compile the solver (a one-off compile; faster from a few dozen variants)")
@@ -79,7 +112,7 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--all", action="store_true", help="record (or check the cache of) every built-in object")
     d.add_argument("--out", help="write the demo as a LeRobot dataset to this new folder")
     d.add_argument("--units", choices=["m", "cm", "mm"], help="the mesh file's length unit (default: inferred from its size)")
-    d.add_argument("--size", type=float, metavar="METRES", help="instead of --units: the mesh's largest extent in metres "
+    d.add_argument("--size", type=_positive, metavar="METRES", help="instead of --units: the mesh's largest extent in metres "
                    "(for a file drawn without a unit)")
     d.add_argument("--seed", type=int, default=0, help="seed of the grasp sampler (default 0)")
     d.set_defaults(run=_demo)
@@ -89,15 +122,28 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--mesh", action="append", metavar="PATH", help="a mesh file of your own (repeatable); needs --category")
     g.add_argument("--category", choices=["gear", "fastener", "bracket", "container"], help="the category of --mesh")
     g.add_argument("--units", choices=["m", "cm", "mm"], help="the length unit of --mesh (default: inferred from its size)")
-    g.add_argument("--size", type=float, metavar="METRES", help="instead of --units: the largest extent of --mesh in metres "
+    g.add_argument("--size", type=_positive, metavar="METRES", help="instead of --units: the largest extent of --mesh in metres "
                    "(for a file drawn without a unit)")
     g.add_argument("--remesh", type=_remesh, default="auto", metavar="EDGE|auto|off", help=REMESH_HELP)
-    g.add_argument("--variants", type=int, default=24, help="shape variants per object from its preset (default 24)")
+    g.add_argument("--variants", type=_count(1), default=24, help="shape variants per object from its preset (default 24)")
     g.add_argument("--out", default="out", help="output folder (default: out); a resumed run needs the same options")
-    g.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)), help="simulation processes (default: the cores)")
+    g.add_argument("--workers", type=_count(1), default=max(1, (os.cpu_count() or 1)), help="simulation processes (default: the cores)")
+    g.add_argument("--stage2", choices=["slipdiff", "paper"], default="slipdiff",
+                   help="Stage 2 of transfer: slipdiff's (default: the grasp re-centred on the mapped contacts, the fingers "
+                        "widened, raised or replaced where it collides) or the paper's literal one (the hand keeps its pose "
+                        "relative to the object)")
+    g.add_argument("--friction", type=_positive, default=1.0, help="the fingers' friction in simulation and in the judge's "
+                   "friction cones (default 1.0)")
+    g.add_argument("--image-size", type=_count(0), default=128, metavar="PIXELS",
+                   help="front and wrist camera images, this many pixels square (default 128; 0: no cameras)")
     g.add_argument("--seed", type=int, default=0, help="seed for choosing the preset's edit sets")
     g.add_argument("--keep-failures", action="store_true", help="keep failed simulated episodes too, flagged")
     g.set_defaults(run=_generate)
+
+    r = sub.add_parser("replay", help="replay a generated episode's actions open loop in MuJoCo and judge it again")
+    r.add_argument("out", metavar="DIR", help="the --out folder of `slipdiff generate`")
+    r.add_argument("--episode", type=_count(0), default=0, help="the dataset's episode index (default 0)")
+    r.set_defaults(run=_replay)
 
     u = sub.add_parser("push", help="push a generated dataset to the Hugging Face Hub (lerobot's push_to_hub)")
     u.add_argument("out", metavar="DIR", help="the --out folder of `slipdiff generate`")
@@ -165,14 +211,21 @@ def _augment(args) -> int:
         return 2
     aug = augment(mesh, edit_sets, category=category, variants=None if args.edit else args.variants, seed=args.seed,
                   iterations=args.iterations, compile=args.compile, progress=True)
+    refused = [v for v in aug.variants if v.problem]
+    if args.edit and refused:
+        raise SlipdiffError(refused[0].problem)
+    aug.variants = [v for v in aug.variants if not v.problem]
     written = write_variants(aug, args.out)
-    bad = [v.edit_set.name for v in aug.variants if not v.converged or v.figures.get("inverted_faces")]
     figures = [v.figures for v in aug.variants]
     print(f"wrote {written['variants']} variants of {mesh.name} to {args.out}/ (variants.json, variants.png)")
-    print(f"converged {sum(v.converged for v in aug.variants)}/{len(figures)}; largest slippage residual "
-          f"{max(f['slippage_residual'] for f in figures):.2%}, preserved error {max(f['preserved_error'] for f in figures):.2%}")
-    if bad:
-        print(f"{len(bad)} variants did not converge or have inverted faces (see variants.json): {', '.join(bad[:5])}")
+    if figures:
+        print(f"converged {sum(v.converged for v in aug.variants)}/{len(figures)}; largest slippage residual "
+              f"{max(f['slippage_residual'] for f in figures):.2%}, preserved error {max(f['preserved_error'] for f in figures):.2%}")
+    for v in refused:
+        print(f"refused: {v.problem}", file=sys.stderr)
+    slow = [v.edit_set.name for v in aug.variants if not v.converged]
+    if slow:
+        print(f"{len(slow)} variants did not converge within --iterations (see variants.json): {', '.join(slow[:5])}")
     return 0
 
 
@@ -208,27 +261,50 @@ def _demo(args) -> int:
 def _generate(args) -> int:
     from pathlib import Path
 
+    from .objects import builtin_names
     from .pipeline import Source, generate
 
     if args.mesh and not args.category:
-        print("slipdiff: error: --mesh needs --category", file=sys.stderr)
-        return 2
-    sources = [Source(n) for n in (args.objects or ([] if args.mesh else None) or _builtins())]
+        raise SlipdiffError("--mesh needs --category (gear, fastener, bracket or container)")
+    unknown = [n for n in args.objects or [] if n not in builtin_names()]
+    if unknown:
+        raise SlipdiffError(f"no built-in object {', '.join(map(repr, unknown))}; the built-ins are {', '.join(builtin_names())} "
+                            "(a mesh file goes with --mesh PATH --category C)")
+    names = args.objects if args.objects is not None else ([] if args.mesh else builtin_names())
+    sources = [Source(n) for n in names]
     sources += [Source(Path(p).stem, p, args.category, args.units, args.size, args.remesh) for p in args.mesh or []]
     summary = generate(sources, args.out, variants=args.variants, seed=args.seed, workers=args.workers,
-                       keep_failures=args.keep_failures)
+                       keep_failures=args.keep_failures, image_size=args.image_size, stage2=args.stage2,
+                       friction=args.friction)
+    failed = []
     for name, o in summary["objects"].items():
         if "error" in o:
+            failed.append(name)
             error = o["error"][len(name) + 2:] if o["error"].startswith(f"{name}: ") else o["error"]
             print(f"slipdiff: {name}: {error}", file=sys.stderr)
         else:
             causes = ", ".join(f"{k} {v}" for k, v in o["failures"].items())
-            print(f"{name:<14} {o['successes']:>3}/{o['variants']:<3} {100 * o['success_rate']:5.1f} %  {causes}"
-                  + (f"  ({o['note']})" if o.get("note") else ""))
+            print(f"{name:<14} {o['successes']:>3}/{o['variants']:<3} {100 * o['success_rate']:5.1f} % "
+                  f"(strict {100 * o['strict_success_rate']:5.1f} %)  {causes}" + (f"  ({o['note']})" if o.get("note") else ""))
     rates = ", ".join(f"{c} {100 * r:.1f} %" for c, r in summary["categories"].items())
-    print(f"{summary['episodes']} validated episodes ({summary['episodes_per_hour']:.0f}/hour); {rates}")
-    print(f"dataset: {args.out}/dataset (LeRobot), report: {args.out}/report/index.html")
+    print(f"{summary['episodes']} validated episodes ({summary['episodes_per_hour']:.0f}/hour){'; ' + rates if rates else ''}")
+    if summary["dataset"]:
+        print(f"dataset: {summary['dataset']['path']} (LeRobot), report: {args.out}/report/index.html")
+    else:
+        print(f"no dataset: no episode validated; report: {args.out}/report/index.html")
+    if failed:  # each said why on a line of its own above
+        return 2
     return 0 if summary["episodes"] else 1
+
+
+def _replay(args) -> int:
+    from .pipeline import replay_episode
+
+    r = replay_episode(args.out, args.episode)
+    said = lambda v: "validated" if v["success"] else f"failed ({v['cause']})"  # noqa: E731
+    print(f"episode {r['episode']} ({r['object']}, variant {r['variant']}): recorded {said(r['recorded'])}, "
+          f"replayed open loop {said(r['replayed'])}; the object's path strayed {1000 * r['object_path_drift_m']:.1f} mm")
+    return 0 if r["replayed"]["success"] == r["recorded"]["success"] else 1
 
 
 def _push(args) -> int:
@@ -236,12 +312,6 @@ def _push(args) -> int:
 
     print(f"pushed to {push(args.out, args.repo_id, private=args.private)}")
     return 0
-
-
-def _builtins() -> list[str]:
-    from .objects import builtin_names
-
-    return builtin_names()
 
 
 if __name__ == "__main__":

@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from collections import Counter
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -24,14 +22,18 @@ import torch
 import trimesh
 
 from . import se3
+from .atomic import write_npz
 from .errors import SlipdiffError
 from .grasp import OPENING_MARGIN, Grasp, antipodal_grasps, half_turn
 from .ik import solve_path
 from .mesh import Mesh
 from .robot import GRIP_SQUEEZE, MAX_OPENING, load_panda
 from .sim import ObjectModel, build_scene, convex_parts, replay
+from .sim.clearance import robot_collision
 from .sim.collision import cache_dir
-from .sim.criteria import CONTACT_TOLERANCE, Phases, judge
+from .sim.replay import actions_from_targets, targets_from_actions
+from .sim.validate import gripping_frames
+from .sim.criteria import CONTACT_TOLERANCE, PHASE_NAMES, Phases, judge
 
 METRES_PER_UNIT = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 FPS = 20.0
@@ -42,8 +44,7 @@ APPROACH = 0.10  # m above the grasp, along the approach axis
 REST_TOLERANCE_DEGREES = 1.0  # a mesh whose nearest resting pose is within this of its own stands as given
 LIFT = 0.20  # m
 # Phase name and duration (s); 15 s in all, 300 steps at 20 Hz.
-PHASES = (("approach", 3.0), ("descend", 1.5), ("close", 1.2), ("lift", 2.0), ("carry", 3.0), ("lower", 2.0),
-          ("release", 0.7), ("retreat", 1.6))
+PHASES = tuple(zip(PHASE_NAMES, (3.0, 1.5, 1.2, 2.0, 3.0, 2.0, 0.7, 1.6)))
 # The fingers close in the first 2/3 of the close phase and then hold, so the part settles in the
 # pinch before the lift starts (slip is judged from the end of the close phase).
 CLOSING_SHARE = 2 / 3
@@ -161,6 +162,15 @@ def plan_pick_and_place(start: np.ndarray, goal: np.ndarray, grasp: np.ndarray, 
     return Plan(np.concatenate(poses), np.concatenate(fingers), np.concatenate(phase), phases)
 
 
+def planned_object_path(plan: Plan, start: np.ndarray, goal: np.ndarray, grasp: np.ndarray) -> np.ndarray:
+    """(T, 4, 4) where the object should be in each frame of `plan`: at the start until the hand has
+    closed, then in the hand (TCP times the grasp's inverse), at the goal once it is lowered."""
+    path = plan.tcp @ np.linalg.inv(grasp)
+    path[:plan.phases.closed + 1] = start
+    path[plan.phases.lowered + 1:] = goal
+    return path
+
+
 @dataclass
 class Demo:
     """One recorded pick-and-place of an object (world = robot base frame, metres)."""
@@ -171,7 +181,7 @@ class Demo:
     tcp_poses: np.ndarray  # (T, 4, 4) g_i
     opening: np.ndarray  # (T,) measured pad-to-pad distance
     joints: np.ndarray  # (T, 9) measured: 7 arm joints, 2 fingers
-    actions: np.ndarray  # (T, 9) commanded joint targets, 2 finger targets
+    actions: np.ndarray  # (T, 9) commanded after observing frame t: the joint and finger targets of frame t + 1
     phase: np.ndarray  # (T,) index into PHASES
     phases: Phases
     grasp: np.ndarray  # (4, 4) TCP in the object frame
@@ -189,19 +199,19 @@ class Demo:
     def steps(self) -> int:
         return len(self.phase)
 
+    @property
+    def targets(self) -> tuple[np.ndarray, np.ndarray]:
+        """The commanded path frame by frame: joint targets (T, 7) and per-finger targets (T,), from
+        where the robot stood at frame 0 (see `sim.replay.targets_from_actions`)."""
+        return targets_from_actions(self.joints[0], self.actions)
+
     def save(self, path) -> Path:
         """Write the demo as one .npz file, atomically."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         data = asdict(self)
         meta = {"name": data.pop("name"), "fps": data.pop("fps"), "width": data.pop("width"),
                 "metres_per_unit": data.pop("metres_per_unit"), "phases": data.pop("phases"),
                 "figures": data.pop("figures")}
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
-        os.close(fd)
-        np.savez(tmp, meta=json.dumps(meta), **data)
-        os.replace(tmp, path)
-        return path
+        return write_npz(path, meta=json.dumps(meta), **data)
 
     @classmethod
     def load(cls, path) -> Demo:
@@ -260,14 +270,19 @@ def record_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), atte
             causes["ik"] += 1
             continue
         q = path.q[0].numpy()
-        rollout = replay(build_scene(obj, start), q, plan.fingers, fps=fps)
+        scene = build_scene(obj, start)
+        hit = robot_collision(scene, q, plan.fingers, planned_object_path(plan, start, goal, grasp.pose),
+                              gripping_frames(plan.phase))
+        if hit is not None:
+            causes["collision"] += 1
+            continue
+        rollout = replay(scene, q, plan.fingers, fps=fps)
         verdict = judge(rollout, plan.phases, grasp.contacts, goal, centre)
         if not verdict.success:
             causes[verdict.cause] += 1
             continue
-        actions = np.concatenate([q, np.repeat(plan.fingers[:, None], 2, 1)], 1)
         demo = Demo(mesh.name, fps, rollout.object_poses, rollout.tcp_poses, rollout.qpos[:, 7:].sum(1),
-                    rollout.qpos, actions, plan.phase, plan.phases, grasp.pose, grasp.width, grasp.faces,
+                    rollout.qpos, actions_from_targets(q, plan.fingers), plan.phase, plan.phases, grasp.pose, grasp.width, grasp.faces,
                     grasp.barycentric, grasp.contacts, start, goal, centre, metres_per_unit(mesh),
                     {"grasps_tried": sum(causes.values()) + len(held) + 1, **verdict.figures})
         offset = verdict.figures["contact_offset_m"]
@@ -280,8 +295,8 @@ def record_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), atte
                         f"({', '.join(f'{k}: {v}' for k, v in causes.items())})")
 
 
-# Bump when recording changes, so cached demos are recorded again.
-DEMO_FORMAT = 6
+# Bump when recording changes, so cached demos are recorded again (7: action[t] is the next target).
+DEMO_FORMAT = 7
 
 
 def cached_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), seed: int = 0) -> Demo:

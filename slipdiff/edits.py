@@ -31,6 +31,11 @@ BLEND_STRAIN = 0.2  # at most this strain in the margin where a carried feature 
 TEETH_FROM = 0.15  # on a gear without labels, teeth start this share of the tooth height above the root circle
 SNAP_DEGREES = 20  # a stretch's principal direction within this of one of its faces' directions takes that one
 DISK_HOLE = 0.25  # a piece around the axis whose innermost vertex is nearer than this share of its outermost is a disc
+MIN_TEETH = 6  # a gear without labels has at least this many teeth (separate pieces above the root circle)
+MIN_TOOTH_HEIGHT = 0.03  # of the tip radius (gears of 100 teeth have 4.4 %; a 32-gon's facets 0.5 %)
+MIN_FLATS = 4  # a nut without labels has at least this many flats about its bore
+THROUGH_PROBE = 0.02  # a through hole: the axis this far (unit box) beyond each end is outside the solid
+HOLE_RADIUS = 0.2  # a blind hole in a bracket is narrower than this share of the object's size (a cup's inside is not)
 
 
 class EditError(SlipdiffError):
@@ -645,7 +650,14 @@ def _gear_roles(mesh, regions):
     teeth = r > root + TEETH_FROM * (tip - root)
     body = ~teeth
     body[bore.vertices] = False
-    return {"bore": [bore], "body": [_vertex_region(mesh, body)], "teeth": [_vertex_region(mesh, teeth)]}
+    groups = {"bore": [bore], "body": [_vertex_region(mesh, body)]}
+    # teeth: at least MIN_TEETH pieces, nearly every one reaching the tip circle (a cup's outside with
+    # its handle is no set of teeth: only the handle reaches that far), and as high as a gear's (the
+    # facets of a polygonal cup are not)
+    tips = [bool((r[piece] > tip - 0.1 * (tip - root)).any()) for piece in pieces(mesh, torch.nonzero(teeth).squeeze(1))]
+    if sum(tips) >= MIN_TEETH and sum(tips) >= 0.8 * len(tips) and tip - root >= MIN_TOOTH_HEIGHT * tip:
+        groups["teeth"] = [_vertex_region(mesh, teeth)]
+    return groups
 
 
 def _outer_boundary(mesh: Mesh, region: Region, r: torch.Tensor) -> torch.Tensor:
@@ -680,7 +692,9 @@ def _fastener_roles(mesh, regions):
     if bores:  # a nut
         bore = bores[0]
         groups["bore"] = [bore]
-        groups["flats"] = [p for p in planes if abs(float(p.fit.normal @ bore.fit.axis)) < 0.01]
+        flats = [p for p in planes if abs(float(p.fit.normal @ bore.fit.axis)) < 0.01]
+        if len(flats) >= MIN_FLATS:
+            groups["flats"] = flats
         return groups
     if cyl:  # a screw: shank, thread (unexplained surface around the axis), head (the far end)
         shank = cyl[0]
@@ -694,12 +708,25 @@ def _fastener_roles(mesh, regions):
             z = [float(p.fit.point @ a) for p in caps]
             far = max(z) if abs(max(z) - float(shank.fit.center @ a)) > abs(min(z) - float(shank.fit.center @ a)) else min(z)
             groups["head"] = [p for p in planes if abs(float(p.fit.normal @ a)) < 0.99 or float(p.fit.point @ a) == far]
-    return groups
+    return {k: v for k, v in groups.items() if v}
+
+
+def _through(mesh: Mesh, hole: Region) -> bool:
+    """Whether an inward cylinder is open at both ends: its axis just beyond each end lies outside the solid."""
+    import igl
+
+    a, c = hole.fit.axis, hole.fit.center
+    z = (mesh.vertices[hole.vertices] - c) @ a
+    ends = torch.stack([c + a * (z.min() - THROUGH_PROBE), c + a * (z.max() + THROUGH_PROBE)])
+    w = igl.fast_winding_number(mesh.vertices.numpy(), mesh.faces.numpy(), ends.numpy())
+    return bool((np.abs(w) < 0.5).all())
 
 
 def _bracket_roles(mesh, regions):
     cyl, planes = _axis_rules(mesh, regions)
-    groups = {"holes": [r for r in cyl if r.inward]}
+    # a hole goes through, or is narrow (a cup's inside, closed by its bottom and wide, is none)
+    size = float((mesh.vertices.amax(0) - mesh.vertices.amin(0)).max())
+    groups = {"holes": [r for r in cyl if r.inward and (r.fit.radius <= HOLE_RADIUS * size or _through(mesh, r))]}
     groups["bosses"] = [r for r in cyl if not r.inward and any(_coaxial(r, h) for h in groups["holes"])]
     if planes:
         # a plate is every face parallel to its largest one (both sides, steps), the way the built-in

@@ -1,24 +1,25 @@
 """LeRobot datasets (v3.0 format, written by lerobot itself): source demonstrations in and out.
 
-Per frame: `observation.state` (7 arm joints + 2 fingers, measured; the opening is the fingers' sum),
-`action` (the commanded joint and finger targets), `observation.object_pose` and
+Per frame: `observation.state` (7 arm joints + 2 fingers, measured at frame t; the opening is the
+fingers' sum), `action` (what is commanded after observing frame t: the joint and finger targets that
+the robot reaches at frame t + 1, the behaviour-cloning convention), `observation.object_pose` and
 `observation.tcp_pose` (x, y, z, qx, qy, qz, qw in the robot base frame) and the task string. What is
 constant over a demonstration (the grasp, the contacts as surface points of the canonical mesh, start
-and goal poses, the steps of each phase) goes into `meta/slipdiff.json` beside lerobot's metadata.
+and goal poses, the steps of each phase) goes into `meta/slipdiff.json` beside lerobot's metadata,
+with the dataset format (FORMAT; format 1, before the action convention was fixed, had action[t] =
+the targets already reached at frame t, and is read by shifting its actions).
 (Features of shape (1,) are left out: lerobot 0.4.4 cannot encode them with numpy 2.)
 
 lerobot 0.4.4 is the last release for Python 3.11 and pins an older torch; slipdiff installs it
-without its dependencies (see the Makefile). Its import of torchvision then needs two operator
-schemas that PyPI's CUDA torchvision registers from a native library that cannot load beside the CPU
-torch; `import_lerobot` defines them first when they are missing.
+without its dependencies, beside the torch / torchvision pair that imports (see the Makefile).
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
-import tempfile
 import warnings
 from pathlib import Path
 
@@ -27,6 +28,7 @@ import roma
 import torch
 
 from .demo import PHASES, Demo, demo_from_trajectory
+from .atomic import new_folder
 from .errors import SlipdiffError
 from .sim.criteria import Phases
 
@@ -43,28 +45,26 @@ DEMO_FEATURES = {
 }
 
 
-_TORCHVISION_SCHEMAS = torch.library.Library("torchvision", "FRAGMENT")
+FORMAT = 2
+ACTION_CONVENTION = "action[t] is commanded after observing frame t: the joint and finger targets reached at frame t + 1"
+
+
+class _QuietVideoBackend(logging.Filter):
+    """lerobot warns at import that torchcodec is missing and pyav decodes videos; that is the plan here."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "torchcodec" not in str(record.msg)
 
 
 def import_lerobot():
-    """The `LeRobotDataset` class, importable beside the CPU build of torch."""
-    import sys
-
-    try:
-        import torchvision  # noqa: F401
-    except RuntimeError:  # "operator torchvision::nms does not exist": its native library did not load
-        for name in [m for m in sys.modules if m == "torchvision" or m.startswith("torchvision.")]:
-            del sys.modules[name]
-        _TORCHVISION_SCHEMAS.define("nms(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
-        _TORCHVISION_SCHEMAS.define("qnms(Tensor qdets, Tensor scores, float iou_threshold) -> Tensor")
-    except ImportError:  # lerobot reports what is missing below
-        pass
+    """The `LeRobotDataset` class, or a one-line error saying how to install lerobot."""
+    logging.getLogger().addFilter(_QuietVideoBackend())
     try:
         import datasets
 
         datasets.disable_progress_bars()
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    except ImportError as exc:
+    except (ImportError, RuntimeError) as exc:
         raise SlipdiffError(f"LeRobot datasets need the 'lerobot' package ({exc}); run `make setup`") from None
     return LeRobotDataset
 
@@ -86,7 +86,7 @@ def vector_to_pose(v: np.ndarray) -> np.ndarray:
 
 
 def _meta(demo: Demo) -> dict:
-    return {"name": demo.name, "width": demo.width, "metres_per_unit": demo.metres_per_unit,
+    return {"kind": "source", "format": FORMAT, "action": ACTION_CONVENTION, "name": demo.name, "width": demo.width, "metres_per_unit": demo.metres_per_unit,
             "phases": vars(demo.phases), "phase_names": [p[0] for p in PHASES], "figures": demo.figures,
             "phase_steps": np.bincount(demo.phase, minlength=len(PHASES)).tolist(),
             "grasp": demo.grasp.tolist(), "contact_faces": demo.contact_faces.tolist(),
@@ -101,7 +101,7 @@ def save_demo(demo: Demo, root, *, repo_id: str | None = None, task: str | None 
     if root.exists():
         raise SlipdiffError(f"{root} exists; remove it or choose another folder")
     root.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(dir=root.parent, prefix=f".{root.name}.")) / "dataset"
+    staging = new_folder(root.parent, f".{root.name}.") / "dataset"
     try:
         ds = LeRobotDataset.create(repo_id or f"slipdiff/{demo.name}_source", fps=int(round(demo.fps)),
                                    features=DEMO_FEATURES, root=staging, robot_type=ROBOT_TYPE, use_videos=False)
@@ -116,10 +116,17 @@ def save_demo(demo: Demo, root, *, repo_id: str | None = None, task: str | None 
         ds.save_episode()
         ds.finalize()
         (staging / META_FILE).write_text(json.dumps(_meta(demo), indent=1))
+        os.chmod(staging, 0o755)
         os.replace(staging, root)
     finally:
         shutil.rmtree(staging.parent, ignore_errors=True)
     return root
+
+
+def episode_rows(ds, episode: int):
+    """The frames of one episode of a `LeRobotDataset`, as numpy columns."""
+    frames = ds.hf_dataset.with_format("numpy")
+    return frames.select(np.flatnonzero(np.asarray(frames["episode_index"]) == episode))
 
 
 def load_demo(root, *, episode: int = 0, mesh=None, object_pose_key: str = "observation.object_pose") -> Demo:
@@ -138,9 +145,11 @@ def load_demo(root, *, episode: int = 0, mesh=None, object_pose_key: str = "obse
                             "or pass the object's mesh to infer grasp and phases")
     try:
         meta = json.loads(meta_path.read_text()) if meta_path.is_file() else None
+        if meta is not None and meta.get("kind", "source") != "source":
+            raise SlipdiffError(f"{root}: a dataset of {meta['kind']} episodes, not a source demo; pass a folder "
+                                "written by `slipdiff demo --out`")
         ds = LeRobotDataset(f"slipdiff/{meta['name'] if meta else root.name}", root=root)
-        frames = ds.hf_dataset.with_format("numpy")
-        rows = frames.filter(lambda e: e == episode, input_columns="episode_index")
+        rows = episode_rows(ds, episode)
         column = lambda k: np.asarray(rows[k], dtype=np.float64)  # noqa: E731
         if len(rows) == 0:
             raise SlipdiffError(f"{root}: no episode {episode}")
@@ -150,6 +159,8 @@ def load_demo(root, *, episode: int = 0, mesh=None, object_pose_key: str = "obse
         raise SlipdiffError(f"{root}: unreadable LeRobot dataset ({type(exc).__name__}: {exc})") from None
     if meta is None:
         return demo_from_trajectory(mesh, float(ds.fps), objects, state, actions)
+    if meta.get("format", 1) < 2:  # action[t] was the target already reached at frame t
+        actions = np.concatenate([actions[1:], actions[-1:]])
     phase = np.repeat(np.arange(len(meta["phase_steps"])), meta["phase_steps"])
     if len(phase) != len(state):
         raise SlipdiffError(f"{root}: episode {episode} has {len(state)} frames, its phases {len(phase)}")
@@ -162,34 +173,40 @@ def load_demo(root, *, episode: int = 0, mesh=None, object_pose_key: str = "obse
 
 
 IMAGE_KEY = "observation.images.front"
+WRIST_KEY = "observation.images.wrist"
+CAMERA_KEYS = {"front": IMAGE_KEY, "wrist": WRIST_KEY}
 
 
 def episode_features(image_size: int) -> dict:
-    """Features of augmented episodes: the source demo's, a camera, the variant's edits, a success flag."""
+    """Features of augmented episodes: the source demo's, the cameras (none when image_size is 0), the
+    variant's edits, a success flag."""
+    cameras = {key: {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
+               for key in CAMERA_KEYS.values()} if image_size else {}
     return {
         "observation.state": DEMO_FEATURES["observation.state"],
         "action": DEMO_FEATURES["action"],
         "observation.object_pose": DEMO_FEATURES["observation.object_pose"],
-        IMAGE_KEY: {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]},
+        **cameras,
         "variant.edit_set": {"dtype": "string", "shape": (1,), "names": None},
         "episode.success": {"dtype": "bool", "shape": (1,), "names": None},
     }
 
 
-def write_episodes(root, episodes: list[dict], *, fps: float, image_size: int, repo_id: str) -> Path:
+def write_episodes(root, episodes: list[dict], *, fps: float, image_size: int, repo_id: str,
+                   extra_meta: dict | None = None) -> Path:
     """Build a LeRobot dataset of `episodes` in a new folder next to `root` and point `root` at it.
 
     root is a symbolic link swapped atomically (os.replace), so whoever opens it sees the previous
     complete dataset or the new complete one, never a half-written one. Each episode is a dict with
-    state (T, 9), action (T, 9), object_pose (T, 7), frames (T, H, W, 3) uint8, edit_set (JSON text),
-    success (bool), task (text) and object / variant for `meta/slipdiff_episodes.json`.
+    state (T, 9), action (T, 9), object_pose (T, 7), images {camera: (T, H, W, 3) uint8}, edit_set
+    (JSON text), success (bool), task (text), and object, variant, cause, grasp and figures for
+    `meta/slipdiff_episodes.json`. `meta/slipdiff.json` says the format and its conventions.
     """
     LeRobotDataset = import_lerobot()
     root = Path(root)
-    root.parent.mkdir(parents=True, exist_ok=True)
     if root.exists() and not root.is_symlink():
         raise SlipdiffError(f"{root} is not a dataset written by slipdiff; move it away")
-    build = Path(tempfile.mkdtemp(dir=root.parent, prefix=f".{root.name}-"))
+    build = new_folder(root.parent, f".{root.name}-")
     target = build / "lerobot"
     ds = LeRobotDataset.create(repo_id, fps=int(round(fps)), features=episode_features(image_size), root=target,
                                robot_type=ROBOT_TYPE, use_videos=False)
@@ -199,15 +216,20 @@ def write_episodes(root, episodes: list[dict], *, fps: float, image_size: int, r
             ds.add_frame({"observation.state": ep["state"][t].astype(np.float32),
                           "action": ep["action"][t].astype(np.float32),
                           "observation.object_pose": ep["object_pose"][t].astype(np.float32),
-                          IMAGE_KEY: ep["frames"][t], "variant.edit_set": ep["edit_set"],
+                          **{CAMERA_KEYS[c]: images[t] for c, images in ep["images"].items() if image_size},
+                          "variant.edit_set": ep["edit_set"],
                           "episode.success": np.array([bool(ep["success"])]), "task": ep["task"]})
         index.append({"episode_index": k, "object": ep["object"], "variant": int(ep["variant"]),
-                      "success": bool(ep["success"]), "cause": ep.get("cause"), "edit_set": json.loads(ep["edit_set"])})
+                      "success": bool(ep["success"]), "cause": ep.get("cause"), "grasp": ep.get("grasp"),
+                      "figures": ep.get("figures", {}), "edit_set": json.loads(ep["edit_set"])})
         with warnings.catch_warnings():  # lerobot's statistics convert the bool flag to uint8 and say so
             warnings.simplefilter("ignore", RuntimeWarning)
             ds.save_episode()
     ds.finalize()
     (target / "meta" / "slipdiff_episodes.json").write_text(json.dumps(index, indent=1))
+    meta = {"kind": "augmented", "format": FORMAT, "action": ACTION_CONVENTION, "fps": fps,
+            "cameras": list(CAMERA_KEYS.values()) if image_size else [], **(extra_meta or {})}
+    (target / META_FILE).write_text(json.dumps(meta, indent=1))
     link = root.parent / f".{root.name}.link"
     if link.is_symlink() or link.exists():
         link.unlink()

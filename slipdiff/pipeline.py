@@ -17,7 +17,6 @@ import json
 import math
 import multiprocessing
 import os
-import tempfile
 import time
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
@@ -28,23 +27,26 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from .atomic import write_json, write_npz
 from .augment import augment, write_variants
-from .demo import METRES_PER_UNIT, cached_demo, object_points, turned_to_rest
+from .demo import FPS, METRES_PER_UNIT, cached_demo, object_points, turned_to_rest
 from .errors import SlipdiffError
 from .lerobot_io import pose_to_vector, write_episodes
 from .objects import builtin_names, load_object
 from .render import regions_picture
+from .report import write_report
 from .sim import convex_parts
-from .sim.criteria import CAUSES
-from .sim.validate import run_job, variant_job
-from .transfer import check_collisions, solve_joints, transfer
+from .sim.replay import actions_from_targets, targets_from_actions
+from .sim.scene import CAMERAS, FRICTION
+from .sim.validate import job_arrays, job_from_arrays, run_job, variant_job
+from .transfer import STAGE2, check_collisions, solve_joints, transfer
 
-IMAGE_SIZE = 96
+IMAGE_SIZE = 128
 TYPICAL_SIZE = {"gear": 0.06, "fastener": 0.04, "bracket": 0.08, "container": 0.1}  # m, largest extent
 UNITLESS_RATIO = 5.0  # beyond this from the typical size with every unit, a file has no length unit
-PAPER_TABLE_I = {"gear": 91.7, "fastener": 87.5, "bracket": 95.8, "container": 87.5}
-STAGES = ("demo", "deform", "transfer", "ik", "simulate", "write")
 REBUILD_SECONDS = float(os.environ.get("SLIPDIFF_REBUILD_SECONDS", 600))
+# 2: action[t] is the command after frame t (the next targets), a wrist camera, per-variant records
+FORMAT = 2
 
 
 @dataclass
@@ -56,7 +58,9 @@ class Config:
     seed: int = 0
     keep_failures: bool = False
     image_size: int = IMAGE_SIZE
-    format: int = 1
+    stage2: str = "slipdiff"
+    friction: float = FRICTION
+    format: int = FORMAT
 
 
 @dataclass
@@ -126,24 +130,9 @@ def _load(source: Source):
     return ready_for_the_table(mesh, source.units, source.size)
 
 
-def _atomic_npz(path: Path, **arrays) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
-    os.close(fd)
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
-
-
-def write_json(path: Path, data) -> None:
-    """Write JSON atomically (a temporary file renamed into place)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".json", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2)
-    os.replace(tmp, path)
-
-
 def _check_config(out: Path, config: Config) -> None:
+    if out.exists() and not out.is_dir():
+        raise SlipdiffError(f"--out {out} is a file, not a folder; choose a folder")
     path = out / "config.json"
     if path.exists():
         try:
@@ -163,38 +152,60 @@ def _check_config(out: Path, config: Config) -> None:
 class ObjectResult:
     name: str
     category: str | None
-    variants: int = 0
-    outcomes: list = field(default_factory=list)  # per variant: None (success) or a cause
+    records: list = field(default_factory=list)  # per variant: see `_record`
     error: str | None = None
     note: str | None = None
 
+    @property
+    def variants(self) -> int:
+        return len(self.records)
+
+
+def _record(k: int, edit_set: str, cause: str | None, grasp: str, figures: dict) -> dict:
+    """What the run knows of variant k: its edit set, verdict and cause, what Stage 2 did to the grasp
+    (one of transfer.GRASP_CHANGES) and the judge's figures."""
+    return {"variant": k, "edit_set": edit_set, "success": cause is None, "cause": cause, "grasp": grasp,
+            "figures": figures}
+
 
 def generate(sources: list[Source] | None = None, out="out", *, variants: int = 24, seed: int = 0, workers: int = 1,
-             keep_failures: bool = False, image_size: int = IMAGE_SIZE, progress: bool = True) -> dict:
+             keep_failures: bool = False, image_size: int = IMAGE_SIZE, stage2: str = "slipdiff",
+             friction: float = FRICTION, progress: bool = True) -> dict:
     """Run the main job; returns the summary also written to ``OUT/report/summary.json``.
 
+    stage2: "slipdiff" or the paper's literal "paper" (see `transfer`); friction: the fingers'
+    friction in simulation and in the judge's cones; image_size 0 renders no camera.
     workers > 1 runs the rollouts in spawned processes: a script that calls this needs the usual
     ``if __name__ == "__main__":`` guard.
     """
-    from .report import write_report
-
+    if variants < 1:
+        raise SlipdiffError(f"--variants must be at least 1, got {variants}")
+    if workers < 1:
+        raise SlipdiffError(f"--workers must be at least 1, got {workers}")
+    if stage2 not in STAGE2:
+        raise SlipdiffError(f"unknown --stage2 {stage2!r}; choose one of {', '.join(STAGE2)}")
+    if not friction > 0:
+        raise SlipdiffError(f"the friction must be > 0, got {friction}")
+    if image_size < 0 or 0 < image_size < 16:
+        raise SlipdiffError(f"--image-size must be 0 (no cameras) or at least 16 pixels, got {image_size}")
     out = Path(out)
     sources = sources or [Source(n) for n in builtin_names()]
-    config = Config([asdict(s) for s in sources], variants, seed, keep_failures, image_size)
+    config = Config([asdict(s) for s in sources], variants, seed, keep_failures, image_size, stage2, friction)
     _check_config(out, config)
     seconds = Counter()
     results = []
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) if workers > 1 else None
     started = built = time.perf_counter()
+    dataset = None
     try:
         for k, source in enumerate(tqdm(sources, desc="objects", disable=not progress)):
             results.append(_run_object(source, out, config, seconds, pool, progress))
             t = time.perf_counter()
             if k == len(sources) - 1 or t - built >= REBUILD_SECONDS:
-                _rebuild_dataset(out, config, results)
+                dataset = _rebuild_dataset(out, config, results) or dataset
                 built = time.perf_counter()
                 seconds["write"] += built - t
-            summary = write_report(out, results, dict(seconds), time.perf_counter() - started)
+            summary = write_report(out, results, dict(seconds), time.perf_counter() - started, asdict(config), dataset)
     finally:
         if pool is not None:
             pool.shutdown()
@@ -226,12 +237,12 @@ def _run_object(source: Source, out: Path, config: Config, seconds: Counter, poo
     write_variants(aug, out / "report" / "variants" / mesh.name)
     regions_picture(mesh, aug.regions, out / "report" / "objects" / f"{mesh.name}.png")
     seconds["deform"] += time.perf_counter() - t
-    result.variants = len(aug.variants)
     vertices = torch.cat([mesh.vertices[None], torch.stack([v.vertices for v in aug.variants])])
     frames = torch.cat([torch.eye(3, dtype=torch.float64).expand(1, mesh.num_vertices, 3, 3),
                         torch.stack([v.rotations for v in aug.variants])])
     t = time.perf_counter()
-    moved = transfer(demo, mesh, vertices, frames)  # index 0: the canonical object itself, for the report
+    # index 0: the canonical object itself, for the report
+    moved = transfer(demo, mesh, vertices, frames, stage2=config.stage2)
     moved.collision = check_collisions(demo, mesh, vertices, moved)
     seconds["transfer"] += time.perf_counter() - t
     t = time.perf_counter()
@@ -240,33 +251,37 @@ def _run_object(source: Source, out: Path, config: Config, seconds: Counter, poo
     canonical, faces = object_points(mesh), mesh.faces.numpy()
     parts = convex_parts(canonical, faces)
     causes = moved.causes()
-    todo, outcomes = [], {}
+    names = ["canonical"] + [v.edit_set.name for v in aug.variants]
+    todo, records = [], {}
     for b in range(len(vertices)):
         path = work / ("canonical.npz" if b == 0 else f"variant_{b - 1:03d}.npz")
         if path.exists():
             with np.load(path) as done:
-                outcomes[b] = str(done["cause"]) or None
+                records[b] = json.loads(str(done["record"]))
         elif causes[b] is not None:
-            outcomes[b] = causes[b]
-            _atomic_npz(path, cause=np.array(causes[b]), success=np.array(False), figures=np.array("{}"))
+            records[b] = _record(b - 1, names[b], causes[b], moved.grasp_changes[b], {})
+            write_npz(path, record=np.array(json.dumps(records[b])))
         else:
             todo.append((b, path, variant_job(demo, canonical, faces, parts, object_points(mesh, vertices[b]), moved, b,
-                                              config.image_size)))
+                                              config.image_size, config.friction)))
     p = demo.phases
     moments = np.array([p.closed - 30, p.closed, p.lifted, (p.lifted + p.lowered) // 2, p.end])
     t = time.perf_counter()
     runs = pool.map(run_job, [j for _, _, j in todo]) if pool is not None else map(run_job, [j for _, _, j in todo])
     for (b, path, job), (verdict, rollout) in tqdm(zip(todo, runs), total=len(todo), desc=f"simulate {mesh.name}",
                                                    disable=not progress, leave=False):
-        outcomes[b] = verdict.cause
+        records[b] = _record(b - 1, names[b], verdict.cause, moved.grasp_changes[b], verdict.figures)
+        if rollout is None:  # the path collided: not simulated
+            write_npz(path, record=np.array(json.dumps(records[b])))
+            continue
         edit = aug.variants[b - 1].edit_set.to_dict() if b else {"name": "canonical", "edits": []}
-        action = np.concatenate([job.q, np.repeat(job.fingers[:, None], 2, 1)], 1)
-        _atomic_npz(path, cause=np.array(verdict.cause or ""), success=np.array(verdict.success),
-                    figures=np.array(json.dumps(verdict.figures)), state=rollout.qpos, action=action,
-                    object_pose=pose_to_vector(rollout.object_poses), frames=rollout.frames,
-                    edit_set=np.array(json.dumps(edit)), task=np.array(_task(mesh.name)), moments=moments)
+        images = {f"images_{c}": v for c, v in rollout.images.items()}
+        write_npz(path, True, record=np.array(json.dumps(records[b])), state=rollout.qpos,
+                  action=actions_from_targets(job.q, job.fingers), object_pose=pose_to_vector(rollout.object_poses),
+                  edit_set=np.array(json.dumps(edit)), task=np.array(_task(mesh.name)), moments=moments, **images,
+                  **{f"job_{k}": v for k, v in job_arrays(job).items()})
     seconds["simulate"] += time.perf_counter() - t
-    result.outcomes = [outcomes[b] for b in range(1, len(vertices))]
+    result.records = [records[b] for b in range(1, len(vertices))]
     return result
 
 
@@ -274,7 +289,7 @@ def _task(name: str) -> str:
     return f"pick up the {name.replace('_', ' ')} and place it at the goal"
 
 
-def _rebuild_dataset(out: Path, config: Config, results: list[ObjectResult]) -> None:
+def _rebuild_dataset(out: Path, config: Config, results: list[ObjectResult]) -> Path | None:
     episodes = []
     for result in results:
         for k in range(result.variants):
@@ -282,30 +297,48 @@ def _rebuild_dataset(out: Path, config: Config, results: list[ObjectResult]) -> 
             if not path.exists():
                 continue
             with np.load(path) as e:
-                if "state" not in e.files or not (bool(e["success"]) or config.keep_failures):
+                record = json.loads(str(e["record"]))
+                if "state" not in e.files or not (record["success"] or config.keep_failures):
                     continue
                 episodes.append({"state": e["state"], "action": e["action"], "object_pose": e["object_pose"],
-                                 "frames": e["frames"], "edit_set": str(e["edit_set"]), "success": bool(e["success"]),
-                                 "cause": str(e["cause"]) or None, "task": str(e["task"]),
-                                 "object": result.name, "variant": k})
-    if episodes:
-        write_episodes(out / "dataset", episodes, fps=20, image_size=config.image_size, repo_id="slipdiff/augmented")
+                                 "images": {c: e[f"images_{c}"] for c in CAMERAS if f"images_{c}" in e.files},
+                                 "edit_set": str(e["edit_set"]), "task": str(e["task"]), "object": result.name,
+                                 **{k: record[k] for k in ("variant", "success", "cause", "grasp", "figures")}})
+    if not episodes:
+        return None
+    return write_episodes(out / "dataset", episodes, fps=FPS, image_size=config.image_size,
+                          repo_id="slipdiff/augmented", extra_meta={"stage2": config.stage2, "friction": config.friction})
 
 
-def success_table(results: list[ObjectResult]) -> dict:
-    """Per object and per category: variants, successes, success rate and failure causes."""
-    objects, by_category = {}, {}
-    for r in results:
-        if r.error:
-            objects[r.name] = {"category": r.category, "error": r.error} | ({"note": r.note} if r.note else {})
-            continue
-        failures = Counter(c for c in r.outcomes if c is not None)
-        successes = sum(c is None for c in r.outcomes)
-        objects[r.name] = {"category": r.category, "variants": r.variants, "successes": successes,
-                           "success_rate": successes / r.variants if r.variants else 0.0,
-                           "failures": {c: failures.get(c, 0) for c in CAUSES if failures.get(c)}}
-        if r.note:
-            objects[r.name]["note"] = r.note
-        n, s = by_category.get(r.category, (0, 0))
-        by_category[r.category] = (n + r.variants, s + successes)
-    return {"objects": objects, "categories": {c: s / n if n else 0.0 for c, (n, s) in by_category.items()}}
+def replay_episode(out, episode: int = 0) -> dict:
+    """Replay episode `episode` of ``OUT/dataset`` open loop in MuJoCo, as a user of the dataset would:
+    from its first observed state, its recorded actions (read through `LeRobotDataset`) are commanded
+    one per frame, and the rollout is judged as the main job judged it. Returns the recorded and the
+    replayed verdict and how far (m) the object's path strayed from the recorded one."""
+    from .lerobot_io import episode_rows, import_lerobot, vector_to_pose
+
+    out = Path(out)
+    root = out / "dataset"
+    index_path = root / "meta" / "slipdiff_episodes.json"
+    if not index_path.is_file():
+        raise SlipdiffError(f"{root} is not a dataset written by slipdiff generate (no {index_path.name})")
+    index = json.loads(index_path.read_text())
+    if not 0 <= episode < len(index):
+        raise SlipdiffError(f"{root} has episodes 0 to {len(index) - 1}, not {episode}")
+    entry = index[episode]
+    work = out / "work" / entry["object"] / f"variant_{entry['variant']:03d}.npz"
+    if not work.is_file():
+        raise SlipdiffError(f"{work} is missing: the episode's object parts and goal are kept in OUT/work")
+    ds = import_lerobot()("slipdiff/augmented", root=root)
+    rows = episode_rows(ds, episode)
+    state = np.asarray(rows["observation.state"], np.float64)
+    actions = np.asarray(rows["action"], np.float64)
+    recorded = vector_to_pose(np.asarray(rows["observation.object_pose"], np.float64))
+    q, fingers = targets_from_actions(state[0], actions)
+    with np.load(work) as arrays:
+        job = job_from_arrays({k[4:]: arrays[k] for k in arrays.files if k.startswith("job_")}, q[:, :7], fingers)
+    verdict, rollout = run_job(job)
+    drift = float(np.linalg.norm(rollout.object_poses[:, :3, 3] - recorded[:, :3, 3], axis=1).max())
+    return {"episode": episode, "object": entry["object"], "variant": entry["variant"],
+            "recorded": {"success": entry["success"], "cause": entry["cause"]},
+            "replayed": {"success": verdict.success, "cause": verdict.cause}, "object_path_drift_m": drift}

@@ -19,8 +19,9 @@ def preset(category: str, names: set[str]) -> list[EditSet]:
     for needed, build in families:
         if needed <= names:
             return build(names)
-    wanted = " or ".join("{" + ", ".join(sorted(n)) + "}" for n, _ in families)
-    raise EditError(f"the {category} preset needs regions named {wanted}; this mesh has {', '.join(sorted(names)) or 'none'}")
+    missing = "; or ".join(f"{{{', '.join(sorted(n))}}} (missing {', '.join(sorted(n - names))})" for n, _ in families)
+    raise EditError(f"this mesh is not a {category} that the preset can edit: it needs regions {missing}; "
+                    f"it has {', '.join(sorted(names)) or 'none'}. Check the category, or name the edits with --edit")
 
 
 def _cup(names):
@@ -108,6 +109,20 @@ def _screw(names):
     return sets
 
 
+def _bolt(names):
+    """A fastener drawn without a thread (a head on a plain shank, as many CAD exports are)."""
+    sets = []
+    for s in (0.85, 0.9, 0.95, 1.05, 1.1, 1.2):
+        sets.append(EditSet(f"head x{s}", (Radial("head", s, keep_radius="shank"), Preserve("shank"))))
+    for s in (0.85, 0.9, 0.95, 1.05, 1.1, 1.15):
+        sets.append(EditSet(f"shank x{s}, head kept", (Radial("shank", s), Preserve("head"))))
+    for d in (-0.1, -0.06, -0.03, 0.03, 0.06, 0.1):
+        sets.append(EditSet(f"length {d:+} of height", (Offset("head", d),)))
+    for h, s in ((0.9, 0.9), (1.1, 1.1), (0.9, 1.1), (1.1, 0.9), (0.95, 1.05), (1.05, 0.95)):
+        sets.append(EditSet(f"head x{h} shank x{s}", (Radial("head", h, keep_radius="shank"), Radial("shank", s))))
+    return sets
+
+
 def _nut(names):
     sets = []
     for s in (0.9, 0.95, 1.05, 1.1, 1.15, 1.2, 1.25, 1.3):
@@ -143,6 +158,6 @@ def _bracket(names):
 _FAMILIES = {
     "container": [({"wall", "inner_wall"}, _cup), ({"rim", "well", "base"}, _plate), ({"wall"}, _can)],
     "gear": [({"teeth", "body", "bore"}, _gear)],
-    "fastener": [({"head", "shank", "thread"}, _screw), ({"bore", "flats"}, _nut)],
+    "fastener": [({"head", "shank", "thread"}, _screw), ({"bore", "flats"}, _nut), ({"head", "shank"}, _bolt)],
     "bracket": [({"base", "holes"}, _bracket)],
 }

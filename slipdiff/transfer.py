@@ -12,11 +12,15 @@ correction C = G' G^-1 (object frame) moves every object-relative hand pose, so 
 come along; g'_i = T'_i C T_i^-1 g_i. The approach leaves from the source's first hand pose, so every
 transferred demo starts where the robot stands.
 
-Beyond the paper, two failure causes are checked before any simulation: contact normals that leave
-the friction cone after the deformation (a curvature change) and hand-object collisions (the table
-included). A grasp whose fingertips would only meet the table is first raised along its approach,
-keeping the mapped contacts on the pads; where that does not do, a nearby antipodal grasp on the
-variant is taken if one exists.
+Stage 2 comes in two kinds (`stage2=`): "paper" is the paper's literal one, g'_i = T'_i T_i^-1 g_i (the
+hand keeps its pose relative to the object and the fingers their commands; C is the identity);
+"slipdiff" (the default) is the one above, which does more than the paper: it re-centres and turns
+the grasp on the mapped contacts and widens or narrows the fingers, and, where the mapped grasp
+collides, raises it along its approach (a grasp whose fingertips only meet the table; the mapped
+contacts stay on the pads) or else replaces it by a nearby antipodal grasp on the variant (new
+contacts, not the mapped ones). `Transfer.grasp_changes` says per variant which of these happened:
+kept, adjusted, raised or replaced. Before any simulation both kinds check contact normals that
+leave the friction cone after the deformation (a curvature change) and hand-object collisions.
 Stages 1 and 2 are torch ops, differentiable in the variant's vertices (and so in edit parameters).
 """
 
@@ -33,16 +37,22 @@ import trimesh
 from . import se3
 from .correspondence import face_normals, local_frames, map_points
 from .demo import APPROACH, PHASES, Demo, min_jerk
+from .errors import SlipdiffError
 from .grasp import (MAX_NORMAL_ANGLE, OPENING_MARGIN, antipodal_grasps, clear_of_table, half_turn, hand_boxes, hand_points, lowest_hand_point,
                     hand_collides, pad_misses, points_in_boxes, points_in_fingers)
 from .ik import PathResult, solve_path
 from .mesh import Mesh
 from .robot import GRIP_SQUEEZE, MAX_OPENING, Panda, load_panda
+from .sim.criteria import rotation_angle
 
 SAMPLES = 1500  # canonical surface points carried to each variant for collision checks
 ADJUST_RADIUS = 0.02  # m: how far a replacement grasp may be from the mapped one
 OPEN_PHASES = {"approach", "descend", "retreat"}
 CONTACT_GAP = 0.002  # m: surface this close to a pad counts as touching it
+STAGE2 = ("slipdiff", "paper")
+# a grasp counts as kept (the paper's Stage 2) while slipdiff's correction stays within these
+KEPT_TRANSLATION, KEPT_ANGLE, KEPT_WIDTH = 0.001, np.radians(1.0), 0.001  # m, rad, m
+GRASP_CHANGES = ("kept", "adjusted", "raised", "replaced")
 
 
 @dataclass
@@ -60,8 +70,9 @@ class Transfer:
     contact_faces: torch.Tensor  # (B, 2) canonical face ids (changed where the grasp was adjusted)
     contact_barycentric: torch.Tensor  # (B, 2, 3)
     curvature_change: torch.Tensor  # (B,) bool: the mapped contacts left the friction cone
-    adjusted: torch.Tensor  # (B,) bool: a nearby grasp replaced the mapped one
+    replaced: torch.Tensor  # (B,) bool: a nearby grasp replaced the mapped one
     raised: torch.Tensor  # (B,) bool: the mapped grasp was raised along its approach to clear the table
+    grasp_changes: list = field(default_factory=list)  # per variant: one of GRASP_CHANGES
     samples: tuple[torch.Tensor, torch.Tensor] | None = None  # canonical surface samples (face ids, barycentric)
     collision: torch.Tensor | None = None  # (B, T) bool, from `check_collisions`
     joints: PathResult | None = None  # from `solve_joints`
@@ -107,7 +118,7 @@ def stage1(demo: Demo, support_shift: torch.Tensor) -> tuple[torch.Tensor, torch
     return se3.geodesic(start, goal, s) @ offsets, start, goal
 
 
-def stage2(demo: Demo, points: torch.Tensor, rotations: torch.Tensor, faces: torch.Tensor, canonical: torch.Tensor):
+def map_grasp(demo: Demo, points: torch.Tensor, rotations: torch.Tensor, faces: torch.Tensor, canonical: torch.Tensor):
     """The mapped grasp G' (B, 4, 4) in the object frame, the mapped contacts (B, 2, 3) and the width (B,)."""
     dtype = points.dtype
     G = torch.as_tensor(demo.grasp, dtype=dtype)
@@ -123,11 +134,15 @@ def stage2(demo: Demo, points: torch.Tensor, rotations: torch.Tensor, faces: tor
     return se3.make(R, c1.mean(1) + (R @ offset[:, None])[..., 0]), c1, width
 
 
-def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Tensor, *, adjust: bool = True) -> Transfer:
+def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Tensor, *, stage2: str = "slipdiff",
+             adjust: bool = True) -> Transfer:
     """Carry `demo` (recorded on `mesh`) to variants with `vertices` (B, N, 3) and local frames (B, N, 3, 3).
 
-    Vertices are in the mesh's unit frame, as the deformation returns them.
+    Vertices are in the mesh's unit frame, as the deformation returns them. stage2: "slipdiff" or
+    "paper" (see the module's notes); adjust=False keeps slipdiff's mapped grasp where it collides.
     """
+    if stage2 not in STAGE2:
+        raise SlipdiffError(f"unknown Stage 2 {stage2!r}; choose one of {', '.join(STAGE2)}")
     t0 = time.perf_counter()
     faces = mesh.faces
     canonical = _metric(mesh, mesh.vertices, demo)
@@ -135,8 +150,11 @@ def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Te
     shift = canonical[:, 2].min() - points[..., 2].amin(-1)
     objects, start, goal = stage1(demo, shift)
     t1 = time.perf_counter()
-    grasp, contacts, width = stage2(demo, points, rotations, faces, canonical)
+    grasp, contacts, width = map_grasp(demo, points, rotations, faces, canonical)
     B = points.shape[0]
+    G = torch.as_tensor(demo.grasp, dtype=points.dtype)
+    if stage2 == "paper":
+        grasp, adjust = G.expand(B, 4, 4).clone(), False
     cf = torch.as_tensor(demo.contact_faces).expand(B, 2).clone()
     cb = torch.as_tensor(demo.contact_barycentric).expand(B, 2, 3).clone()
     normals = face_normals(points, faces, cf[0])
@@ -144,7 +162,7 @@ def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Te
     cones = torch.maximum(torch.arccos((normals[:, 0] * y).sum(-1).clamp(-1, 1)),
                           torch.arccos((-normals[:, 1] * y).sum(-1).clamp(-1, 1)))
     curvature = cones > MAX_NORMAL_ANGLE
-    adjusted, raised = torch.zeros(B, dtype=torch.bool), torch.zeros(B, dtype=torch.bool)
+    replaced, raised = torch.zeros(B, dtype=torch.bool), torch.zeros(B, dtype=torch.bool)
     t2 = time.perf_counter()
     samples = _samples(mesh)
     if adjust:
@@ -163,18 +181,32 @@ def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Te
                 contacts[b] = torch.as_tensor(found.contacts, dtype=contacts.dtype)
                 width[b] = found.width
                 cf[b], cb[b] = torch.as_tensor(found.faces), torch.as_tensor(found.barycentric)
-                adjusted[b] = True
+                replaced[b] = True
     t3 = time.perf_counter()
-    G = torch.as_tensor(demo.grasp, dtype=points.dtype)
     correction = grasp @ se3.inverse(G)
     source_obj = torch.as_tensor(demo.object_poses, dtype=points.dtype)
     in_object = se3.inverse(source_obj) @ torch.as_tensor(demo.tcp_poses, dtype=points.dtype)
     tcp = _from_start(demo, objects @ correction[:, None] @ in_object)
-    fingers = torch.as_tensor(demo.actions[:, 7], dtype=points.dtype)[None] + (width[:, None] - demo.width) / 2
-    fingers = fingers.clamp(-GRIP_SQUEEZE, MAX_OPENING / 2)
-    out = Transfer(objects, tcp, fingers, grasp, width, contacts, start, goal, cf, cb, curvature, adjusted, raised, samples)
+    fingers = torch.as_tensor(demo.targets[1], dtype=points.dtype)[None].expand(B, -1)
+    if stage2 == "slipdiff":
+        fingers = (fingers + (width[:, None] - demo.width) / 2).clamp(-GRIP_SQUEEZE, MAX_OPENING / 2)
+    out = Transfer(objects, tcp, fingers, grasp, width, contacts, start, goal, cf, cb, curvature, replaced, raised, samples)
+    out.grasp_changes = _grasp_changes(correction.detach(), width.detach() - demo.width, raised, replaced, stage2)
     out.seconds = {"stage1": t1 - t0, "stage2": (t2 - t1) + (time.perf_counter() - t3), "checks_and_adjust": t3 - t2}
     return out
+
+
+def _grasp_changes(correction: torch.Tensor, width_change: torch.Tensor, raised: torch.Tensor, replaced: torch.Tensor,
+                   stage2: str) -> list[str]:
+    """Per variant, what Stage 2 did to the grasp: kept (the paper's: the hand keeps its pose in the
+    object frame), adjusted (re-centred, turned or a new opening), raised, or replaced."""
+    if stage2 == "paper":
+        return ["kept"] * len(correction)
+    moved = correction[:, :3, 3].norm(dim=-1) > KEPT_TRANSLATION
+    turned = torch.as_tensor(rotation_angle(correction[:, :3, :3].numpy())) > KEPT_ANGLE
+    widened = width_change.abs() > KEPT_WIDTH
+    return ["replaced" if bool(replaced[b]) else "raised" if bool(raised[b])
+            else "adjusted" if bool(moved[b] | turned[b] | widened[b]) else "kept" for b in range(len(correction))]
 
 
 def _from_start(demo: Demo, tcp: torch.Tensor) -> torch.Tensor:
@@ -265,6 +297,6 @@ def solve_joints(demo: Demo, out: Transfer, panda: Panda | None = None) -> PathR
     """Joint paths for the transferred TCP poses, seeded with the source demo's joints."""
     panda = panda or load_panda()
     B = out.tcp_poses.shape[0]
-    seeds = torch.as_tensor(demo.actions[:, :7], dtype=panda.dtype)[None].expand(B, -1, -1)
+    seeds = torch.as_tensor(demo.targets[0], dtype=panda.dtype)[None].expand(B, -1, -1)
     out.joints = solve_path(panda, out.tcp_poses.to(panda.dtype), seeds=seeds)
     return out.joints

@@ -63,7 +63,7 @@ def test_demo_of_a_file_takes_units_or_a_size_not_both(capsys, shared_meshes):
     code, _, err = _run(capsys, "demo", anchor, "--units", "mm", "--size", "0.1")
     assert code == 2 and "not both" in err and err.count("\n") == 1
     code, _, err = _run(capsys, "demo", anchor, "--size", "0")
-    assert code == 2 and "--size must be" in err
+    assert code == 2 and "--size: must be > 0" in err and err.count("\n") == 1
 
 
 def test_inspect_remeshes_a_cad_export_unless_told_off(capsys, shared_meshes):

@@ -16,9 +16,9 @@ import trimesh
 from slipdiff.cli import main
 from slipdiff.demo import metres_per_unit, object_points
 from slipdiff.errors import SlipdiffError
-from slipdiff.lerobot_io import IMAGE_KEY, import_lerobot
+from slipdiff.lerobot_io import IMAGE_KEY, WRIST_KEY, episode_rows, import_lerobot
 from slipdiff.objects import load_object
-from slipdiff.pipeline import TYPICAL_SIZE, infer_units, set_units
+from slipdiff.pipeline import TYPICAL_SIZE, infer_units, replay_episode, set_units
 
 EXE = str(Path(sys.executable).with_name("slipdiff"))
 
@@ -27,37 +27,103 @@ def _episodes(root):
     return json.loads((root / "dataset" / "meta" / "slipdiff_episodes.json").read_text())
 
 
-def test_small_run_writes_a_dataset_that_lerobot_loads_and_a_report(tmp_path, capsys):
-    big = tmp_path / "crate.stl"
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    """A run on the built-in nut (2 variants, 64-pixel cameras) with two meshes that cannot be used."""
+    tmp = tmp_path_factory.mktemp("run")
+    big = tmp / "crate.stl"
     trimesh.creation.box(extents=(0.15, 0.15, 0.15)).export(big)  # wider than the hand opens
-    args = ["generate", "--objects", "hex_nut", "--mesh", str(big), "--mesh", str(tmp_path / "nope.stl"),
-            "--category", "container", "--units", "m", "--variants", "2", "--workers", "1", "--out", str(tmp_path / "run")]
-    assert main(args) == 0
-    printed = capsys.readouterr()
-    assert "hex_nut" in printed.out and "crate: " in printed.err and "nope" in printed.err
-    run = tmp_path / "run"
+    args = ["generate", "--objects", "hex_nut", "--mesh", str(big), "--mesh", str(tmp / "nope.stl"),
+            "--category", "container", "--units", "m", "--variants", "2", "--workers", "1", "--image-size", "64",
+            "--out", str(tmp / "run")]
+    proc = subprocess.run([EXE, *args[0:]], capture_output=True, text=True)
+    return tmp / "run", args, proc
+
+
+def test_a_small_run_writes_a_dataset_that_lerobot_loads_and_a_report(small_run, capsys):
+    run, args, proc = small_run
+    # two of the three requested objects failed: the run says which and exits non-zero
+    assert proc.returncode == 2 and "hex_nut" in proc.stdout
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("slipdiff: ")]
+    assert len(errors) == 2 and "crate: " in errors[0] and "nope: " in errors[1] and "Traceback" not in proc.stderr
     summary = json.loads((run / "report" / "summary.json").read_text())
-    assert summary["objects"]["hex_nut"]["successes"] == 2 and summary["categories"]["fastener"] == 1.0
+    nut = summary["objects"]["hex_nut"]
+    assert nut["successes"] == 2 and summary["categories"]["fastener"] == 1.0
+    assert nut["strict_success_rate"] == 1.0 and sum(nut["grasps"].values()) == 2
+    assert set(nut["grasps"]) == {"kept", "adjusted", "raised", "replaced"}
     assert "no collision-free antipodal grasp" in summary["objects"]["crate"]["error"]
     assert set(summary["seconds_by_stage"]) >= {"deform", "transfer", "ik", "simulate", "write"}
-    assert summary["episodes"] == 2 and summary["episodes_per_hour"] > 0
+    assert summary["episodes"] == 2 and summary["episodes_per_hour"] > 0 and summary["dataset"]["episodes"] == 2
     page = (run / "report" / "index.html").read_text()
     assert "Table I" in page and "frames/hex_nut.png" in page and (run / "report" / "frames" / "hex_nut.png").exists()
+    assert page.count("<tr class=ok>") == 2 and "arctan(1)" in page and "observation.images.wrist" in page
 
+    info = json.loads((run / "dataset" / "meta" / "info.json").read_text())
+    assert {"observation.images.front", "observation.images.wrist"} <= set(info["features"])
+    meta = json.loads((run / "dataset" / "meta" / "slipdiff.json").read_text())
+    assert meta["kind"] == "augmented" and meta["format"] == 2 and "frame t + 1" in meta["action"]
     LeRobotDataset = import_lerobot()
     ds = LeRobotDataset("slipdiff/augmented", root=run / "dataset", delta_timestamps={"action": [0.0, 0.05, 0.1]})
     assert ds.num_episodes == 2 and ds.num_frames == 600
     batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=4, shuffle=True)))
     assert batch["observation.state"].shape == (4, 9) and batch["action"].shape == (4, 3, 9)
-    assert batch[IMAGE_KEY].shape == (4, 3, 96, 96) and batch["episode.success"].all()
+    assert batch[IMAGE_KEY].shape == (4, 3, 64, 64) and batch[WRIST_KEY].shape == (4, 3, 64, 64)
+    assert batch["episode.success"].all()
     assert {e["object"] for e in _episodes(run)} == {"hex_nut"}
+    assert all(e["grasp"] in ("kept", "adjusted", "raised", "replaced") and "lift_m" in e["figures"] for e in _episodes(run))
+    for path in [run / "config.json", run / "report" / "summary.json", run / "report" / "index.html",
+                 run / "work" / "hex_nut" / "variant_000.npz", run / "report" / "variants" / "hex_nut" / "variant_000.ply"]:
+        assert path.stat().st_mode & 0o777 == 0o644, path  # the usual permissions, not a temporary file's 0600
 
     # the same command again: nothing to redo, nothing duplicated
-    assert main(args) == 0
+    assert main(args) == 2
     assert len(_episodes(run)) == 2
     # another configuration into the same folder is refused
     assert main([a if a != "2" else "3" for a in args]) == 2
     assert "another configuration" in capsys.readouterr().err
+
+
+def test_actions_are_the_next_targets_and_replay_open_loop_to_the_same_verdict(small_run, capsys):
+    run, _, _ = small_run
+    rows = episode_rows(import_lerobot()("slipdiff/augmented", root=run / "dataset"), 0)
+    state, action = np.asarray(rows["observation.state"]), np.asarray(rows["action"])
+    step = np.abs(np.diff(state[:, :7], axis=0)).mean()
+    ahead = np.abs(action[:-1, :7] - state[1:, :7]).mean()  # what frame t commands is where frame t + 1 is
+    behind = np.abs(action[:-1, :7] - state[:-1, :7]).mean()
+    assert step > 1e-3 and ahead < 0.1 * step and behind > 0.5 * step
+    replayed = replay_episode(run, 0)
+    assert replayed["replayed"] == replayed["recorded"] == {"success": True, "cause": None}
+    assert replayed["object_path_drift_m"] < 0.01
+    assert main(["replay", str(run), "--episode", "1"]) == 0
+    assert "replayed open loop validated" in capsys.readouterr().out
+
+
+def test_plain_lerobot_and_torchvision_import_and_iterate_the_dataset_in_two_workers(small_run):
+    run, _, _ = small_run
+    script = f"""
+import torch, torchvision
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+ds = LeRobotDataset("slipdiff/augmented", root={str(run / "dataset")!r}, delta_timestamps={{"action": [0.0, 0.05]}})
+loader = torch.utils.data.DataLoader(ds, batch_size=8, shuffle=True, num_workers=2)
+batches = [b for _, b in zip(range(3), loader)]
+print(torchvision.__version__, len(batches), tuple(batches[0]["observation.images.wrist"].shape))
+"""
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split()[1:] == ["3", "(8,", "3,", "64,", "64)"]
+
+
+def test_lerobots_own_trainer_runs_on_a_generated_dataset(small_run, tmp_path):
+    run, _, _ = small_run
+    exe = str(Path(sys.executable).with_name("lerobot-train"))
+    proc = subprocess.run([exe, "--dataset.repo_id=slipdiff/augmented", f"--dataset.root={run / 'dataset'}",
+                           "--policy.type=act", "--policy.device=cpu", "--policy.pretrained_backbone_weights=null",
+                           "--policy.push_to_hub=false", "--wandb.enable=false", "--steps=2", "--batch_size=2",
+                           "--num_workers=0", f"--output_dir={tmp_path / 'train'}"], capture_output=True, text=True,
+                          timeout=600, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "End of training" in proc.stderr + proc.stdout
+    assert (tmp_path / "train" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").exists()
 
 
 def test_kill_minus_nine_leaves_a_loadable_dataset_and_the_rerun_completes(tmp_path):

@@ -1,12 +1,14 @@
 """Trajectory transfer: identity, known deformations, the pre-simulation checks, IK and gradients."""
 
 import numpy as np
+import pytest
 import torch
-
 from conftest import scaled
+
 from slipdiff import se3
 from slipdiff.correspondence import face_normals
 from slipdiff.demo import object_points
+from slipdiff.errors import SlipdiffError
 from slipdiff.grasp import OPENING_MARGIN, TABLE_CLEARANCE, lowest_hand_point
 from slipdiff.robot import MAX_OPENING
 from slipdiff.transfer import check_collisions, solve_joints, stage1, transfer
@@ -20,7 +22,7 @@ def test_identity_variant_reproduces_the_source(nut_demo):
     assert np.abs(tcp[after_approach] - demo.tcp_poses[after_approach]).max() < 1e-9
     assert np.abs(out.object_poses[0].numpy() - demo.object_poses).max() < 1e-9
     assert np.abs(tcp[0] - demo.tcp_poses[0]).max() < 1e-12  # starts where the robot stands
-    assert not out.adjusted.any() and not out.curvature_change.any()
+    assert not out.replaced.any() and not out.curvature_change.any() and out.grasp_changes == ["kept"]
 
 
 def test_wider_variant_widens_the_grasp_and_sits_on_the_table(nut_demo):
@@ -35,7 +37,8 @@ def test_wider_variant_widens_the_grasp_and_sits_on_the_table(nut_demo):
         resting = se3.apply(torch.as_tensor(source), canonical)[:, 2].min()
         assert abs(se3.apply(pose, points)[:, 2].min() - resting) < 1e-5
     # the fingers open for the new width and squeeze the same
-    assert abs((out.fingers[0] - torch.as_tensor(demo.actions[:, 7])).max().item() - 0.1 * demo.width) < 1e-7
+    assert abs((out.fingers[0] - torch.as_tensor(demo.targets[1])).max().item() - 0.1 * demo.width) < 1e-7
+    assert out.grasp_changes == ["adjusted"]
     # the grasp is mapped, not replaced, and the joints follow
     path = solve_joints(demo, out)
     assert bool(path.ok.all())
@@ -92,7 +95,7 @@ def test_a_grasp_too_low_for_the_table_is_raised_keeping_the_mapped_contacts(nut
     vertices, frames = scaled(mesh, 1, 1, 0.6)  # a flat nut: the mapped grasp puts the fingertips into the table
     mapped = transfer(demo, mesh, vertices, frames, adjust=False)
     out = transfer(demo, mesh, vertices, frames)
-    assert bool(out.raised[0]) and not bool(out.adjusted[0])
+    assert bool(out.raised[0]) and not bool(out.replaced[0]) and out.grasp_changes == ["raised"]
     assert torch.equal(out.contacts, mapped.contacts)
     table = float(torch.as_tensor(object_points(mesh, vertices[0]))[:, 2].min())
     opening = min(MAX_OPENING, float(out.width[0]) + OPENING_MARGIN)
@@ -121,3 +124,20 @@ def test_the_closing_axis_keeps_its_angles_to_the_contact_normals(nut_demo):
     after = cones(torch.as_tensor(object_points(mesh, shear))[None], out.grasp[0, :3, 1])
     assert torch.allclose(after.sum(), before.sum(), atol=1e-3)  # both within the cones as in the source
     assert after.max() < np.radians(5)
+
+
+def test_the_papers_stage2_keeps_the_hand_on_the_object_and_the_finger_commands(nut_demo):
+    mesh, demo = nut_demo
+    vertices, frames = scaled(mesh, 1.2, 1.2, 0.8)
+    ours, paper = (transfer(demo, mesh, vertices, frames, stage2=k) for k in ("slipdiff", "paper"))
+    G = torch.as_tensor(demo.grasp)
+    assert torch.allclose(paper.grasp[0], G) and not torch.allclose(ours.grasp[0], G, atol=1e-4)
+    in_object = se3.inverse(paper.object_poses[0]) @ paper.tcp_poses[0]
+    source = np.linalg.inv(demo.object_poses) @ demo.tcp_poses
+    after_approach = np.flatnonzero(demo.phase > 0)
+    assert np.abs(in_object.numpy()[after_approach] - source[after_approach]).max() < 1e-9  # g'_i = T'_i T_i^-1 g_i
+    assert torch.equal(paper.fingers[0], torch.as_tensor(demo.targets[1]))
+    assert paper.grasp_changes == ["kept"] and ours.grasp_changes == ["adjusted"]
+    assert torch.allclose(paper.contacts, ours.contacts)  # both judged on the mapped contacts
+    with pytest.raises(SlipdiffError, match="unknown Stage 2"):
+        transfer(demo, mesh, vertices, frames, stage2="mine")

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from ..atomic import write_npz
 
 # Concavity threshold and part budget: a mug's inside and handle, a bracket's corner stay open.
 THRESHOLD = 0.04
@@ -43,14 +44,10 @@ def convex_parts(vertices: np.ndarray, faces: np.ndarray, *, threshold: float = 
     parts = [(np.asarray(v, np.float64), np.asarray(f, np.int64)) for v, f in parts]
     if not cache:
         return parts
-    path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {"count": np.array(len(parts))}
     for i, (v, f) in enumerate(parts):
         arrays[f"v{i}"], arrays[f"f{i}"] = v, f
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
-    os.close(fd)
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    write_npz(path, **arrays)
     return parts
 
 

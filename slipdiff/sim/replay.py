@@ -1,15 +1,19 @@
 """Replay a joint trajectory through the position actuators and record what happened.
 
-Between two recorded steps the arm's targets are interpolated linearly at every physics step, with
+Frame t is what is observed at time t / fps; the command issued after observing it, action[t], is the
+target the arm and fingers reach at frame t + 1 (the behaviour-cloning convention). A path of targets
+q (T, 7) with q[0] where the robot stands is therefore the same thing as the first state and the
+actions q[1:] (`actions_from_targets`, `targets_from_actions`), and replaying either gives the same
+rollout. Between two frames the arm's targets are interpolated linearly at every physics step, with
 the path's velocity fed forward (a position actuator pulls with kp (ctrl - q) - kv qdot, so the
 target is led by kv/kp times the desired velocity; without it the arm lags by centimetres); the
-fingers get the commanded half-opening each. Recorded per step: object and TCP poses, the 9 joint
+fingers get the commanded half-opening each. Recorded per frame: object and TCP poses, the 9 joint
 positions, and which finger pads touch the object (and where).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
@@ -27,7 +31,7 @@ class Rollout:
     touching: np.ndarray  # (T, 2) bool: left / right finger touches the object
     contact_points: np.ndarray  # (T, 2, 3) world, mean contact point per finger (nan if none)
     contact_normals: np.ndarray  # (T, 2, 3) mean contact normal per finger, pointing into the finger
-    frames: np.ndarray | None = None  # (T, H, W, 3) uint8 when rendered
+    images: dict = field(default_factory=dict)  # camera name -> (T, H, W, 3) uint8, when rendered
 
 
 def _set_initial(scene: Scene, q0: np.ndarray, opening0: float) -> None:
@@ -60,9 +64,25 @@ def _finger_contacts(scene: Scene):
     return touching, points, normals
 
 
+def actions_from_targets(q: np.ndarray, finger_targets: np.ndarray) -> np.ndarray:
+    """(T, 9) actions of a target path q (T, 7), fingers (T,): action[t] = the targets of frame t + 1
+    (7 joints, then each finger's), the last one held."""
+    targets = np.concatenate([q, np.repeat(np.asarray(finger_targets)[:, None], 2, 1)], 1)
+    return np.concatenate([targets[1:], targets[-1:]])
+
+
+def targets_from_actions(state0: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The target path (q (T, 7), per-finger targets (T,)) that starts at the observed state0 (9,) and
+    then follows actions (T, 9); the inverse of `actions_from_targets`."""
+    targets = np.concatenate([np.asarray(state0, np.float64)[None], np.asarray(actions[:-1], np.float64)])
+    return targets[:, :7], targets[:, 7:].mean(1)
+
+
 def replay(scene: Scene, q: np.ndarray, finger_targets: np.ndarray, *, fps: float,
-           renderer: mujoco.Renderer | None = None, camera: str = "front") -> Rollout:
-    """Run the trajectory q (T, 7) with per-finger targets (T,) at `fps` and record every step."""
+           renderer: mujoco.Renderer | None = None, cameras: tuple[str, ...] = ()) -> Rollout:
+    """Run the target path q (T, 7) with per-finger targets (T,) at `fps` from q[0] and record every
+    frame (frame 0 where the robot stands, after the object has settled); with a renderer, each of
+    `cameras` is rendered into `Rollout.images`."""
     m, d = scene.model, scene.data
     _set_initial(scene, q[0], 2 * finger_targets[0])
     for _ in range(int(round(SETTLE / m.opt.timestep))):
@@ -72,23 +92,27 @@ def replay(scene: Scene, q: np.ndarray, finger_targets: np.ndarray, *, fps: floa
     T = len(q)
     out = Rollout(np.zeros((T, 4, 4)), np.zeros((T, 4, 4)), np.zeros((T, 9)), np.zeros((T, 2), bool),
                   np.zeros((T, 2, 3)), np.zeros((T, 2, 3)))
-    frames = []
-    previous = q[0]
+    frames = {c: [] for c in cameras} if renderer is not None else {}
     for t in range(T):
-        d.ctrl[7:9] = finger_targets[t]
-        velocity = (q[t] - previous) * fps
-        for k in range(substeps):
-            d.ctrl[:7] = previous + (q[t] - previous) * (k + 1) / substeps + lead * velocity
-            mujoco.mj_step(m, d)
-        previous = q[t]
+        if t:  # the command issued after frame t - 1
+            d.ctrl[7:9] = finger_targets[t]
+            velocity = (q[t] - q[t - 1]) * fps
+            for k in range(substeps):
+                d.ctrl[:7] = q[t - 1] + (q[t] - q[t - 1]) * (k + 1) / substeps + lead * velocity
+                mujoco.mj_step(m, d)
         out.object_poses[t] = scene.object_pose()
         out.tcp_poses[t] = scene.tcp_pose()
         out.qpos[t, :7] = d.qpos[scene.arm_qpos]
         out.qpos[t, 7:] = d.qpos[scene.finger_qpos]
         out.touching[t], out.contact_points[t], out.contact_normals[t] = _finger_contacts(scene)
-        if renderer is not None:
+        for camera, images in frames.items():
             renderer.update_scene(d, camera=camera)
-            frames.append(renderer.render().copy())
-    if frames:
-        out.frames = np.stack(frames)
+            images.append(renderer.render().copy())
+    out.images = {c: np.stack(images) for c, images in frames.items()}
     return out
+
+
+def replay_actions(scene: Scene, state0: np.ndarray, actions: np.ndarray, *, fps: float, **options) -> Rollout:
+    """Replay recorded actions (T, 9) open loop from the observed first state (9,)."""
+    q, fingers = targets_from_actions(state0, actions)
+    return replay(scene, q, fingers, fps=fps, **options)

@@ -1,8 +1,15 @@
 """The MuJoCo scene, built in code with `mujoco.MjSpec`: table, Panda, one free object of convex parts.
 
 Stated physical parameters: object density 1000 kg/m^3 (a plastic part), friction 1.0 between the
-finger pads and the object, 0.8 on the table, torsional friction 0.01 so a pinch resists spinning.
+fingers and the object (`finger_friction`), 0.8 between the object and the table, torsional friction
+0.01 so a pinch resists spinning. MuJoCo takes the larger friction of a contact's two geoms unless one
+has the higher `priority`; the robot's geoms have the highest and the table the next, so each of
+these numbers is what runs (and the judge's friction cones use the same finger friction).
 The table top is the plane z = 0 of the robot's base frame.
+
+Cameras: `front` looks at the workspace from in front of the robot, framed on the table between the
+start and the goal and the height of the lift; `wrist` rides on the hand and looks along the
+approach between the fingers, as a wrist camera on a Franka hand does.
 """
 
 from __future__ import annotations
@@ -12,7 +19,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from ..robot import ARM_JOINTS, FINGER_JOINTS, panda_spec
+from ..robot import ARM_JOINTS, FINGER_JOINTS, HAND_LINK, panda_spec
 
 DENSITY = 1000.0  # kg/m^3
 FRICTION = 1.0
@@ -22,7 +29,15 @@ TIMESTEP = 0.002  # s
 # Stiffer contacts than MuJoCo's default (time constant 0.02 s): a pinched part sits in the pads
 # about 0.5 mm deep instead of 3 mm and cannot pivot on the soft contact.
 CONTACT_SOLREF = [0.005, 1.0]
-CAMERA = "front"
+CAMERAS = ("front", "wrist")
+ROBOT_PRIORITY, TABLE_PRIORITY = 2, 1
+# The front camera: 0.75 m from the middle of the workspace (the start and goal at y = -+0.15, the lift
+# above them), 20 degrees down, a 38 degree field of view (about 52 cm across there).
+FRONT_TARGET = np.array([0.5, 0.0, 0.15])
+FRONT_DISTANCE, FRONT_ELEVATION, FRONT_FOVY = 0.75, np.radians(20), 38.0
+# The wrist camera, in the hand's frame (z: approach, y: closing): 6 cm beside the palm's underside,
+# looking at a point 4 cm beyond the TCP, 75 degree field of view.
+WRIST_POSITION, WRIST_TARGET, WRIST_FOVY = np.array([0.06, 0.0, 0.07]), np.array([0.0, 0.0, 0.145]), 75.0
 
 
 @dataclass
@@ -31,7 +46,6 @@ class ObjectModel:
 
     parts: list[tuple[np.ndarray, np.ndarray]]
     density: float = DENSITY
-    friction: float = FRICTION
 
 
 @dataclass
@@ -60,7 +74,16 @@ class Scene:
         return T
 
 
-def build_scene(obj: ObjectModel, start_pose: np.ndarray, *, image_size: int = 128) -> Scene:
+def look_at(position: np.ndarray, target: np.ndarray, up: np.ndarray) -> list[float]:
+    """A MuJoCo camera's xyaxes (image right, image up) for a camera at `position` looking at `target`."""
+    forward = (target - position) / np.linalg.norm(target - position)
+    right = np.cross(forward, up)
+    right /= np.linalg.norm(right)
+    return [*right, *np.cross(right, forward)]
+
+
+def build_scene(obj: ObjectModel, start_pose: np.ndarray, *, image_size: int = 128,
+                finger_friction: float = FRICTION) -> Scene:
     """Compile the scene with the object at `start_pose` (4, 4) and return it ready to step."""
     spec = panda_spec()
     spec.option.timestep = TIMESTEP
@@ -73,21 +96,27 @@ def build_scene(obj: ObjectModel, start_pose: np.ndarray, *, image_size: int = 1
     spec.visual.global_.offheight = image_size
     for geom in spec.geoms:  # the robot collides with the world, never with itself
         geom.contype, geom.conaffinity = 1, 0
-        geom.friction = [obj.friction, TORSIONAL_FRICTION, 0.0001]
+        geom.friction = [finger_friction, TORSIONAL_FRICTION, 0.0001]
         geom.condim = 4
         geom.solref = CONTACT_SOLREF
+        geom.priority = ROBOT_PRIORITY
     world = spec.worldbody
     world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.45, 0.6, 0.02], pos=[0.55, 0.0, -0.02],
-                   rgba=[0.55, 0.45, 0.35, 1], friction=[TABLE_FRICTION, TORSIONAL_FRICTION, 0.0001])
+                   rgba=[0.55, 0.45, 0.35, 1], friction=[TABLE_FRICTION, TORSIONAL_FRICTION, 0.0001],
+                   priority=TABLE_PRIORITY)
     world.add_light(pos=[0.5, 0.0, 1.5], dir=[0, 0, -1])
-    world.add_camera(name=CAMERA, pos=[1.32, 0.0, 0.65], xyaxes=[0, 1, 0, -0.57, 0, 0.82])  # 35 deg down on the table
+    front = FRONT_TARGET + FRONT_DISTANCE * np.array([np.cos(FRONT_ELEVATION), 0.0, np.sin(FRONT_ELEVATION)])
+    world.add_camera(name="front", pos=front, xyaxes=look_at(front, FRONT_TARGET, np.array([0.0, 0.0, 1.0])),
+                     fovy=FRONT_FOVY)
+    spec.body(HAND_LINK).add_camera(name="wrist", pos=WRIST_POSITION, fovy=WRIST_FOVY,
+                                    xyaxes=look_at(WRIST_POSITION, WRIST_TARGET, np.array([0.0, 0.0, -1.0])))
     body = world.add_body(name="object", pos=start_pose[:3, 3], quat=_quat(start_pose[:3, :3]))
     body.add_freejoint(name="object_free")
     for i, (v, f) in enumerate(obj.parts):
         spec.add_mesh(name=f"object_part{i}", uservert=v.astype(np.float64).ravel().tolist(),
                       userface=f.astype(np.int32).ravel().tolist())
         body.add_geom(name=f"object_part{i}", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"object_part{i}",
-                      density=obj.density, friction=[obj.friction, TORSIONAL_FRICTION, 0.0001], condim=4,
+                      density=obj.density, friction=[FRICTION, TORSIONAL_FRICTION, 0.0001], condim=4,
                       solref=CONTACT_SOLREF,
                       contype=1, conaffinity=1, rgba=[0.2, 0.5, 0.8, 1])
     model = spec.compile()

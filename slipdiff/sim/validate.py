@@ -1,29 +1,38 @@
 """Validate transferred demonstrations in MuJoCo: one rollout per variant, judged by the paper's criteria.
 
 The variant's collision model is the canonical object's convex parts carried through the
-correspondence (`carry_parts`), so no decomposition runs per variant. A `Job` holds plain arrays, so
-rollouts can run in worker processes.
+correspondence (`carry_parts`), so no decomposition runs per variant. Before the rollout, the planned
+path is checked for collisions of every robot link with the object and the table (`clearance`); a
+path that collides is not simulated. A `Job` holds plain arrays, so rollouts can run in worker
+processes.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+from dataclasses import asdict, dataclass, field
 
 import mujoco
 import numpy as np
 
+from .clearance import robot_collision
 from .collision import carry_parts
-from .criteria import Verdict, judge
+from .criteria import PHASE_NAMES, Phases, Verdict, judge
 from .replay import Rollout, replay
-from .scene import ObjectModel, build_scene
+from .scene import CAMERAS, FRICTION, ObjectModel, build_scene
+
+GRIPPING_PHASES = ("close", "lift", "carry", "lower", "release")
 
 
 @dataclass
 class Job:
-    """One rollout to run: the object's parts (object frame, m), its start and goal, the intended
-    contacts, the joint path (T, 7) and finger targets (T,)."""
+    """One rollout to run: the timeline (fps, the phase of each frame and where the phases end), the
+    object's parts (object frame, m), its start and goal, the intended contacts, the target path
+    (T, 7) and finger targets (T,), the planned object path (T, 4, 4)."""
 
-    demo: object
+    fps: float
+    phase: np.ndarray
+    phases: Phases
     parts: list
     start: np.ndarray
     goal: np.ndarray
@@ -31,35 +40,70 @@ class Job:
     q: np.ndarray
     fingers: np.ndarray
     centre: np.ndarray
-    image_size: int = 0
+    object_path: np.ndarray
+    image_size: int = 0  # > 0: render every camera at every frame, this many pixels square
+    friction: float = FRICTION  # the fingers'
+    cameras: tuple = field(default=CAMERAS)
 
 
-def run_job(job: Job) -> tuple[Verdict, Rollout]:
-    """Simulate and judge one job; image_size > 0 renders the front camera at every step."""
-    scene = build_scene(ObjectModel(job.parts), job.start, image_size=max(job.image_size, 64))
+def gripping_frames(phase: np.ndarray) -> np.ndarray:
+    """(T,) bool: the frames in which the fingers hold the object by design (phase: (T,) into PHASES)."""
+    return np.isin(phase, [PHASE_NAMES.index(p) for p in GRIPPING_PHASES])
+
+
+def run_job(job: Job) -> tuple[Verdict, Rollout | None]:
+    """Check the path for robot collisions, then simulate and judge it; image_size > 0 renders the
+    cameras at every frame. A colliding path is not simulated (no rollout)."""
+    scene = build_scene(ObjectModel(job.parts), job.start, image_size=max(job.image_size, 64),
+                        finger_friction=job.friction)
+    hit = robot_collision(scene, job.q, job.fingers, job.object_path, gripping_frames(job.phase))
+    if hit is not None:
+        return Verdict(False, "collision", {"collision_link": hit.link, "collision_with": hit.other,
+                                            "collision_frame": hit.frame, "collision_depth_m": hit.depth}), None
     renderer = mujoco.Renderer(scene.model, job.image_size, job.image_size) if job.image_size else None
     try:
-        rollout = replay(scene, job.q, job.fingers, fps=job.demo.fps, renderer=renderer)
+        rollout = replay(scene, job.q, job.fingers, fps=job.fps, renderer=renderer, cameras=job.cameras)
     finally:
         if renderer is not None:
             renderer.close()
-    return judge(rollout, job.demo.phases, job.contacts, job.goal, job.centre), rollout
+    return judge(rollout, job.phases, job.contacts, job.goal, job.centre, job.friction), rollout
 
 
 def variant_job(demo, canonical: np.ndarray, faces: np.ndarray, parts, variant: np.ndarray, transfer, b: int,
-                image_size: int = 0) -> Job:
+                image_size: int = 0, friction: float = FRICTION) -> Job:
     """The job for variant b of `transfer` (points of the canonical and the variant in metres)."""
-    return Job(demo, carry_parts(parts, canonical, faces, variant), transfer.start[b].detach().numpy(),
+    return Job(demo.fps, demo.phase, demo.phases, carry_parts(parts, canonical, faces, variant),
+               transfer.start[b].detach().numpy(),
                transfer.goal[b].detach().numpy(), transfer.contacts[b].detach().numpy(),
                transfer.joints.q[b].detach().numpy(), transfer.fingers[b].detach().numpy(),
-               (variant.min(0) + variant.max(0)) / 2, image_size)
+               (variant.min(0) + variant.max(0)) / 2, transfer.object_poses[b].detach().numpy(), image_size, friction)
+
+
+def job_arrays(job: Job) -> dict:
+    """What it takes to judge the job again (its timeline, object parts, start, goal, contacts, centre,
+    friction) as arrays for an .npz file; `job_from_arrays` reads them back with a new path."""
+    return {"fps": np.array(job.fps), "phase": job.phase, "phases": np.array(json.dumps(asdict(job.phases))),
+            "parts_vertices": np.concatenate([v for v, _ in job.parts]), "parts_faces": np.concatenate([f for _, f in job.parts]),
+            "parts_sizes": np.array([(len(v), len(f)) for v, f in job.parts]), "start": job.start, "goal": job.goal,
+            "contacts": job.contacts, "centre": job.centre, "object_path": job.object_path, "friction": np.array(job.friction)}
+
+
+def job_from_arrays(arrays, q: np.ndarray, fingers: np.ndarray, image_size: int = 0) -> Job:
+    """The job saved by `job_arrays`, on the target path q (T, 7), fingers (T,)."""
+    parts, v0, f0 = [], 0, 0
+    for nv, nf in arrays["parts_sizes"]:
+        parts.append((arrays["parts_vertices"][v0:v0 + nv], arrays["parts_faces"][f0:f0 + nf]))
+        v0, f0 = v0 + nv, f0 + nf
+    return Job(float(arrays["fps"]), arrays["phase"], Phases(**json.loads(str(arrays["phases"]))), parts,
+               arrays["start"], arrays["goal"], arrays["contacts"], q, fingers, arrays["centre"], arrays["object_path"],
+               image_size, float(arrays["friction"]))
 
 
 def validate_variant(demo, canonical: np.ndarray, faces: np.ndarray, parts, variant: np.ndarray, transfer, b: int,
-                     *, image_size: int = 0) -> tuple[Verdict, Rollout | None]:
+                     *, image_size: int = 0, friction: float = FRICTION) -> tuple[Verdict, Rollout | None]:
     """Simulate variant b of `transfer` and judge it; variants whose transfer already failed (IK,
     collision) are not simulated and keep their cause."""
     cause = transfer.causes()[b]
     if cause is not None:
         return Verdict(False, cause, {}), None
-    return run_job(variant_job(demo, canonical, faces, parts, variant, transfer, b, image_size))
+    return run_job(variant_job(demo, canonical, faces, parts, variant, transfer, b, image_size, friction))

@@ -1,0 +1,70 @@
+"""Whole-robot collision check of a planned path, before any simulation, with MuJoCo's own collision
+detection on the scene.
+
+Every frame of the path is posed kinematically (the arm at its joint targets, the fingers at their
+targets, the object on its planned path) and every contact of a robot geom (each arm link, the hand,
+the fingers) with the object or the table deeper than DEPTH is a collision, named by its link. The
+fingers touching the object while they grip it (closing, holding, releasing) are the grasp, not a
+collision; the palm touching it is.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from .scene import Scene
+
+DEPTH = 0.001  # m of penetration before a touch counts
+
+
+@dataclass
+class Collision:
+    frame: int
+    link: str  # the robot body, e.g. panda_link5 or panda_hand
+    other: str  # "object" or "table"
+    depth: float  # m
+
+
+def robot_collision(scene: Scene, q: np.ndarray, fingers: np.ndarray, object_poses: np.ndarray,
+                    gripping: np.ndarray) -> Collision | None:
+    """The first frame where a robot link meets the object or the table, or None.
+
+    q (T, 7) joint targets, fingers (T,) per-finger targets, object_poses (T, 4, 4) the planned object
+    path, gripping (T,) bool: frames in which the fingers hold the object by design.
+    """
+    m = scene.model
+    d = mujoco.MjData(m)
+    table = m.geom("table").id
+    robot = {g for g in range(m.ngeom) if m.body(m.geom_bodyid[g]).name.startswith("panda")}
+    finger = set().union(*scene.finger_geoms)
+    lo, hi = m.jnt_range[m.joint("panda_finger_joint1").id]
+    quat = np.zeros(4)
+    for t in range(len(q)):
+        d.qpos[scene.arm_qpos] = q[t]
+        d.qpos[scene.finger_qpos] = np.clip(fingers[t], lo, hi)
+        a = scene.object_qpos
+        d.qpos[a:a + 3] = object_poses[t, :3, 3]
+        mujoco.mju_mat2Quat(quat, np.ascontiguousarray(object_poses[t, :3, :3]).ravel())
+        d.qpos[a + 3:a + 7] = quat
+        mujoco.mj_fwdPosition(m, d)
+        for c in d.contact[:d.ncon]:
+            if c.dist > -DEPTH:
+                continue
+            pair = (c.geom1, c.geom2)
+            link = next((g for g in pair if g in robot), None)
+            other = next((g for g in pair if g not in robot), None)
+            if link is None or other is None:
+                continue
+            if other in scene.object_geoms:
+                if gripping[t] and link in finger:
+                    continue
+                name = "object"
+            elif other == table:
+                name = "table"
+            else:
+                continue
+            return Collision(t, m.body(m.geom_bodyid[link]).name, name, float(-c.dist))
+    return None
