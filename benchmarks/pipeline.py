@@ -1,10 +1,17 @@
-"""The main job end to end: success per category and validated episodes per hour on this machine.
+"""The main job end to end: success per category, the ablations of the transfer and the judge, and
+validated episodes per hour on this machine.
 
-Runs `slipdiff.pipeline.generate` on the built-in objects with the paper's protocol (24 variants
-each) in a fresh folder, everything included (demos from the cache, deformation, IK, simulation,
-rendering, dataset writing), and with --real also on the real meshes of ../shared/meshes (units
-inferred, categories from their file names). Last line: one JSON object.
-Run: python benchmarks/pipeline.py [--workers 2] [--variants 24] [--real]
+One run of `slipdiff.pipeline.generate` on the built-in objects with the paper's protocol (24 variants
+each) in a fresh folder, everything included (demos from the cache, deformation, IK, collision checks,
+simulation, both cameras, dataset writing); with --real also on the real meshes of ../shared/meshes
+and of the fetched collection (`slipdiff.realmeshes`, units inferred, categories from the
+catalogue). Then, in the same run and without cameras or dataset, the same objects again:
+- with the paper's literal Stage 2 (the hand keeps its pose relative to the object), and
+- with each finger friction of --sweep (the judge's friction cones follow the friction that runs).
+Per category: strict success (mapped contacts only: a replaced grasp counts as a failure), success
+with replaced grasps, the paper's Stage 2, and the friction sweep.
+Last line: one JSON object.
+Run: python benchmarks/pipeline.py [--workers 2] [--variants 24] [--real] [--sweep 0.5,0.7,1.0]
 """
 
 from __future__ import annotations
@@ -16,31 +23,54 @@ import time
 from pathlib import Path
 
 from slipdiff import builtin_names
-from slipdiff.pipeline import PAPER_TABLE_I, Source, generate
+from slipdiff.pipeline import Source, generate
+from slipdiff.realmeshes import real_sources
+from slipdiff.report import PAPER_TABLE_I
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "meshes"
+
+
+def _rates(summary: dict, key: str) -> dict:
+    return {c: round(100 * r, 1) for c, r in summary[key].items()}
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--variants", type=int, default=24)
-    parser.add_argument("--real", action="store_true", help="also the real meshes in ../shared/meshes")
-    parser.add_argument("--out", help="keep the run here (default: a temporary folder)")
+    parser.add_argument("--real", action="store_true", help="also the real meshes (../shared/meshes and the fetched ones)")
+    parser.add_argument("--sweep", default="0.5,0.7,1.0", help="finger frictions to run (default 0.5,0.7,1.0)")
+    parser.add_argument("--out", help="keep the runs here (default: a temporary folder)")
     args = parser.parse_args()
     sources = [Source(n) for n in builtin_names()]
     if args.real:
-        sources += [Source(p.stem, str(p), p.stem.split("_")[0]) for p in sorted(SHARED.glob("*.*")) if p.suffix != ".md"]
-    out = Path(args.out or tempfile.mkdtemp(prefix="slipdiff-bench-")) / "run"
+        sources += real_sources(SHARED)
+    root = Path(args.out or tempfile.mkdtemp(prefix="slipdiff-bench-"))
     t = time.perf_counter()
-    summary = generate(sources, out, variants=args.variants, workers=args.workers)
+    summary = generate(sources, root / "run", variants=args.variants, workers=args.workers)
     wall = time.perf_counter() - t
     for name, o in summary["objects"].items():
         print(name, json.dumps(o))
-    print(json.dumps({"episodes": summary["episodes"], "episodes_per_hour": round(summary["episodes"] / wall * 3600, 1),
-                      "wall_seconds": round(wall, 1), "categories": {c: round(100 * r, 1) for c, r in summary["categories"].items()},
-                      "paper_table_i": PAPER_TABLE_I, "seconds_by_stage": summary["seconds_by_stage"],
-                      "workers": args.workers, "variants": args.variants, "out": str(out)}))
+    paper = generate(sources, root / "paper_stage2", variants=args.variants, workers=args.workers, stage2="paper",
+                     image_size=0, progress=False)
+    print("paper_stage2", json.dumps({n: o.get("success_rate") for n, o in paper["objects"].items()}))
+    sweep = {}
+    for friction in (float(f) for f in args.sweep.split(",")):
+        if friction == 1.0:
+            sweep[f"{friction:g}"] = _rates(summary, "categories")
+            continue
+        run = generate(sources, root / f"friction_{friction:g}", variants=args.variants, workers=args.workers,
+                       friction=friction, image_size=0, progress=False)
+        print(f"friction {friction:g}", json.dumps({n: o.get("success_rate") for n, o in run["objects"].items()}))
+        sweep[f"{friction:g}"] = _rates(run, "categories")
+    print(json.dumps({
+        "episodes": summary["episodes"], "episodes_per_hour": round(summary["episodes"] / wall * 3600, 1),
+        "wall_seconds": round(wall, 1), "categories": _rates(summary, "categories"),
+        "strict": _rates(summary, "categories_strict"), "paper_stage2": _rates(paper, "categories"),
+        "friction_sweep": sweep, "grasps": {c: t["grasps"] for c, t in summary["category_table"].items()},
+        "paper_table_i": PAPER_TABLE_I, "seconds_by_stage": summary["seconds_by_stage"],
+        "objects_failed": [n for n, o in summary["objects"].items() if "error" in o],
+        "workers": args.workers, "variants": args.variants, "out": str(root)}))
 
 
 if __name__ == "__main__":

@@ -4,7 +4,6 @@ import sys
 from pathlib import Path
 
 import pytest
-import trimesh
 
 from slipdiff.cli import main
 
@@ -72,6 +71,5 @@ def test_inspect_remeshes_a_cad_export_unless_told_off(capsys, shared_meshes):
     assert code == 0 and any("remeshed" in r for r in json.loads(out)["repairs"])
     code, out, _ = _run(capsys, "inspect", path, "--json", "--remesh", "off")
     assert code == 0 and json.loads(out)["repairs"] == [] and json.loads(out)["vertices"] == 221
-    with pytest.raises(SystemExit):
-        main(["inspect", path, "--remesh", "fine"])
-    assert "not an edge length" in capsys.readouterr().err
+    code, _, err = _run(capsys, "inspect", path, "--remesh", "fine")
+    assert code == 2 and "not an edge length" in err and err.count("\n") == 1
