@@ -688,14 +688,19 @@ def _vertex_region(mesh: Mesh, inside: torch.Tensor) -> Region:
 def _fastener_roles(mesh, regions):
     cyl, planes = _axis_rules(mesh, regions)
     groups = {}
-    bores = [r for r in cyl if r.inward]
+    inward = [r for r in cyl if r.inward]
+    bores = [r for r in inward if _through(mesh, r)]
+    if inward and not bores:  # a blind bore: a cup, no fastener
+        return {}
     if bores:  # a nut
         bore = bores[0]
         groups["bore"] = [bore]
         flats = [p for p in planes if abs(float(p.fit.normal @ bore.fit.axis)) < 0.01]
         if len(flats) >= MIN_FLATS:
             groups["flats"] = flats
-        return groups
+        else:  # a round nut, a washer, a spacer: a wider cylinder about the bore
+            groups["outer"] = [r for r in cyl if not r.inward and _coaxial(r, bore)][:1]
+        return {k: v for k, v in groups.items() if v}
     if cyl:  # a screw: shank, thread (unexplained surface around the axis), head (the far end)
         shank = cyl[0]
         groups["shank"] = [shank]

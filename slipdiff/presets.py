@@ -109,6 +109,18 @@ def _screw(names):
     return sets
 
 
+def _ring(names):
+    """A round nut, a washer, a spacer: a bore inside a wider cylinder."""
+    sets = []
+    for s in (0.85, 0.9, 0.95, 1.05, 1.1, 1.15, 1.2, 1.25):
+        sets.append(EditSet(f"outside x{s}, bore kept", (Radial("outer", s, keep_radius="bore"), Preserve("bore", "fixed"))))
+    for s in (0.8, 0.85, 0.9, 0.95, 1.05, 1.1, 1.15, 1.2):
+        sets.append(EditSet(f"bore x{s}, outside kept", (Radial("bore", s), Preserve("outer", "fixed"))))
+    for h in (0.7, 0.8, 0.9, 0.95, 1.05, 1.1, 1.2, 1.3):
+        sets.append(EditSet(f"height x{h}", (Height("outer+bore", h),)))
+    return sets
+
+
 def _bolt(names):
     """A fastener drawn without a thread (a head on a plain shank, as many CAD exports are)."""
     sets = []
@@ -158,6 +170,7 @@ def _bracket(names):
 _FAMILIES = {
     "container": [({"wall", "inner_wall"}, _cup), ({"rim", "well", "base"}, _plate), ({"wall"}, _can)],
     "gear": [({"teeth", "body", "bore"}, _gear)],
-    "fastener": [({"head", "shank", "thread"}, _screw), ({"bore", "flats"}, _nut), ({"head", "shank"}, _bolt)],
+    "fastener": [({"head", "shank", "thread"}, _screw), ({"bore", "flats"}, _nut), ({"head", "shank"}, _bolt),
+                 ({"bore", "outer"}, _ring)],
     "bracket": [({"base", "holes"}, _bracket)],
 }

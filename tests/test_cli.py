@@ -14,6 +14,11 @@ def _run(capsys, *args):
     return code, out, err
 
 
+def _said(err: str) -> list[str]:
+    """The lines slipdiff wrote on stderr, without the progress bars."""
+    return [line for line in err.replace("\r", "\n").splitlines() if line.startswith("slipdiff")]
+
+
 def test_objects_json(capsys):
     code, out, _ = _run(capsys, "objects", "--json")
     rows = json.loads(out)
@@ -73,3 +78,49 @@ def test_inspect_remeshes_a_cad_export_unless_told_off(capsys, shared_meshes):
     assert code == 0 and json.loads(out)["repairs"] == [] and json.loads(out)["vertices"] == 221
     code, _, err = _run(capsys, "inspect", path, "--remesh", "fine")
     assert code == 2 and "not an edge length" in err and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("args,message", [
+    (["generate", "--variants", "0"], "--variants: must be at least 1"),
+    (["generate", "--variants", "-1"], "--variants: must be at least 1"),
+    (["augment", "mug", "--variants", "0", "--out", "x"], "--variants: must be at least 1"),
+    (["generate", "--objects", "foo"], "no built-in object 'foo'"),
+    (["generate", "--stage2", "mine"], "invalid choice: 'mine'"),
+    (["generate", "--friction", "0"], "--friction: must be > 0"),
+    (["generate", "--mesh", "cup.stl"], "--mesh needs --category"),
+])
+def test_bad_arguments_get_one_line_and_exit_code_2(capsys, tmp_path, args, message):
+    code, out, err = _run(capsys, *args, *([] if "--out" in args else ["--out", str(tmp_path / "run")]))
+    assert code == 2 and message in err and err.count("\n") == 1 and "dataset:" not in out
+    assert not (tmp_path / "run").exists()
+
+
+def test_an_out_that_is_a_file_is_refused(capsys, tmp_path):
+    (tmp_path / "file").write_text("")
+    code, _, err = _run(capsys, "generate", "--objects", "hex_nut", "--out", str(tmp_path / "file"))
+    assert code == 2 and "is a file, not a folder" in err and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("content", [bytes(range(256)) * 12, None])
+def test_a_broken_mesh_file_fails_the_run_with_one_line(capsys, tmp_path, shared_meshes, content):
+    path = tmp_path / "broken.stl"
+    path.write_bytes(content if content is not None else (shared_meshes / "container_cup.stl").read_bytes()[:2000])
+    code, out, err = _run(capsys, "generate", "--mesh", str(path), "--category", "container", "--out", str(tmp_path / "run"))
+    lines = _said(err)
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("slipdiff: broken: ") and "Traceback" not in err
+    assert "no dataset" in out
+
+
+@pytest.mark.parametrize("preset,missing", [("gear", "missing teeth"), ("fastener", "missing head, shank"),
+                                            ("bracket", "missing holes")])
+def test_a_cup_is_no_gear_fastener_or_bracket(capsys, tmp_path, shared_meshes, preset, missing):
+    code, _, err = _run(capsys, "augment", str(shared_meshes / "container_cup.stl"), "--preset", preset,
+                        "--out", str(tmp_path / "v"))
+    assert code == 2 and f"not a {preset}" in err and missing in err and err.count("\n") == 1
+    assert not (tmp_path / "v").exists()
+
+
+def test_an_edit_that_folds_the_surface_is_refused_before_any_output(capsys, tmp_path):
+    code, _, err = _run(capsys, "augment", "mug", "--edit", "radial:wall:0.5", "--out", str(tmp_path / "v"))
+    assert code == 2 and len(_said(err)) == 1 and "folds the surface over or makes it intersect itself" in _said(err)[0]
+    assert not (tmp_path / "v").exists()
