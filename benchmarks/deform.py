@@ -26,7 +26,7 @@ import torch
 from slipdiff import BUILTINS, detect_regions, load_builtin, prepare
 from slipdiff.augment import augment, compile_all
 from slipdiff.deform import SlippageSolver
-from slipdiff.edits import EditSet, Preserve, Radial, compile_edits, name_regions, object_frame
+from slipdiff.edits import EditSet, Radial, compile_edits, name_regions, object_frame
 from slipdiff.quality import arap_precompute, arap_solve, axis_scaling, quality, uniform_scaling
 
 warnings.filterwarnings("ignore")

@@ -59,7 +59,7 @@ def main():
             "split": {k: round(v, 4) for k, v in split.items()},
             "to_simulation": sum(c is None for c in causes), "ik_failures": causes.count("ik"),
             "collision_failures": causes.count("collision"), "curvature_changes": int(out.curvature_change.sum()),
-            "grasps_adjusted": int(out.adjusted.sum()),
+            "grasps_replaced": int(out.replaced.sum()),
             "ik_steps_converged": round(out.joints.converged.double().mean().item(), 5),
         }
         print(name, json.dumps(per_object[name]))

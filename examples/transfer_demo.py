@@ -10,7 +10,6 @@ Fig. 4 and 5).
 
 import sys
 
-import numpy as np
 import torch
 
 from slipdiff import load_builtin
@@ -44,5 +43,5 @@ for b, label in enumerate(labels):
                                         image_size=160)
     print(f"{label:<32} {'success' if verdict.success else 'failed: ' + verdict.cause}")
     if rollout is not None:
-        rows.append((f"{label}\n{'ok' if verdict.success else verdict.cause}", rollout.frames[list(moments.values())]))
+        rows.append((f"{label}\n{'ok' if verdict.success else verdict.cause}", rollout.images["front"][list(moments.values())]))
 print("wrote", filmstrip(rows, out_png, titles=list(moments)))

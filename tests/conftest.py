@@ -4,6 +4,8 @@ from pathlib import Path
 
 import pytest
 
+import slipdiff.sim  # noqa: F401  (chooses MuJoCo's offscreen GL before any test imports mujoco)
+
 SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
 
 

@@ -1,0 +1,50 @@
+"""The cameras frame the object: the front camera sees it wherever it goes, the wrist camera large."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from slipdiff.demo import object_points
+from slipdiff.sim import ObjectModel, build_scene, convex_parts
+from slipdiff.sim.replay import replay
+
+
+@pytest.fixture(scope="module")
+def views(nut_demo):
+    """Per camera, at four moments (before the grasp, held, carried, placed): the object's share of the
+    pixels and its width in pixels, from MuJoCo's segmentation rendering (128 x 128)."""
+    mesh, demo = nut_demo
+    points, faces = object_points(mesh), mesh.faces.numpy()
+    scene = build_scene(ObjectModel(convex_parts(points, faces)), demo.start_pose, image_size=128)
+    q, fingers = demo.targets
+    p = demo.phases
+    moments = [p.closed - 30, p.closed, (p.lifted + p.lowered) // 2, p.end]
+    renderer = mujoco.Renderer(scene.model, 128, 128)
+    renderer.enable_segmentation_rendering()
+    out = {c: [] for c in ("front", "wrist")}
+    rollout = replay(scene, q[:p.end + 1], fingers[:p.end + 1], fps=demo.fps)
+    for t in moments:
+        d = scene.data
+        d.qpos[scene.arm_qpos], d.qpos[scene.finger_qpos] = rollout.qpos[t, :7], rollout.qpos[t, 7:]
+        a, T = scene.object_qpos, rollout.object_poses[t]
+        d.qpos[a:a + 3] = T[:3, 3]
+        mujoco.mju_mat2Quat(d.qpos[a + 3:a + 7], T[:3, :3].ravel().copy())
+        mujoco.mj_forward(scene.model, d)
+        for camera in out:
+            renderer.update_scene(d, camera=camera)
+            mask = np.isin(renderer.render()[..., 0], list(scene.object_geoms))
+            cols = np.flatnonzero(mask.any(0))
+            out[camera].append((mask.mean(), int(np.ptp(cols)) + 1 if cols.size else 0))
+    renderer.close()
+    return out
+
+
+def test_the_front_camera_sees_the_object_at_every_moment(views):
+    shares = [s for s, _ in views["front"]]
+    assert min(shares) > 0.001  # a 24 mm nut, 0.75 m away, in every moment (a mug: 2.5-3 %)
+    assert min(w for _, w in views["front"]) >= 5
+
+
+def test_the_wrist_camera_sees_the_held_object_large(views):
+    held = views["wrist"][1:3]
+    assert min(s for s, _ in held) > 0.04 and min(w for _, w in held) >= 30  # a mug: 36-41 %
