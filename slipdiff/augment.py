@@ -76,16 +76,29 @@ def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str
                         f"{len(edit_sets)} or pass more edit sets")
     if variants is not None and variants < len(edit_sets):
         edit_sets = random.Random(seed).sample(list(edit_sets), variants)
+    out = solve_edit_sets(mesh, regions, groups, frame, edit_sets, iterations=iterations, tol=tol, mode=mode, score=score,
+                          compile=compile, progress=progress)
+    return Augmentation(mesh, regions, groups, frame, out)
+
+
+def solve_edit_sets(mesh: Mesh, regions: list[Region], groups: dict, frame, edit_sets: list[EditSet], *,
+                    iterations: int = 60, tol: float = 1e-3, mode: str = "slippage", score: bool = True,
+                    compile: bool = False, progress: bool = False, solvers: dict | None = None) -> list[Variant]:
+    """Compile and solve edit sets; those that share handles and regions are solved together, by one
+    factorisation. solvers: a cache {constraint key: SlippageSolver} kept between calls (an
+    `Augmenter` keeps one), so a handle set is factorised once."""
+    solvers = {} if solvers is None else solvers
     compiled = [compile_edits(mesh, regions, groups, frame, es) for es in edit_sets]
     batches: dict[tuple, list[int]] = {}
     for k, c in enumerate(compiled):
         batches.setdefault(c.constraints.key(), []).append(k)
     out: list[Variant | None] = [None] * len(compiled)
     bar = tqdm(total=len(compiled), desc=f"deform {mesh.name}", disable=not progress)
-    for members in batches.values():
-        first = compiled[members[0]]
-        solver = SlippageSolver(mesh.vertices, mesh.faces, first.constraints, mode=mode, compile=compile)
-        result = solver.solve(torch.stack([compiled[k].targets for k in members]), iterations=iterations, tol=tol)
+    for key, members in batches.items():
+        if (key, mode) not in solvers:
+            solvers[key, mode] = SlippageSolver(mesh.vertices, mesh.faces, compiled[members[0]].constraints, mode=mode,
+                                                compile=compile)
+        result = solvers[key, mode].solve(torch.stack([compiled[k].targets for k in members]), iterations=iterations, tol=tol)
         for b, k in enumerate(members):
             v = Variant(compiled[k].edit_set, result.vertices[b], result.rotations[b], int(result.iterations[b]),
                         float(result.residual[b]), bool(result.converged[b]))
@@ -94,7 +107,7 @@ def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str
             out[k] = v
             bar.update(1)
     bar.close()
-    return Augmentation(mesh, regions, groups, frame, out)
+    return out
 
 
 def compile_all(aug: Augmentation) -> list[Compiled]:

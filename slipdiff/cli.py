@@ -260,7 +260,7 @@ def _demo(args) -> int:
         if args.out:
             from .lerobot_io import save_demo
 
-            print(f"wrote {save_demo(demo, args.out)} (LeRobot dataset, {demo.steps} frames at {demo.fps:g} Hz)")
+            print(f"wrote {save_demo(demo, args.out, mesh=mesh)} (LeRobot dataset, {demo.steps} frames at {demo.fps:g} Hz)")
     return 0
 
 

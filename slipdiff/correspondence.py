@@ -8,8 +8,10 @@ SO(3). Everything is batched over variants (B) and differentiable in the vertice
 
 from __future__ import annotations
 
+import numpy as np
 import roma
 import torch
+import trimesh
 
 
 def map_points(vertices: torch.Tensor, faces: torch.Tensor, face_ids: torch.Tensor, barycentric: torch.Tensor) -> torch.Tensor:
@@ -30,3 +32,23 @@ def local_frames(rotations: torch.Tensor, faces: torch.Tensor, face_ids: torch.T
     corners = rotations[:, faces[face_ids]]  # (B, P, 3, 3, 3)
     blend = (corners * barycentric.to(rotations)[None, :, :, None, None]).sum(2)
     return roma.special_procrustes(blend)
+
+
+def surface_samples(mesh, count: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """`count` fixed surface points of a `Mesh`, evenly spread, as (face ids (P,), barycentric (P, 3)):
+    carried by Phi, the same points on every variant."""
+    surface = mesh.to_trimesh()
+    points, faces = trimesh.sample.sample_surface_even(surface, count, seed=seed)
+    if len(faces) < count:  # even sampling may fall short: top up at random
+        more, more_faces = trimesh.sample.sample_surface(surface, count - len(faces), seed=seed + 1)
+        points, faces = np.concatenate([points, more]), np.concatenate([faces, more_faces])
+    bary = trimesh.triangles.points_to_barycentric(surface.triangles[faces], points)
+    return torch.as_tensor(faces), torch.as_tensor(bary)
+
+
+def points_in_world(vertices: np.ndarray, faces: np.ndarray, samples: tuple[torch.Tensor, torch.Tensor],
+                    poses: np.ndarray) -> np.ndarray:
+    """(T, P, 3) float32: the surface samples of a mesh with `vertices` (N, 3) (object frame) placed by
+    the object poses (T, 4, 4), frame by frame (what a policy sees of the object)."""
+    local = map_points(torch.as_tensor(vertices)[None], torch.as_tensor(faces), *samples)[0].numpy()
+    return (np.einsum("tij,pj->tpi", poses[:, :3, :3], local) + poses[:, None, :3, 3]).astype(np.float32)

@@ -43,6 +43,12 @@ DEMO_FEATURES = {
     "observation.object_pose": {"dtype": "float32", "shape": (7,), "names": POSE_NAMES},
     "observation.tcp_pose": {"dtype": "float32", "shape": (7,), "names": POSE_NAMES},
 }
+POINTS_KEY = "observation.object_points"
+
+
+def points_feature(count: int) -> dict:
+    """The object's surface points, (count, 3) in the robot base frame, the same points in every frame."""
+    return {"dtype": "float32", "shape": (count, 3), "names": ["points", "xyz"]}
 
 
 FORMAT = 2
@@ -94,25 +100,37 @@ def _meta(demo: Demo) -> dict:
             "start_pose": demo.start_pose.tolist(), "goal_pose": demo.goal_pose.tolist(), "centre": demo.centre.tolist()}
 
 
-def save_demo(demo: Demo, root, *, repo_id: str | None = None, task: str | None = None) -> Path:
-    """Write `demo` as a one-episode LeRobot dataset at `root`, atomically (a new folder or nothing)."""
+def save_demo(demo: Demo, root, *, mesh=None, repo_id: str | None = None, task: str | None = None,
+              points: int = 256) -> Path:
+    """Write `demo` as a one-episode LeRobot dataset at `root`, atomically (a new folder or nothing).
+    With the demo's `mesh`, each frame also has the object's surface points (observation.object_points,
+    as the augmented datasets and the transform give them)."""
+    from .correspondence import points_in_world, surface_samples
+    from .demo import object_points
+
     LeRobotDataset = import_lerobot()
     root = Path(root)
     if root.exists():
         raise SlipdiffError(f"{root} exists; remove it or choose another folder")
-    root.parent.mkdir(parents=True, exist_ok=True)
+    features = dict(DEMO_FEATURES)
+    if mesh is not None:
+        features[POINTS_KEY] = points_feature(points)
+        cloud = points_in_world(object_points(mesh), mesh.faces.numpy(), surface_samples(mesh, points), demo.object_poses)
     staging = new_folder(root.parent, f".{root.name}.") / "dataset"
     try:
         ds = LeRobotDataset.create(repo_id or f"slipdiff/{demo.name}_source", fps=int(round(demo.fps)),
-                                   features=DEMO_FEATURES, root=staging, robot_type=ROBOT_TYPE, use_videos=False)
+                                   features=features, root=staging, robot_type=ROBOT_TYPE, use_videos=False)
         task = task or f"pick up the {demo.name.replace('_', ' ')} and place it at the goal"
         objects, tcps = pose_to_vector(demo.object_poses), pose_to_vector(demo.tcp_poses)
         for t in range(demo.steps):
-            ds.add_frame({"observation.state": demo.joints[t].astype(np.float32),
-                          "action": demo.actions[t].astype(np.float32),
-                          "observation.object_pose": objects[t].astype(np.float32),
-                          "observation.tcp_pose": tcps[t].astype(np.float32),
-                          "task": task})
+            frame = {"observation.state": demo.joints[t].astype(np.float32),
+                     "action": demo.actions[t].astype(np.float32),
+                     "observation.object_pose": objects[t].astype(np.float32),
+                     "observation.tcp_pose": tcps[t].astype(np.float32),
+                     "task": task}
+            if mesh is not None:
+                frame[POINTS_KEY] = cloud[t]
+            ds.add_frame(frame)
         ds.save_episode()
         ds.finalize()
         (staging / META_FILE).write_text(json.dumps(_meta(demo), indent=1))
@@ -177,15 +195,16 @@ WRIST_KEY = "observation.images.wrist"
 CAMERA_KEYS = {"front": IMAGE_KEY, "wrist": WRIST_KEY}
 
 
-def episode_features(image_size: int) -> dict:
-    """Features of augmented episodes: the source demo's, the cameras (none when image_size is 0), the
-    variant's edits, a success flag."""
+def episode_features(image_size: int, points: int) -> dict:
+    """Features of augmented episodes: the source demo's, the object's points, the cameras (none when
+    image_size is 0), the variant's edits, a success flag."""
     cameras = {key: {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
                for key in CAMERA_KEYS.values()} if image_size else {}
     return {
         "observation.state": DEMO_FEATURES["observation.state"],
         "action": DEMO_FEATURES["action"],
         "observation.object_pose": DEMO_FEATURES["observation.object_pose"],
+        POINTS_KEY: points_feature(points),
         **cameras,
         "variant.edit_set": {"dtype": "string", "shape": (1,), "names": None},
         "episode.success": {"dtype": "bool", "shape": (1,), "names": None},
@@ -198,7 +217,8 @@ def write_episodes(root, episodes: list[dict], *, fps: float, image_size: int, r
 
     root is a symbolic link swapped atomically (os.replace), so whoever opens it sees the previous
     complete dataset or the new complete one, never a half-written one. Each episode is a dict with
-    state (T, 9), action (T, 9), object_pose (T, 7), images {camera: (T, H, W, 3) uint8}, edit_set
+    state (T, 9), action (T, 9), object_pose (T, 7), object_points (T, P, 3), images {camera: (T, H, W,
+    3) uint8}, edit_set
     (JSON text), success (bool), task (text), and object, variant, cause, grasp and figures for
     `meta/slipdiff_episodes.json`. `meta/slipdiff.json` says the format and its conventions.
     """
@@ -208,7 +228,8 @@ def write_episodes(root, episodes: list[dict], *, fps: float, image_size: int, r
         raise SlipdiffError(f"{root} is not a dataset written by slipdiff; move it away")
     build = new_folder(root.parent, f".{root.name}-")
     target = build / "lerobot"
-    ds = LeRobotDataset.create(repo_id, fps=int(round(fps)), features=episode_features(image_size), root=target,
+    points = episodes[0]["object_points"].shape[1]
+    ds = LeRobotDataset.create(repo_id, fps=int(round(fps)), features=episode_features(image_size, points), root=target,
                                robot_type=ROBOT_TYPE, use_videos=False)
     index = []
     for k, ep in enumerate(episodes):
@@ -216,6 +237,7 @@ def write_episodes(root, episodes: list[dict], *, fps: float, image_size: int, r
             ds.add_frame({"observation.state": ep["state"][t].astype(np.float32),
                           "action": ep["action"][t].astype(np.float32),
                           "observation.object_pose": ep["object_pose"][t].astype(np.float32),
+                          POINTS_KEY: ep["object_points"][t],
                           **{CAMERA_KEYS[c]: images[t] for c, images in ep["images"].items() if image_size},
                           "variant.edit_set": ep["edit_set"],
                           "episode.success": np.array([bool(ep["success"])]), "task": ep["task"]})

@@ -38,6 +38,7 @@ from .report import write_report
 from .sim import convex_parts
 from .sim.replay import actions_from_targets, targets_from_actions
 from .sim.scene import CAMERAS, FRICTION
+from .correspondence import points_in_world, surface_samples
 from .sim.validate import job_arrays, job_from_arrays, run_job, variant_job
 from .transfer import STAGE2, check_collisions, solve_joints, transfer
 
@@ -45,8 +46,10 @@ IMAGE_SIZE = 128
 TYPICAL_SIZE = {"gear": 0.06, "fastener": 0.04, "bracket": 0.08, "container": 0.1}  # m, largest extent
 UNITLESS_RATIO = 5.0  # beyond this from the typical size with every unit, a file has no length unit
 REBUILD_SECONDS = float(os.environ.get("SLIPDIFF_REBUILD_SECONDS", 600))
-# 2: action[t] is the command after frame t (the next targets), a wrist camera, per-variant records
+# 2: action[t] is the command after frame t (the next targets), a wrist camera, the object's points,
+# per-variant records
 FORMAT = 2
+POINTS = 256  # surface points of the object per frame in observation.object_points
 
 
 @dataclass
@@ -249,6 +252,7 @@ def _run_object(source: Source, out: Path, config: Config, seconds: Counter, poo
     solve_joints(demo, moved)
     seconds["ik"] += time.perf_counter() - t
     canonical, faces = object_points(mesh), mesh.faces.numpy()
+    samples = surface_samples(mesh, POINTS)  # the points a policy sees, the same on every variant
     parts = convex_parts(canonical, faces)
     causes = moved.causes()
     names = ["canonical"] + [v.edit_set.name for v in aug.variants]
@@ -278,6 +282,7 @@ def _run_object(source: Source, out: Path, config: Config, seconds: Counter, poo
         images = {f"images_{c}": v for c, v in rollout.images.items()}
         write_npz(path, True, record=np.array(json.dumps(records[b])), state=rollout.qpos,
                   action=actions_from_targets(job.q, job.fingers), object_pose=pose_to_vector(rollout.object_poses),
+                  object_points=points_in_world(object_points(mesh, vertices[b]), faces, samples, rollout.object_poses),
                   edit_set=np.array(json.dumps(edit)), task=np.array(_task(mesh.name)), moments=moments, **images,
                   **{f"job_{k}": v for k, v in job_arrays(job).items()})
     seconds["simulate"] += time.perf_counter() - t
@@ -301,6 +306,7 @@ def _rebuild_dataset(out: Path, config: Config, results: list[ObjectResult]) -> 
                 if "state" not in e.files or not (record["success"] or config.keep_failures):
                     continue
                 episodes.append({"state": e["state"], "action": e["action"], "object_pose": e["object_pose"],
+                                 "object_points": e["object_points"],
                                  "images": {c: e[f"images_{c}"] for c in CAMERAS if f"images_{c}" in e.files},
                                  "edit_set": str(e["edit_set"]), "task": str(e["task"]), "object": result.name,
                                  **{k: record[k] for k in ("variant", "success", "cause", "grasp", "figures")}})

@@ -35,7 +35,7 @@ import torch
 import trimesh
 
 from . import se3
-from .correspondence import face_normals, local_frames, map_points
+from .correspondence import face_normals, local_frames, map_points, surface_samples
 from .demo import APPROACH, PHASES, Demo, min_jerk
 from .errors import SlipdiffError
 from .grasp import (MAX_NORMAL_ANGLE, OPENING_MARGIN, antipodal_grasps, clear_of_table, half_turn, hand_boxes, hand_points, lowest_hand_point,
@@ -108,13 +108,17 @@ def _bisector(normals: torch.Tensor) -> torch.Tensor:
     return d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
 
-def stage1(demo: Demo, support_shift: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Object paths (B, T, 4, 4) of the variants, their start and goal poses; support_shift (B,) in m."""
+def stage1(demo: Demo, support_shift: torch.Tensor, relocate: torch.Tensor | None = None
+           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Object paths (B, T, 4, 4) of the variants, their start and goal poses; support_shift (B,) in m;
+    relocate (B, 2, 4, 4): world motions of the start and the goal (new places on the table)."""
     T = torch.as_tensor(demo.object_poses, dtype=support_shift.dtype)
     s = torch.linspace(0, 1, T.shape[0], dtype=T.dtype)
     offsets = se3.inverse(se3.geodesic(T[0], T[-1], s)) @ T
     shift = se3.translation(torch.stack([torch.zeros_like(support_shift), torch.zeros_like(support_shift), support_shift], -1))
     start, goal = T[0] @ shift, T[-1] @ shift
+    if relocate is not None:
+        start, goal = relocate[:, 0].to(start) @ start, relocate[:, 1].to(goal) @ goal
     return se3.geodesic(start, goal, s) @ offsets, start, goal
 
 
@@ -135,11 +139,12 @@ def map_grasp(demo: Demo, points: torch.Tensor, rotations: torch.Tensor, faces: 
 
 
 def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Tensor, *, stage2: str = "slipdiff",
-             adjust: bool = True) -> Transfer:
+             adjust: bool = True, relocate: torch.Tensor | None = None) -> Transfer:
     """Carry `demo` (recorded on `mesh`) to variants with `vertices` (B, N, 3) and local frames (B, N, 3, 3).
 
     Vertices are in the mesh's unit frame, as the deformation returns them. stage2: "slipdiff" or
-    "paper" (see the module's notes); adjust=False keeps slipdiff's mapped grasp where it collides.
+    "paper" (see the module's notes); adjust=False keeps slipdiff's mapped grasp where it collides;
+    relocate (B, 2, 4, 4): world motions of the start and the goal (pose augmentation, as MimicGen's).
     """
     if stage2 not in STAGE2:
         raise SlipdiffError(f"unknown Stage 2 {stage2!r}; choose one of {', '.join(STAGE2)}")
@@ -148,7 +153,7 @@ def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Te
     canonical = _metric(mesh, mesh.vertices, demo)
     points = _metric(mesh, vertices, demo)
     shift = canonical[:, 2].min() - points[..., 2].amin(-1)
-    objects, start, goal = stage1(demo, shift)
+    objects, start, goal = stage1(demo, shift, relocate)
     t1 = time.perf_counter()
     grasp, contacts, width = map_grasp(demo, points, rotations, faces, canonical)
     B = points.shape[0]
@@ -164,7 +169,7 @@ def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Te
     curvature = cones > MAX_NORMAL_ANGLE
     replaced, raised = torch.zeros(B, dtype=torch.bool), torch.zeros(B, dtype=torch.bool)
     t2 = time.perf_counter()
-    samples = _samples(mesh)
+    samples = surface_samples(mesh, SAMPLES)
     if adjust:
         # A replacement grasp is a new choice, not a function of the edit: it carries no gradient.
         grasp, contacts, width = grasp.clone(), contacts.clone(), width.clone()
@@ -224,14 +229,6 @@ def _from_start(demo: Demo, tcp: torch.Tensor) -> torch.Tensor:
     return torch.cat([approach, tcp[:, steps[-1] + 1:]], 1) if steps[0] == 0 else tcp
 
 
-def _samples(mesh: Mesh, count: int = SAMPLES) -> tuple[torch.Tensor, torch.Tensor]:
-    """Fixed surface samples of the canonical mesh as (face ids, barycentric), carried by Phi to variants."""
-    surface = mesh.to_trimesh()
-    pts, fid = trimesh.sample.sample_surface_even(surface, count, seed=0)
-    bary = trimesh.triangles.points_to_barycentric(surface.triangles[fid], pts)
-    return torch.as_tensor(fid), torch.as_tensor(bary)
-
-
 def _grasp_collides(mesh, samples, points, grasp, width) -> torch.Tensor:
     """(B,) the open hand at the grasp, swept along the approach, meets the variant or comes within
     1 mm of the table (the variant's lowest point), or a pad sits on an edge."""
@@ -267,7 +264,7 @@ def check_collisions(demo: Demo, mesh: Mesh, vertices: torch.Tensor, out: Transf
     the hand holds the object only the palm is tested, at the grasp (the pads touch the object by
     design, and when releasing they open away from it). Every step tests the boxes against the table.
     """
-    fid, bary = out.samples if out.samples is not None else _samples(mesh)
+    fid, bary = out.samples if out.samples is not None else surface_samples(mesh, SAMPLES)
     surface = map_points(_metric(mesh, vertices.detach(), demo), mesh.faces, fid, bary)
     tcp = out.tcp_poses.detach()
     in_object = se3.inverse(out.object_poses.detach()) @ tcp  # (B, T, 4, 4)
