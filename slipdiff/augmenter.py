@@ -22,7 +22,7 @@ import torch
 from .augment import Variant, solve_edit_sets
 from .correspondence import map_points, surface_samples
 from .demo import Demo, cached_demo, object_points
-from .edits import name_regions, object_frame
+from .edits import EditSet, name_regions, object_frame
 from .errors import SlipdiffError
 from .lerobot_io import pose_to_vector
 from .mesh import Mesh
@@ -30,13 +30,16 @@ from .objects import CATEGORIES, builtin_names, load_object
 from .presets import category_preset
 from .quality import inverted_faces
 from .regions import detect_regions
-from .sim.validate import gripping_frames
+from .sim import convex_parts
+from .sim.replay import actions_from_targets
+from .sim.validate import gripping_frames, variant_job
 from .transfer import check_collisions, solve_joints, transfer
 
 POINTS = 256  # surface points of the object per frame in `observation.object_points`
 # solver iterations: most variants converge in 11-25; a bulge that creeps does not within 60 either,
 # and the batch waits for its slowest member
 ITERATIONS = 30
+CANONICAL = "canonical"  # the family name of the canonical shape itself
 
 
 class Augmenter:
@@ -77,16 +80,40 @@ class Augmenter:
         return self.space.draw(generator, count)
 
     def variants(self, params: list[dict]) -> list[Variant]:
-        """The shapes of `params` (a pure function of them: the same params give the same shapes)."""
-        edit_sets = [self.space.edit_set(p) for p in params]
-        out = solve_edit_sets(self.mesh, self.regions, self.groups, self.frame, edit_sets, iterations=self.iterations,
-                              score=False, compile=self.compile, solvers=self._solvers)
+        """The shapes of `params` (a pure function of them: the same params give the same shapes);
+        {"family": "canonical"} is the canonical shape itself."""
+        edit_sets = [self.space.edit_set(p) for p in params if p["family"] != CANONICAL]
+        solved = iter(solve_edit_sets(self.mesh, self.regions, self.groups, self.frame, edit_sets,
+                                      iterations=self.iterations, score=False, compile=self.compile, solvers=self._solvers))
+        out = []
+        for p in params:
+            if p["family"] == CANONICAL:
+                identity = torch.eye(3, dtype=self.mesh.vertices.dtype).expand(self.mesh.num_vertices, 3, 3)
+                out.append(Variant(EditSet(CANONICAL), self.mesh.vertices, identity, 0, 0.0, True))
+            else:
+                out.append(next(solved))
         for v in out:
             v.figures = {"inverted_faces": inverted_faces(self.mesh, v.vertices.detach())}
         return out
 
-    def episodes(self, params: list[dict]) -> list[dict]:
-        """Transferred episodes on the shapes of `params` (Stage 1, Stage 2, IK; no simulation).
+    def _transferred(self, params: list[dict], relocate: torch.Tensor | None):
+        variants = self.variants(params)
+        V = torch.stack([v.vertices.detach() for v in variants])
+        R = torch.stack([v.rotations.detach() for v in variants])
+        moved = transfer(self.demo, self.mesh, V, R, stage2=self.stage2, relocate=relocate)
+        moved.collision = check_collisions(self.demo, self.mesh, V, moved)
+        solve_joints(self.demo, moved)
+        metric = [object_points(self.mesh, v) for v in V]
+        return variants, moved, metric
+
+    def local_points(self, metric: np.ndarray) -> np.ndarray:
+        """(P, 3) the object's surface samples on a shape with vertices `metric` (object frame, m)."""
+        return map_points(torch.as_tensor(metric)[None], self.mesh.faces, self.sample_faces,
+                          self.sample_barycentric)[0].numpy()
+
+    def episodes(self, params: list[dict], relocate: torch.Tensor | None = None) -> list[dict]:
+        """Transferred episodes on the shapes of `params` (Stage 1, Stage 2, IK; no simulation);
+        relocate (B, 2, 4, 4): new start and goal places (world motions of the demo's).
 
         Each is a dict of tensors with LeRobot's frame keys (T frames): observation.state (T, 9) (the
         planned joints; the fingers stop at the object while they grip it), action (T, 9) (the next
@@ -96,26 +123,18 @@ class Augmenter:
         ik, collision, friction cone, a folded shape; ok when all pass) and `grasp` (what Stage 2
         did to the grasp).
         """
-        from .sim.replay import actions_from_targets
-
-        variants = self.variants(params)
-        V = torch.stack([v.vertices.detach() for v in variants])
-        R = torch.stack([v.rotations.detach() for v in variants])
-        moved = transfer(self.demo, self.mesh, V, R, stage2=self.stage2)
-        moved.collision = check_collisions(self.demo, self.mesh, V, moved)
-        solve_joints(self.demo, moved)
+        variants, moved, metric = self._transferred(params, relocate)
         causes = moved.causes()
-        gripping = torch.as_tensor(gripping_frames(self.demo.phase))
-        metric = torch.as_tensor(np.stack([object_points(self.mesh, v) for v in V]))
-        points = map_points(metric, self.mesh.faces, self.sample_faces, self.sample_barycentric)  # (B, P, 3)
+        gripping = gripping_frames(self.demo.phase)
         out = []
         for b, v in enumerate(variants):
             q = moved.joints.q[b].detach().numpy()
             fingers = moved.fingers[b].detach().numpy()
-            held = np.where(gripping.numpy(), np.maximum(fingers, float(moved.width[b]) / 2), fingers)
+            held = np.where(gripping, np.maximum(fingers, float(moved.width[b]) / 2), fingers)
             state = np.concatenate([q, np.repeat(held[:, None], 2, 1)], 1)
             poses = moved.object_poses[b].detach().numpy()
-            world = np.einsum("tij,pj->tpi", poses[:, :3, :3], points[b].numpy()) + poses[:, None, :3, 3]
+            local = self.local_points(metric[b])
+            world = np.einsum("tij,pj->tpi", poses[:, :3, :3], local) + poses[:, None, :3, 3]
             verdict = {"ik": causes[b] != "ik", "collision": causes[b] != "collision",
                        "cone": not bool(moved.curvature_change[b]), "shape": v.figures["inverted_faces"] == 0}
             verdict["ok"] = all(verdict.values())
@@ -125,6 +144,21 @@ class Augmenter:
                         "observation.object_points": torch.as_tensor(world, dtype=torch.float32),
                         "params": params[b], "edit_set": v.edit_set.name, "grasp": moved.grasp_changes[b],
                         "verdict": verdict})
+        return out
+
+    def jobs(self, params: list[dict], relocate: torch.Tensor | None = None) -> list[tuple]:
+        """For each shape of `params`: the MuJoCo job of its transferred demo (`sim.validate.Job`: run
+        it to validate the episode, or give its object to a policy) and the object's surface samples
+        in the object frame (P, 3), or None where the pre-simulation checks failed."""
+        variants, moved, metric = self._transferred(params, relocate)
+        canonical, faces = object_points(self.mesh), self.mesh.faces.numpy()
+        parts = convex_parts(canonical, faces)
+        out = []
+        for b, (v, cause) in enumerate(zip(variants, moved.causes())):
+            if cause is not None or v.figures["inverted_faces"]:
+                out.append(None)
+                continue
+            out.append((variant_job(self.demo, canonical, faces, parts, metric[b], moved, b), self.local_points(metric[b])))
         return out
 
 

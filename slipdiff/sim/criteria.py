@@ -79,7 +79,8 @@ def judge(rollout, phases: Phases, contacts_object: np.ndarray, goal_pose: np.nd
           friction: float = FRICTION) -> Verdict:
     """Judge a rollout.
 
-    contacts_object: (2, 3) intended contacts (+y finger, -y finger) in the object frame; centre: the
+    contacts_object: (2, 3) intended contacts (+y finger, -y finger) in the object frame (None: no
+    intended contacts, as for a policy's grasp of a new object); centre: the
     object's centre in its frame, whose distance to its goal position is the placement error;
     friction: the finger friction the rollout ran with (its arctan is the cone's half-angle).
     """
@@ -93,8 +94,10 @@ def judge(rollout, phases: Phases, contacts_object: np.ndarray, goal_pose: np.nd
         figures["lost_contact_frame"] = int(held[np.argmin(touching)])
         return Verdict(False, "no_force_closure", figures)
     obj_c = rollout.object_poses[c]
-    intended = contacts_object @ obj_c[:3, :3].T + obj_c[:3, 3]
-    offset = float(np.linalg.norm(rollout.contact_points[c] - intended, axis=1).max())
+    offset = 0.0
+    if contacts_object is not None:  # None: a policy's own grasp on a shape with no mapped contacts
+        intended = contacts_object @ obj_c[:3, :3].T + obj_c[:3, 3]
+        offset = float(np.linalg.norm(rollout.contact_points[c] - intended, axis=1).max())
     cones = cone_angles(rollout, held).max(1)
     figures.update(contact_offset_m=offset, cone_angle_deg=float(np.degrees(cones.max())),
                    friction=friction, cone_limit_deg=float(np.degrees(np.arctan(friction))))

@@ -78,28 +78,33 @@ def targets_from_actions(state0: np.ndarray, actions: np.ndarray) -> tuple[np.nd
     return targets[:, :7], targets[:, 7:].mean(1)
 
 
-def replay(scene: Scene, q: np.ndarray, finger_targets: np.ndarray, *, fps: float,
-           renderer: mujoco.Renderer | None = None, cameras: tuple[str, ...] = ()) -> Rollout:
-    """Run the target path q (T, 7) with per-finger targets (T,) at `fps` from q[0] and record every
-    frame (frame 0 where the robot stands, after the object has settled); with a renderer, each of
+def run(scene: Scene, q0: np.ndarray, finger0: float, steps: int, command, *, fps: float,
+        renderer: mujoco.Renderer | None = None, cameras: tuple[str, ...] = ()) -> Rollout:
+    """Run `steps` frames from the arm at q0 (7,) and the fingers at finger0 each, and record every
+    frame (frame 0 after the object has settled). command(t, rollout) gives the targets (q (7,),
+    per-finger target) reached at frame t, knowing frames 0 .. t - 1 of the rollout: a fixed path
+    (`replay`) or a policy that observes as it goes (`slipdiff.policy`). With a renderer, each of
     `cameras` is rendered into `Rollout.images`."""
     m, d = scene.model, scene.data
-    _set_initial(scene, q[0], 2 * finger_targets[0])
+    _set_initial(scene, q0, 2 * finger0)
     for _ in range(int(round(SETTLE / m.opt.timestep))):
         mujoco.mj_step(m, d)
     substeps = max(1, int(round(1.0 / (fps * m.opt.timestep))))
     lead = -m.actuator_biasprm[:7, 2] / m.actuator_gainprm[:7, 0]  # kv / kp
-    T = len(q)
-    out = Rollout(np.zeros((T, 4, 4)), np.zeros((T, 4, 4)), np.zeros((T, 9)), np.zeros((T, 2), bool),
-                  np.zeros((T, 2, 3)), np.zeros((T, 2, 3)))
+    out = Rollout(np.zeros((steps, 4, 4)), np.zeros((steps, 4, 4)), np.zeros((steps, 9)), np.zeros((steps, 2), bool),
+                  np.zeros((steps, 2, 3)), np.zeros((steps, 2, 3)))
     frames = {c: [] for c in cameras} if renderer is not None else {}
-    for t in range(T):
+    previous = np.asarray(q0, np.float64)
+    for t in range(steps):
         if t:  # the command issued after frame t - 1
-            d.ctrl[7:9] = finger_targets[t]
-            velocity = (q[t] - q[t - 1]) * fps
+            target, finger = command(t, out)
+            target = np.asarray(target, np.float64)
+            d.ctrl[7:9] = finger
+            velocity = (target - previous) * fps
             for k in range(substeps):
-                d.ctrl[:7] = q[t - 1] + (q[t] - q[t - 1]) * (k + 1) / substeps + lead * velocity
+                d.ctrl[:7] = previous + (target - previous) * (k + 1) / substeps + lead * velocity
                 mujoco.mj_step(m, d)
+            previous = target
         out.object_poses[t] = scene.object_pose()
         out.tcp_poses[t] = scene.tcp_pose()
         out.qpos[t, :7] = d.qpos[scene.arm_qpos]
@@ -110,6 +115,11 @@ def replay(scene: Scene, q: np.ndarray, finger_targets: np.ndarray, *, fps: floa
             images.append(renderer.render().copy())
     out.images = {c: np.stack(images) for c, images in frames.items()}
     return out
+
+
+def replay(scene: Scene, q: np.ndarray, finger_targets: np.ndarray, *, fps: float, **options) -> Rollout:
+    """Run the target path q (T, 7) with per-finger targets (T,) at `fps` from q[0] (see `run`)."""
+    return run(scene, q[0], finger_targets[0], len(q), lambda t, _: (q[t], finger_targets[t]), fps=fps, **options)
 
 
 def replay_actions(scene: Scene, state0: np.ndarray, actions: np.ndarray, *, fps: float, **options) -> Rollout:
