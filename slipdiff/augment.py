@@ -83,10 +83,12 @@ def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str
 
 def solve_edit_sets(mesh: Mesh, regions: list[Region], groups: dict, frame, edit_sets: list[EditSet], *,
                     iterations: int = 60, tol: float = 1e-3, mode: str = "slippage", score: bool = True,
-                    compile: bool = False, progress: bool = False, solvers: dict | None = None) -> list[Variant]:
+                    compile: bool = False, progress: bool = False, solvers: dict | None = None,
+                    dtype: torch.dtype = torch.float64) -> list[Variant]:
     """Compile and solve edit sets; those that share handles and regions are solved together, by one
     factorisation. solvers: a cache {constraint key: SlippageSolver} kept between calls (an
-    `Augmenter` keeps one), so a handle set is factorised once."""
+    `Augmenter` keeps one), so a handle set is factorised once; dtype: the solver's (the vertices
+    come back in float64)."""
     solvers = {} if solvers is None else solvers
     compiled = [compile_edits(mesh, regions, groups, frame, es) for es in edit_sets]
     batches: dict[tuple, list[int]] = {}
@@ -95,12 +97,12 @@ def solve_edit_sets(mesh: Mesh, regions: list[Region], groups: dict, frame, edit
     out: list[Variant | None] = [None] * len(compiled)
     bar = tqdm(total=len(compiled), desc=f"deform {mesh.name}", disable=not progress)
     for key, members in batches.items():
-        if (key, mode) not in solvers:
-            solvers[key, mode] = SlippageSolver(mesh.vertices, mesh.faces, compiled[members[0]].constraints, mode=mode,
-                                                compile=compile)
-        result = solvers[key, mode].solve(torch.stack([compiled[k].targets for k in members]), iterations=iterations, tol=tol)
+        if (key, mode, dtype) not in solvers:
+            solvers[key, mode, dtype] = SlippageSolver(mesh.vertices, mesh.faces, compiled[members[0]].constraints,
+                                                       mode=mode, compile=compile, dtype=dtype)
+        result = solvers[key, mode, dtype].solve(torch.stack([compiled[k].targets for k in members]), iterations=iterations, tol=tol)
         for b, k in enumerate(members):
-            v = Variant(compiled[k].edit_set, result.vertices[b], result.rotations[b], int(result.iterations[b]),
+            v = Variant(compiled[k].edit_set, result.vertices[b].double(), result.rotations[b].double(), int(result.iterations[b]),
                         float(result.residual[b]), bool(result.converged[b]))
             if score:
                 v.figures = quality(mesh, regions, groups, compiled[k], v.vertices)

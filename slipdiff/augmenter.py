@@ -50,12 +50,14 @@ class Augmenter:
     demo: the source demonstration (default: the scripted expert's, cached); ranges: narrower value
     ranges than the preset's, {"family.value" or "value": (lo, hi)}; points: object surface points per
     frame; stage2: "slipdiff" or "paper"; compile: torch.compile the solver's local step (a one-off
-    compile of seconds per process, then about twice as fast).
+    compile of seconds per process, then about twice as fast); dtype: the solver's (float32 by default:
+    training data, not gradients: on the mug the shapes differ from float64's by at most 3e-4 of the
+    object's size, and the solve takes half the time).
     """
 
     def __init__(self, source, category: str | None = None, demo: Demo | None = None, *, ranges: dict | None = None,
                  points: int = POINTS, iterations: int = ITERATIONS, stage2: str = "slipdiff", compile: bool = False,
-                 units=None, size=None):
+                 dtype: torch.dtype = torch.float32, units=None, size=None):
         self.mesh = _load(source, category, units, size)
         if self.mesh.category not in CATEGORIES:
             raise SlipdiffError(f"{self.mesh.name}: unknown category {self.mesh.category!r}; choose one of "
@@ -66,7 +68,7 @@ class Augmenter:
         self.frame = object_frame(self.mesh, self.groups, self.regions)
         self.space = category_preset(self.category, set(self.groups)).restricted(ranges or {})
         self.demo = demo if demo is not None else cached_demo(self.mesh)
-        self.iterations, self.stage2, self.compile = iterations, stage2, compile
+        self.iterations, self.stage2, self.compile, self.dtype = iterations, stage2, compile, dtype
         self.sample_faces, self.sample_barycentric = surface_samples(self.mesh, points)
         self._solvers: dict = {}
 
@@ -84,7 +86,8 @@ class Augmenter:
         {"family": "canonical"} is the canonical shape itself."""
         edit_sets = [self.space.edit_set(p) for p in params if p["family"] != CANONICAL]
         solved = iter(solve_edit_sets(self.mesh, self.regions, self.groups, self.frame, edit_sets,
-                                      iterations=self.iterations, score=False, compile=self.compile, solvers=self._solvers))
+                                      iterations=self.iterations, score=False, compile=self.compile, solvers=self._solvers,
+                                      dtype=self.dtype))
         out = []
         for p in params:
             if p["family"] == CANONICAL:

@@ -99,7 +99,7 @@ class Preset:
         for k in picks.tolist():
             family = list(self.families.values())[k]
             u = torch.rand(len(family.ranges), generator=generator, dtype=torch.float64)
-            out.append({"family": family.name, **{v: round(lo + float(x) * (hi - lo), 4)
+            out.append({"family": family.name, **{v: round(lo + float(x) * (hi - lo), 6)
                                                   for (v, (lo, hi)), x in zip(family.ranges.items(), u)}})
         return out
 

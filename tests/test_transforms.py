@@ -1,0 +1,119 @@
+"""Training-time augmentation: the parameter space, the augmenter, the DataLoader transform and the
+behaviour-cloning policy that trains on it."""
+
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from slipdiff.augmenter import Augmenter
+from slipdiff.edits import EditError
+from slipdiff.errors import SlipdiffError
+from slipdiff.lerobot_io import save_demo
+from slipdiff.policy import PointCloudPolicy, rollout_policy, train
+from slipdiff.presets import category_preset, preset
+from slipdiff.transforms import AugmentedEpisodes, AugmentedWindows, SlippageAugment
+
+
+@pytest.fixture(scope="module")
+def nut(nut_demo):
+    mesh, demo = nut_demo
+    return Augmenter(mesh, demo=demo)
+
+
+def test_the_presets_are_fixed_points_of_the_parameter_space():
+    names = {"wall", "inner_wall", "inner_bottom", "bottom", "rim"}
+    space = category_preset("container", names)
+    assert [space.edit_set(p) for p in space.points] == preset("container", names)
+    assert len(space.points) == 24 and set(space.families) == {p["family"] for p in space.points}
+    for p in space.points:  # every fixed point lies inside its family's ranges
+        for k, (lo, hi) in space.families[p["family"]].ranges.items():
+            assert lo <= p[k] <= hi
+    drawn = space.draw(torch.Generator().manual_seed(0), 200)
+    assert len({tuple(sorted(p.items())) for p in drawn}) == 200  # distinct
+    assert drawn == space.draw(torch.Generator().manual_seed(0), 200)  # reproducible
+    for p in drawn:
+        for k, (lo, hi) in space.families[p["family"]].ranges.items():
+            assert lo <= p[k] <= hi
+        space.edit_set(p)
+
+
+def test_ranges_outside_what_the_preset_allows_are_refused():
+    space = category_preset("container", {"wall", "inner_wall"})
+    with pytest.raises(EditError, match="outside what the container preset allows"):
+        space.restricted({"height.height": (0.5, 1.2)})
+    with pytest.raises(EditError, match="no family of the container preset has nope"):
+        space.restricted({"nope": (0.9, 1.1)})
+    with pytest.raises(EditError, match="outside what the preset allows"):
+        space.edit_set({"family": "height", "height": 2.0})
+    narrow = space.restricted({"height": (0.95, 1.05)})
+    assert all(0.95 <= p["height"] <= 1.05 for p in narrow.draw(torch.Generator().manual_seed(1), 50) if "height" in p)
+
+
+def test_an_augmenter_applies_the_same_params_the_same_way_and_survives_pickling(nut):
+    params = nut.get_params(torch.Generator().manual_seed(0), 3)
+    first = nut.episodes(params)
+    again = pickle.loads(pickle.dumps(nut)).episodes(params)  # a worker's copy, factorisations rebuilt
+    for a, b in zip(first, again):
+        assert a["params"] == b["params"] and torch.equal(a["action"], b["action"])
+        assert torch.allclose(a["observation.object_points"], b["observation.object_points"])
+    e = first[0]
+    T = nut.demo.steps
+    assert e["observation.state"].shape == (T, 9) and e["action"].shape == (T, 9)
+    assert e["observation.object_pose"].shape == (T, 7) and e["observation.object_points"].shape == (T, 256, 3)
+    assert set(e["verdict"]) == {"ik", "collision", "cone", "shape", "ok"}
+    # the points ride with the object: at the start they are where the object's pose puts them
+    centre = e["observation.object_points"][0].mean(0)
+    assert float((centre[:2] - e["observation.object_pose"][0, :2]).norm()) < 0.02
+    # the actions lead the states by one frame
+    assert float((e["action"][:-1, :7] - e["observation.state"][1:, :7]).abs().max()) < 1e-5
+
+
+def test_the_transform_in_a_dataloader_with_two_workers_is_reproducible_per_seed(nut):
+    def first_batch(seed):
+        transform = SlippageAugment(nut, seed=seed)
+        loader = torch.utils.data.DataLoader(AugmentedEpisodes(transform, 4), batch_size=2, num_workers=2,
+                                             collate_fn=list)
+        return next(iter(loader))
+
+    a, b, c = first_batch(0), first_batch(0), first_batch(1)
+    assert [e["params"] for e in a] == [e["params"] for e in b]
+    assert all(torch.equal(x["action"], y["action"]) for x, y in zip(a, b))
+    assert [e["params"] for e in a] != [e["params"] for e in c]  # another seed, other shapes
+
+
+def test_windows_from_a_refreshed_pool(nut):
+    transform = SlippageAugment(nut, seed=0)
+    windows = list(AugmentedWindows(transform, horizon=8, pool=2, refresh=3, windows=7))
+    assert len(windows) == 7
+    w = windows[0]
+    assert w["action"].shape == (8, 9) and w["action_is_pad"].shape == (8,) and w["observation.state"].shape == (9,)
+    assert w["observation.object_points"].shape == (256, 3)
+    assert transform.redrawn >= 0
+
+
+def test_a_transform_over_a_dataset_that_is_no_source_demo_is_refused(tmp_path, nut_demo):
+    mesh, demo = nut_demo
+    (tmp_path / "plain").mkdir()
+    with pytest.raises(SlipdiffError, match="not a source demo"):
+        SlippageAugment(tmp_path / "plain")
+    with pytest.raises(SlipdiffError, match="unknown category"):
+        Augmenter(mesh, "spoon")
+    # a source demo written by `slipdiff demo --out` is taken, with its own demo
+    root = save_demo(demo, tmp_path / "nut_source", mesh=mesh)
+    transform = SlippageAugment(root)
+    assert transform.augmenter.demo.steps == demo.steps and transform.augmenter.category == "fastener"
+
+
+def test_a_policy_trains_on_the_transform_and_runs_closed_loop(nut):
+    torch.manual_seed(0)
+    transform = SlippageAugment(nut, seed=0)
+    loader = torch.utils.data.DataLoader(AugmentedWindows(transform, horizon=4, pool=2, refresh=64), batch_size=16)
+    policy = PointCloudPolicy(horizon=4)
+    losses = train(policy, loader, 60, progress=False)
+    assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])  # it learns
+    job, points = nut.jobs([{"family": "canonical"}])[0]
+    rollout, verdict = rollout_policy(policy, job, points, nut.demo.joints[0])
+    assert rollout.qpos.shape == (nut.demo.steps, 9) and verdict.cause in (None, "no_force_closure", "slip_lift",
+                                                                           "slip_transport", "placement")
