@@ -99,11 +99,11 @@ class Augmenter:
             v.figures = {"inverted_faces": inverted_faces(self.mesh, v.vertices.detach())}
         return out
 
-    def _transferred(self, params: list[dict], relocate: torch.Tensor | None):
+    def _transferred(self, params: list[dict]):
         variants = self.variants(params)
         V = torch.stack([v.vertices.detach() for v in variants])
         R = torch.stack([v.rotations.detach() for v in variants])
-        moved = transfer(self.demo, self.mesh, V, R, stage2=self.stage2, relocate=relocate)
+        moved = transfer(self.demo, self.mesh, V, R, stage2=self.stage2)
         moved.collision = check_collisions(self.demo, self.mesh, V, moved)
         solve_joints(self.demo, moved)
         metric = [object_points(self.mesh, v) for v in V]
@@ -114,9 +114,8 @@ class Augmenter:
         return map_points(torch.as_tensor(metric)[None], self.mesh.faces, self.sample_faces,
                           self.sample_barycentric)[0].numpy()
 
-    def episodes(self, params: list[dict], relocate: torch.Tensor | None = None) -> list[dict]:
-        """Transferred episodes on the shapes of `params` (Stage 1, Stage 2, IK; no simulation);
-        relocate (B, 2, 4, 4): new start and goal places (world motions of the demo's).
+    def episodes(self, params: list[dict]) -> list[dict]:
+        """Transferred episodes on the shapes of `params` (Stage 1, Stage 2, IK; no simulation).
 
         Each is a dict of tensors with LeRobot's frame keys (T frames): observation.state (T, 9) (the
         planned joints; the fingers stop at the object while they grip it), action (T, 9) (the next
@@ -126,7 +125,7 @@ class Augmenter:
         ik, collision, friction cone, a folded shape; ok when all pass) and `grasp` (what Stage 2
         did to the grasp).
         """
-        variants, moved, metric = self._transferred(params, relocate)
+        variants, moved, metric = self._transferred(params)
         causes = moved.causes()
         gripping = gripping_frames(self.demo.phase)
         out = []
@@ -149,11 +148,11 @@ class Augmenter:
                         "verdict": verdict})
         return out
 
-    def jobs(self, params: list[dict], relocate: torch.Tensor | None = None) -> list[tuple]:
+    def jobs(self, params: list[dict]) -> list[tuple]:
         """For each shape of `params`: the MuJoCo job of its transferred demo (`sim.validate.Job`: run
         it to validate the episode, or give its object to a policy) and the object's surface samples
         in the object frame (P, 3), or None where the pre-simulation checks failed."""
-        variants, moved, metric = self._transferred(params, relocate)
+        variants, moved, metric = self._transferred(params)
         canonical, faces = object_points(self.mesh), self.mesh.faces.numpy()
         parts = convex_parts(canonical, faces)
         out = []

@@ -75,6 +75,19 @@ def import_lerobot():
     return LeRobotDataset
 
 
+def open_dataset(root, repo_id: str = "slipdiff/dataset"):
+    """A `LeRobotDataset` read from the folder `root`, offline: a folder that holds no dataset is a
+    one-line error (lerobot would go to the Hub for it)."""
+    root = Path(root)
+    if not (root / "meta" / "info.json").is_file():
+        raise SlipdiffError(f"{root} is not a LeRobot dataset (no meta/info.json); give the folder that "
+                            "`slipdiff generate` (OUT/dataset) or `slipdiff demo --out` wrote")
+    try:
+        return import_lerobot()(repo_id, root=root)
+    except (OSError, ValueError, KeyError) as exc:
+        raise SlipdiffError(f"{root}: unreadable LeRobot dataset ({type(exc).__name__}: {exc})") from None
+
+
 def pose_to_vector(T: np.ndarray) -> np.ndarray:
     """(..., 4, 4) -> (..., 7): position and unit quaternion (x, y, z, w)."""
     q = roma.rotmat_to_unitquat(torch.as_tensor(T[..., :3, :3])).numpy()
@@ -155,7 +168,6 @@ def load_demo(root, *, episode: int = 0, mesh=None, object_pose_key: str = "obse
     and 2 fingers) and the object pose under `object_pose_key` (x, y, z, qx, qy, qz, qw, robot base
     frame); grasp, contacts and phases are then inferred (`demo.demo_from_trajectory`).
     """
-    LeRobotDataset = import_lerobot()
     root = Path(root)
     meta_path = root / META_FILE
     if not meta_path.is_file() and mesh is None:
@@ -166,7 +178,7 @@ def load_demo(root, *, episode: int = 0, mesh=None, object_pose_key: str = "obse
         if meta is not None and meta.get("kind", "source") != "source":
             raise SlipdiffError(f"{root}: a dataset of {meta['kind']} episodes, not a source demo; pass a folder "
                                 "written by `slipdiff demo --out`")
-        ds = LeRobotDataset(f"slipdiff/{meta['name'] if meta else root.name}", root=root)
+        ds = open_dataset(root, f"slipdiff/{meta['name'] if meta else root.name}")
         rows = episode_rows(ds, episode)
         column = lambda k: np.asarray(rows[k], dtype=np.float64)  # noqa: E731
         if len(rows) == 0:
@@ -271,7 +283,6 @@ def push(out, repo_id: str, *, private: bool = False) -> str:
     root = Path(out) / "dataset"
     if not (root / "meta" / "info.json").is_file():
         raise SlipdiffError(f"{root} is not a finished dataset; run `slipdiff generate --out {out}` first")
-    LeRobotDataset = import_lerobot()
-    ds = LeRobotDataset(repo_id, root=root.resolve())
+    ds = open_dataset(root.resolve(), repo_id)
     ds.push_to_hub(private=private, tags=["slipdiff", "franka_panda", "augmentation"])
     return f"https://huggingface.co/datasets/{repo_id}"

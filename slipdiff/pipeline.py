@@ -321,7 +321,7 @@ def replay_episode(out, episode: int = 0) -> dict:
     from its first observed state, its recorded actions (read through `LeRobotDataset`) are commanded
     one per frame, and the rollout is judged as the main job judged it. Returns the recorded and the
     replayed verdict and how far (m) the object's path strayed from the recorded one."""
-    from .lerobot_io import episode_rows, import_lerobot, vector_to_pose
+    from .lerobot_io import episode_rows, open_dataset, vector_to_pose
 
     out = Path(out)
     root = out / "dataset"
@@ -335,7 +335,7 @@ def replay_episode(out, episode: int = 0) -> dict:
     work = out / "work" / entry["object"] / f"variant_{entry['variant']:03d}.npz"
     if not work.is_file():
         raise SlipdiffError(f"{work} is missing: the episode's object parts and goal are kept in OUT/work")
-    ds = import_lerobot()("slipdiff/augmented", root=root)
+    ds = open_dataset(root, "slipdiff/augmented")
     rows = episode_rows(ds, episode)
     state = np.asarray(rows["observation.state"], np.float64)
     actions = np.asarray(rows["action"], np.float64)

@@ -19,6 +19,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from .errors import SlipdiffError
 from .lerobot_io import POINTS_KEY
 
 STATE_KEY, ACTION_KEY = "observation.state", "action"
@@ -100,7 +101,7 @@ def train(policy: PointCloudPolicy, loader, steps: int, *, lr: float = 1e-3, dev
         loss.backward()
         optimiser.step()
         schedule.step()
-        losses.append(float(loss))
+        losses.append(loss.item())
         if step % 50 == 0:
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
             if log is not None:
@@ -135,3 +136,77 @@ def rollout_policy(policy: PointCloudPolicy, job, local_points: np.ndarray, star
     policy.eval()
     rollout = run(scene, start_state[:7], float(start_state[7:].mean()), len(job.phase), command, fps=job.fps)
     return rollout, judge(rollout, job.phases, job.contacts, job.goal, job.centre, job.friction)
+
+
+class EpisodeWindows(torch.utils.data.Dataset):
+    """Behaviour-cloning windows of a LeRobot dataset (read once through `LeRobotDataset` into memory):
+    item i is frame i's observation and its action chunk of `horizon` steps, padded past the end of
+    its episode and flagged in action_is_pad, as delta_timestamps gives them. The dataset needs
+    observation.object_points (those of `slipdiff generate` and `slipdiff demo --out` have them)."""
+
+    def __init__(self, root, horizon: int = 10, *, repo_id: str = "slipdiff/dataset", only_success: bool = True):
+        from .lerobot_io import open_dataset
+
+        ds = open_dataset(root, repo_id)
+        frames = ds.hf_dataset.with_format("numpy")
+        if POINTS_KEY not in frames.column_names:
+            raise SlipdiffError(f"{root}: the dataset has no {POINTS_KEY}; make it with `slipdiff generate` or "
+                             "`slipdiff demo NAME --out DIR`")
+        keep = np.ones(len(frames), bool)
+        if only_success and "episode.success" in frames.column_names:
+            keep = np.asarray(frames["episode.success"]).reshape(-1).astype(bool)
+        self.state = torch.as_tensor(np.asarray(frames[STATE_KEY]))
+        self.points = torch.as_tensor(np.asarray(frames[POINTS_KEY]))
+        self.actions = torch.as_tensor(np.asarray(frames[ACTION_KEY]))
+        episode = np.asarray(frames["episode_index"])
+        last = np.zeros_like(episode)
+        for e in np.unique(episode):
+            last[episode == e] = np.flatnonzero(episode == e).max()
+        self.last = torch.as_tensor(last)
+        self.index = torch.as_tensor(np.flatnonzero(keep))
+        self.horizon = horizon
+        self.episodes = int(len(np.unique(episode[keep])))
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i: int) -> dict:
+        t = int(self.index[i])
+        steps = torch.arange(t, t + self.horizon)
+        pad = steps > self.last[t]
+        return {STATE_KEY: self.state[t], POINTS_KEY: self.points[t],
+                ACTION_KEY: self.actions[torch.minimum(steps, self.last[t])], "action_is_pad": pad}
+
+
+def save_policy(policy: PointCloudPolicy, out, config: dict, losses: list[float]) -> None:
+    """OUT/model.pt (weights and normalisation), OUT/config.json (what made it), OUT/losses.json."""
+    from pathlib import Path
+
+    from .atomic import write_atomic, write_json
+
+    out = Path(out)
+    write_atomic(out / "model.pt", lambda tmp: torch.save(policy.state_dict(), tmp))
+    write_json(out / "config.json", {"horizon": policy.horizon, "state_noise": policy.state_noise, **config})
+    write_json(out / "losses.json", [round(x, 6) for x in losses])
+
+
+def load_policy(out) -> PointCloudPolicy:
+    """The policy `save_policy` wrote to OUT."""
+    import json
+    from pathlib import Path
+
+    config = json.loads((Path(out) / "config.json").read_text())
+    policy = PointCloudPolicy(config["horizon"], state_noise=config["state_noise"])
+    policy.load_state_dict(torch.load(Path(out) / "model.pt", weights_only=True))
+    return policy
+
+
+def pick_device(name: str = "auto") -> str:
+    """'cuda' where asked for and there, 'cpu' where asked for; auto: CUDA when there is a GPU."""
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise SlipdiffError("--device cuda: no CUDA GPU is available here; use --device cpu or auto")
+    if name not in ("cpu", "cuda"):
+        raise SlipdiffError(f"--device must be cpu, cuda or auto, not {name!r}")
+    return name

@@ -90,3 +90,16 @@ def filmstrip(rows: list[tuple[str, np.ndarray]], path, titles: list[str] | None
                         ha="right", va="center", fontsize=8)
     fig.subplots_adjust(left=0.2, wspace=0.03, hspace=0.08)
     return _save(fig, path)
+
+
+def bar_chart(values: dict, spread: dict, path, title: str = "", ylabel: str = "success rate") -> Path:
+    """Bars of values {label: rate in [0, 1]} with error bars of `spread` (same labels)."""
+    labels = list(values)
+    fig, ax = plt.subplots(figsize=(1.6 * len(labels) + 1.5, 3.2))
+    ax.bar(labels, [100 * values[k] for k in labels], yerr=[100 * spread.get(k, 0.0) for k in labels], capsize=4,
+           color="#4c72b0")
+    ax.set_ylim(0, 100)
+    ax.set_ylabel(f"{ylabel} (%)")
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)

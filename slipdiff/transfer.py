@@ -108,17 +108,13 @@ def _bisector(normals: torch.Tensor) -> torch.Tensor:
     return d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
 
-def stage1(demo: Demo, support_shift: torch.Tensor, relocate: torch.Tensor | None = None
-           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Object paths (B, T, 4, 4) of the variants, their start and goal poses; support_shift (B,) in m;
-    relocate (B, 2, 4, 4): world motions of the start and the goal (new places on the table)."""
+def stage1(demo: Demo, support_shift: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Object paths (B, T, 4, 4) of the variants, their start and goal poses; support_shift (B,) in m."""
     T = torch.as_tensor(demo.object_poses, dtype=support_shift.dtype)
     s = torch.linspace(0, 1, T.shape[0], dtype=T.dtype)
     offsets = se3.inverse(se3.geodesic(T[0], T[-1], s)) @ T
     shift = se3.translation(torch.stack([torch.zeros_like(support_shift), torch.zeros_like(support_shift), support_shift], -1))
     start, goal = T[0] @ shift, T[-1] @ shift
-    if relocate is not None:
-        start, goal = relocate[:, 0].to(start) @ start, relocate[:, 1].to(goal) @ goal
     return se3.geodesic(start, goal, s) @ offsets, start, goal
 
 
@@ -139,12 +135,11 @@ def map_grasp(demo: Demo, points: torch.Tensor, rotations: torch.Tensor, faces: 
 
 
 def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Tensor, *, stage2: str = "slipdiff",
-             adjust: bool = True, relocate: torch.Tensor | None = None) -> Transfer:
+             adjust: bool = True) -> Transfer:
     """Carry `demo` (recorded on `mesh`) to variants with `vertices` (B, N, 3) and local frames (B, N, 3, 3).
 
     Vertices are in the mesh's unit frame, as the deformation returns them. stage2: "slipdiff" or
-    "paper" (see the module's notes); adjust=False keeps slipdiff's mapped grasp where it collides;
-    relocate (B, 2, 4, 4): world motions of the start and the goal (pose augmentation, as MimicGen's).
+    "paper" (see the module's notes); adjust=False keeps slipdiff's mapped grasp where it collides.
     """
     if stage2 not in STAGE2:
         raise SlipdiffError(f"unknown Stage 2 {stage2!r}; choose one of {', '.join(STAGE2)}")
@@ -153,7 +148,7 @@ def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Te
     canonical = _metric(mesh, mesh.vertices, demo)
     points = _metric(mesh, vertices, demo)
     shift = canonical[:, 2].min() - points[..., 2].amin(-1)
-    objects, start, goal = stage1(demo, shift, relocate)
+    objects, start, goal = stage1(demo, shift)
     t1 = time.perf_counter()
     grasp, contacts, width = map_grasp(demo, points, rotations, faces, canonical)
     B = points.shape[0]

@@ -117,3 +117,42 @@ def test_a_policy_trains_on_the_transform_and_runs_closed_loop(nut):
     rollout, verdict = rollout_policy(policy, job, points, nut.demo.joints[0])
     assert rollout.qpos.shape == (nut.demo.steps, 9) and verdict.cause in (None, "no_force_closure", "slip_lift",
                                                                            "slip_transport", "placement")
+
+
+def test_the_experiment_runs_end_to_end_in_its_quick_form(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "training" / "experiment.py"
+    proc = subprocess.run([sys.executable, str(script), "--out", str(tmp_path), "--quick", "--workers", "0"],
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert set(results["held_out"]) == {"source_only", "generated", "on_the_fly", "pose_only"}
+    assert all(0.0 <= r <= 1.0 for r in results["held_out"].values()) and results["seeds"] == 1
+    assert "fastener_hex_nut" in results["per_mesh"]  # the real nut of ../shared/meshes is a held-out shape
+    assert (tmp_path / "table.md").exists() and (tmp_path / "plot.png").exists()
+    assert (tmp_path / "policies" / "hex_nut-on_the_fly-0" / "model.pt").exists()
+
+
+def test_train_bc_trains_on_a_lerobot_dataset_and_saves_a_checkpoint(tmp_path, nut_demo):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    mesh, demo = nut_demo
+    root = save_demo(demo, tmp_path / "source", mesh=mesh)
+    script = Path(__file__).resolve().parents[1] / "training" / "train_bc.py"
+    proc = subprocess.run([sys.executable, str(script), "--dataset", str(root), "--out", str(tmp_path / "run"),
+                           "--steps", "30", "--batch", "16"], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["steps"] == 30 and len(json.loads((tmp_path / "run" / "losses.json").read_text())) == 30
+    from slipdiff.policy import load_policy
+    assert load_policy(tmp_path / "run").horizon == 10
+    bad = subprocess.run([sys.executable, str(script), "--dataset", str(tmp_path), "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "train_bc: error:" in bad.stderr

@@ -1,0 +1,229 @@
+"""What augmentation buys: policies trained four ways, judged closed loop in MuJoCo on shapes they
+never saw.
+
+For each object (default: the mug and the nut) and each of --seeds training seeds, a
+`slipdiff.policy.PointCloudPolicy` is trained for the same number of gradient steps on
+  (a) source_only: the single source demonstration (`slipdiff demo --out`),
+  (b) generated:   the validated dataset of `slipdiff generate` (24 variants of the preset),
+  (c) on_the_fly:  `SlippageAugment` in the DataLoader (new shapes all the time),
+  (d) pose_only:   the peers' way (MimicGen, DemoGen): the canonical shape at new start and goal
+                   places on the table, the demo carried over object-relatively, as many validated
+                   episodes as (b),
+and judged by the main job's judge (slipdiff.sim.criteria) on held-out shapes: variants drawn from
+the preset's space with a seed never used in training, and the real meshes of the object's category
+in ../shared/meshes (prepared as the main job prepares them; they have no mapped contacts, so there
+the judge does not check the pads against them). Writes DIR/results.json, DIR/table.md, DIR/plot.png.
+
+Run: python training/experiment.py --out DIR [--quick] [--eval-mesh PATH --eval-category C ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import roma
+import torch
+
+from slipdiff.atomic import write_json, write_text
+from slipdiff.augmenter import CANONICAL, Augmenter
+from slipdiff.correspondence import points_in_world, surface_samples
+from slipdiff.demo import object_points, plan_pick_and_place, planned_object_path
+from slipdiff.ik import solve_path
+from slipdiff.lerobot_io import pose_to_vector, save_demo, write_episodes
+from slipdiff.pipeline import Source, generate
+from slipdiff.policy import EpisodeWindows, PointCloudPolicy, pick_device, rollout_policy, save_policy, train
+from slipdiff.realmeshes import real_sources
+from slipdiff.robot import load_panda
+from slipdiff.render import bar_chart
+from slipdiff.sim.replay import actions_from_targets
+from slipdiff.sim import convex_parts
+from slipdiff.sim.validate import Job, run_job
+from slipdiff.transforms import AugmentedWindows, SlippageAugment
+
+SETS = ("source_only", "generated", "on_the_fly", "pose_only")
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "meshes"
+EVAL_SEED = 987_654  # held-out shapes: never a training seed
+HORIZON, BATCH = 10, 64
+
+
+def relocations(generator: torch.Generator, count: int, start: torch.Tensor, goal: torch.Tensor,
+                shift: float = 0.05, turn: float = 0.5) -> torch.Tensor:
+    """(count, 2, 4, 4) world motions that put the start and the goal elsewhere on the table: up to
+    `shift` m in x and y and `turn` rad about the vertical through the object's place."""
+    out = torch.eye(4, dtype=torch.float64).repeat(count, 2, 1, 1)
+    for k, place in enumerate((start, goal)):
+        u = torch.rand(count, 3, generator=generator, dtype=torch.float64) * 2 - 1
+        R = roma.rotvec_to_rotmat(torch.stack([torch.zeros(count), torch.zeros(count), u[:, 2] * turn], -1).double())
+        p = place[:3, 3]
+        out[:, k, :3, :3] = R
+        out[:, k, :3, 3] = p + torch.cat([u[:, :2] * shift, torch.zeros(count, 1)], 1) - (R @ p[:, None])[..., 0]
+    return out
+
+
+def pose_only_dataset(aug: Augmenter, count: int, root: Path, seed: int) -> int:
+    """`count` validated episodes of the canonical shape at new places (or fewer, when 4 x count
+    draws do not give them), written as a LeRobot dataset at root; returns how many. The demo is
+    carried over object-relatively, as MimicGen does: the same grasp in the object's frame and the
+    same timeline, planned from where the robot stands to the new start and on to the new goal."""
+    g = torch.Generator().manual_seed(seed)
+    demo, panda = aug.demo, load_panda()
+    home = panda.fk(panda.home).numpy()
+    samples = surface_samples(aug.mesh, 256)
+    canonical, faces = object_points(aug.mesh), aug.mesh.faces.numpy()
+    parts = convex_parts(canonical, faces)
+    episodes = []
+    for _ in range(4 * count):
+        if len(episodes) == count:
+            break
+        move = relocations(g, 1, torch.as_tensor(demo.start_pose), torch.as_tensor(demo.goal_pose))[0].numpy()
+        start, goal = move[0] @ demo.start_pose, move[1] @ demo.goal_pose
+        plan = plan_pick_and_place(start, goal, demo.grasp, demo.width, home, demo.fps)
+        path = solve_path(panda, torch.as_tensor(plan.tcp)[None])
+        if not bool(path.ok[0]):
+            continue
+        q = path.q[0].numpy()
+        job = Job(demo.fps, plan.phase, plan.phases, parts, start, goal, demo.contact_points, q, plan.fingers,
+                  demo.centre, planned_object_path(plan, start, goal, demo.grasp))
+        verdict, rollout = run_job(job)
+        if verdict.success:
+            episodes.append({"state": rollout.qpos, "action": actions_from_targets(q, plan.fingers),
+                             "object_pose": pose_to_vector(rollout.object_poses),
+                             "object_points": points_in_world(canonical, faces, samples, rollout.object_poses),
+                             "images": {}, "edit_set": json.dumps({"name": "pose only", "edits": []}), "success": True,
+                             "task": "pick and place", "object": aug.mesh.name, "variant": len(episodes),
+                             "cause": None, "grasp": "kept", "figures": verdict.figures})
+    if episodes:
+        write_episodes(root, episodes, fps=demo.fps, image_size=0, repo_id="slipdiff/pose_only")
+    return len(episodes)
+
+
+def training_data(name: str, out: Path, variants: int, workers: int) -> dict:
+    """The datasets of (a), (b) and (d) for one object, made once (kept in OUT/data)."""
+    aug = Augmenter(name)
+    data = out / "data" / name
+    source = data / "source"
+    if not source.exists():
+        save_demo(aug.demo, source, mesh=aug.mesh)
+    summary = generate([Source(name)], data / "generated", variants=variants, workers=max(1, workers), image_size=0,
+                       progress=False)
+    count = summary["episodes"]
+    pose = data / "pose_only"
+    made = pose_only_dataset(aug, count, pose, seed=7) if not pose.exists() else count
+    return {"augmenter": aug, "source_only": source, "generated": data / "generated" / "dataset", "pose_only": pose,
+            "episodes": {"generated": count, "pose_only": made}}
+
+
+def loader(kind: str, data: dict, seed: int, workers: int):
+    if kind == "on_the_fly":
+        windows = AugmentedWindows(SlippageAugment(data["augmenter"], seed=seed + 1000), HORIZON, pool=16, refresh=512)
+        return torch.utils.data.DataLoader(windows, batch_size=BATCH, num_workers=workers, persistent_workers=workers > 0)
+    windows = EpisodeWindows(data[kind], HORIZON)
+    return torch.utils.data.DataLoader(windows, batch_size=BATCH, shuffle=True, drop_last=len(windows) >= BATCH,
+                                       generator=torch.Generator().manual_seed(seed))
+
+
+def evaluation_jobs(aug: Augmenter, count: int, extra: list) -> list[tuple[str, object, np.ndarray, np.ndarray]]:
+    """(name, job, object points in its frame, robot start) of every held-out shape: `count` variants
+    drawn with EVAL_SEED, and each real mesh of the category (its own job, no mapped contacts)."""
+    out = []
+    params = aug.get_params(torch.Generator().manual_seed(EVAL_SEED), count)
+    for k, item in enumerate(aug.jobs(params)):
+        if item is not None:  # a shape whose transferred demo fails before simulation is no test of a policy
+            out.append((f"{aug.mesh.name} held-out {k}", item[0], item[1], aug.demo.joints[0]))
+    for source in extra:
+        real = Augmenter(source.path, source.category, size=source.size)
+        job, points = real.jobs([{"family": CANONICAL}])[0]
+        job.contacts = None
+        out.append((source.name, job, points, aug.demo.joints[0]))
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", required=True)
+    p.add_argument("--quick", action="store_true", help="tiny step counts: that the pieces fit, not the result")
+    p.add_argument("--objects", nargs="+", help="built-in objects (default: mug and hex_nut; --quick: hex_nut)")
+    p.add_argument("--seeds", type=int, help="training seeds per set (default 3; --quick 1)")
+    p.add_argument("--steps", type=int, help="gradient steps per policy (default 2000; --quick 20)")
+    p.add_argument("--held-out", type=int, help="held-out variants per object (default 10; --quick 1)")
+    p.add_argument("--eval-mesh", action="append", default=[], help="another held-out real mesh (repeatable)")
+    p.add_argument("--eval-category", action="append", default=[], help="its category (one per --eval-mesh)")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--device", default="auto")
+    args = p.parse_args(argv)
+    if len(args.eval_mesh) != len(args.eval_category):
+        print("experiment: error: give one --eval-category per --eval-mesh", file=sys.stderr)
+        return 2
+    quick = args.quick
+    objects = args.objects or (["hex_nut"] if quick else ["mug", "hex_nut"])
+    seeds = args.seeds or (1 if quick else 3)
+    steps = args.steps or (20 if quick else 2000)
+    held_out = args.held_out or (1 if quick else 10)
+    device = pick_device(args.device)
+    out = Path(args.out)
+    started = time.perf_counter()
+    extra = [Source(Path(m).stem, m, c) for m, c in zip(args.eval_mesh, args.eval_category)]
+    rows, per_mesh = [], {}
+    for name in objects:
+        data = training_data(name, out, 2 if quick else 24, args.workers)
+        aug = data["augmenter"]
+        reals = [s for s in real_sources(SHARED, fetched=False) if s.category == aug.category][: 1 if quick else None]
+        jobs = evaluation_jobs(aug, held_out, reals + [s for s in extra if s.category == aug.category])
+        print(f"{name}: {data['episodes']} episodes for (b) and (d); {len(jobs)} held-out shapes", flush=True)
+        for kind in SETS:
+            for seed in range(seeds):
+                torch.manual_seed(seed)
+                policy = PointCloudPolicy(HORIZON)
+                t = time.perf_counter()
+                losses = train(policy, loader(kind, data, seed, args.workers), steps, device=device, progress=not quick)
+                policy.cpu()
+                save_policy(policy, out / "policies" / f"{name}-{kind}-{seed}", {"object": name, "set": kind, "seed": seed,
+                                                                                  "steps": steps}, losses)
+                for shape, job, points, start in jobs:
+                    _, verdict = rollout_policy(policy, job, points, start)
+                    rows.append({"object": name, "set": kind, "seed": seed, "shape": shape, "success": verdict.success,
+                                 "cause": verdict.cause, "held_out_variant": "held-out" in shape})
+                    per_mesh.setdefault(shape, {}).setdefault(kind, []).append(verdict.success)
+                done = [r["success"] for r in rows if r["object"] == name and r["set"] == kind and r["seed"] == seed]
+                print(f"  {kind:<11} seed {seed}: {sum(done)}/{len(done)} held-out shapes, train {time.perf_counter() - t:.0f} s, "
+                      f"loss {np.mean(losses[-20:]):.4f}", flush=True)
+    results = summarise(rows, per_mesh, seeds)
+    results.update(objects=objects, steps=steps, minutes=round((time.perf_counter() - started) / 60, 1), quick=quick)
+    write_json(out / "results.json", results)
+    write_json(out / "rollouts.json", rows)
+    write_text(out / "table.md", table(results))
+    bar_chart({k: results["held_out"][k] for k in SETS}, {k: results["spread"][k] for k in SETS}, out / "plot.png",
+              title=f"success on held-out shapes ({', '.join(objects)}; {seeds} seeds)")
+    print(table(results))
+    return 0
+
+
+def summarise(rows: list[dict], per_mesh: dict, seeds: int) -> dict:
+    """Success per training set on held-out shapes: mean over seeds (and objects) and its spread."""
+    held, spread = {}, {}
+    for kind in SETS:
+        by_seed = [np.mean([r["success"] for r in rows if r["set"] == kind and r["seed"] == s]) for s in range(seeds)
+                   if any(r["set"] == kind and r["seed"] == s for r in rows)]
+        held[kind] = round(float(np.mean(by_seed)), 4) if by_seed else math.nan
+        spread[kind] = round(float(np.std(by_seed)), 4) if by_seed else math.nan
+    return {"held_out": held, "spread": spread, "seeds": seeds,
+            "per_mesh": {m: {k: round(float(np.mean(v)), 4) for k, v in sets.items()} for m, sets in per_mesh.items()}}
+
+
+def table(results: dict) -> str:
+    lines = ["| training set | success on held-out shapes (mean over seeds) | spread (std) |", "|---|---|---|"]
+    lines += [f"| {k} | {100 * results['held_out'][k]:.1f} % | {100 * results['spread'][k]:.1f} |" for k in SETS]
+    lines += ["", "| shape | " + " | ".join(SETS) + " |", "|---|" + "---|" * len(SETS)]
+    lines += [f"| {m} | " + " | ".join(f"{100 * v.get(k, math.nan):.0f} %" for k in SETS) + " |"
+              for m, v in results["per_mesh"].items()]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
