@@ -52,11 +52,12 @@ def _count(least: int):
     return parse
 
 
-def _positive(value: str) -> float:
+def _positive(value: str, what: str = "a number") -> float:
+    """An argparse type: a number > 0."""
     try:
         x = float(value)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{value!r} is not a number") from None
+        raise argparse.ArgumentTypeError(f"{value!r} is not {what}") from None
     if not x > 0:
         raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
     return x
@@ -66,13 +67,7 @@ def _remesh(value: str):
     """--remesh: an edge length, 'auto' or 'off'."""
     if value in ("auto", "off"):
         return None if value == "off" else value
-    try:
-        edge = float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{value!r} is not an edge length, 'auto' or 'off'") from None
-    if not edge > 0:
-        raise argparse.ArgumentTypeError(f"the edge length must be > 0, got {value}")
-    return edge
+    return _positive(value, "an edge length, 'auto' or 'off'")
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -8,6 +8,8 @@ SO(3). Everything is batched over variants (B) and differentiable in the vertice
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import roma
 import torch
@@ -38,7 +40,12 @@ def surface_samples(mesh, count: int, seed: int = 0) -> tuple[torch.Tensor, torc
     """`count` fixed surface points of a `Mesh`, evenly spread, as (face ids (P,), barycentric (P, 3)):
     carried by Phi, the same points on every variant."""
     surface = mesh.to_trimesh()
-    points, faces = trimesh.sample.sample_surface_even(surface, count, seed=seed)
+    quiet = logging.getLogger("trimesh.sample")
+    level, quiet.level = quiet.level, logging.ERROR  # "only got N/M samples!": topped up below
+    try:
+        points, faces = trimesh.sample.sample_surface_even(surface, count, seed=seed)
+    finally:
+        quiet.setLevel(level)
     if len(faces) < count:  # even sampling may fall short: top up at random
         more, more_faces = trimesh.sample.sample_surface(surface, count - len(faces), seed=seed + 1)
         points, faces = np.concatenate([points, more]), np.concatenate([faces, more_faces])

@@ -2,8 +2,8 @@
 and its closed-loop evaluation in MuJoCo with the judge of the main job.
 
 `PointCloudPolicy`: a PointNet encoder of the object's surface points (shared MLP, max-pool) and an
-MLP of the robot state, then an MLP head that predicts an action chunk (the next `horizon` joint and
-finger targets), as ACT and diffusion policy predict chunks. Inputs and outputs are normalised with
+MLP of the robot state and the frame index, then an MLP head that predicts an action chunk (the next
+`horizon` joint and finger targets), as ACT and diffusion policy predict chunks. Inputs and outputs are normalised with
 statistics of the training data (`fit_normalisation`). It trains on any loader of LeRobot-style
 batches: a `LeRobotDataset` with delta_timestamps on "action" (a dataset of `slipdiff generate` or
 `slipdiff demo --out`), or `slipdiff.transforms.AugmentedWindows`.
@@ -22,11 +22,15 @@ from tqdm import tqdm
 from .errors import SlipdiffError
 from .lerobot_io import POINTS_KEY
 
-STATE_KEY, ACTION_KEY = "observation.state", "action"
+STATE_KEY, ACTION_KEY, TIME_KEY = "observation.state", "action", "frame_index"
+EPISODE_FRAMES = 300  # the demonstrations' timeline (15 s at 20 Hz): the policy sees t / EPISODE_FRAMES
 
 
 class PointCloudPolicy(nn.Module):
-    """(state (B, 9), object points (B, P, 3)) -> action chunk (B, horizon, 9)."""
+    """(state (B, 9), object points (B, P, 3), frame index (B,)) -> action chunk (B, horizon, 9).
+
+    The frame index tells the policy where it is in the timeline: while the hand holds still (the
+    fingers closing, the part settling) the state alone does not say when to lift."""
 
     def __init__(self, horizon: int = 10, state_dim: int = 9, action_dim: int = 9, width: int = 256,
                  state_noise: float = 0.003):
@@ -35,7 +39,7 @@ class PointCloudPolicy(nn.Module):
         # little off the demonstrations', and learns to steer back to them (DART-style)
         self.horizon, self.action_dim, self.state_noise = horizon, action_dim, state_noise
         self.points = nn.Sequential(nn.Linear(3, 64), nn.ReLU(), nn.Linear(64, 128), nn.ReLU(), nn.Linear(128, width))
-        self.state = nn.Sequential(nn.Linear(state_dim, 64), nn.ReLU())
+        self.state = nn.Sequential(nn.Linear(state_dim + 1, 64), nn.ReLU())
         self.head = nn.Sequential(nn.Linear(width + 64, 512), nn.ReLU(), nn.Linear(512, 512), nn.ReLU(),
                                   nn.Linear(512, horizon * action_dim))
         for name, size in (("state_mean", state_dim), ("state_std", state_dim), ("action_mean", action_dim),
@@ -43,23 +47,24 @@ class PointCloudPolicy(nn.Module):
             self.register_buffer(name, torch.zeros(size) if "mean" in name else torch.ones(size))
         self.register_buffer("points_std", torch.ones(()))
 
-    def forward(self, state: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    def forward(self, state: torch.Tensor, points: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
         """Normalised action chunk (B, horizon, action_dim)."""
         s = (state - self.state_mean) / self.state_std
         p = (points - self.points_mean) / self.points_std
-        features = torch.cat([self.points(p).amax(dim=1), self.state(s)], -1)
+        time = frame.to(s.dtype)[:, None] / EPISODE_FRAMES
+        features = torch.cat([self.points(p).amax(dim=1), self.state(torch.cat([s, time], -1))], -1)
         return self.head(features).view(-1, self.horizon, self.action_dim)
 
     @torch.no_grad()
-    def act(self, state: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    def act(self, state: torch.Tensor, points: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
         """Action chunks (B, horizon, action_dim) in the data's units."""
-        return self(state, points) * self.action_std + self.action_mean
+        return self(state, points, frame) * self.action_std + self.action_mean
 
     def loss(self, batch: dict) -> torch.Tensor:
         """Mean absolute error on the normalised actions, padded steps left out."""
         target = (batch[ACTION_KEY] - self.action_mean) / self.action_std
         state = batch[STATE_KEY] + self.state_noise * torch.randn_like(batch[STATE_KEY])
-        error = (self(state, batch[POINTS_KEY]) - target).abs().mean(-1)
+        error = (self(state, batch[POINTS_KEY], batch[TIME_KEY]) - target).abs().mean(-1)
         keep = ~batch["action_is_pad"] if "action_is_pad" in batch else torch.ones_like(error, dtype=torch.bool)
         return (error * keep).sum() / keep.sum().clamp_min(1)
 
@@ -79,7 +84,7 @@ class PointCloudPolicy(nn.Module):
 
 
 def batches_to(batch: dict, device) -> dict:
-    return {k: v.to(device) for k, v in batch.items() if k in (STATE_KEY, ACTION_KEY, POINTS_KEY, "action_is_pad")}
+    return {k: v.to(device) for k, v in batch.items() if k in (STATE_KEY, ACTION_KEY, POINTS_KEY, TIME_KEY, "action_is_pad")}
 
 
 def train(policy: PointCloudPolicy, loader, steps: int, *, lr: float = 1e-3, device="cpu", progress: bool = True,
@@ -128,7 +133,8 @@ def rollout_policy(policy: PointCloudPolicy, job, local_points: np.ndarray, star
             pose = torch.as_tensor(out.object_poses[t - 1], dtype=torch.float32)
             world = points @ pose[:3, :3].T + pose[:3, 3]
             state = torch.as_tensor(out.qpos[t - 1], dtype=torch.float32)
-            chunk = policy.act(state[None].to(device), world[None].to(device))[0].cpu().numpy()
+            frame = torch.tensor([t - 1], device=device)
+            chunk = policy.act(state[None].to(device), world[None].to(device), frame)[0].cpu().numpy()
             plan.extend(chunk[:execute])
         a = plan.pop(0)
         return a[:7], float(a[7:].mean())
@@ -158,6 +164,7 @@ class EpisodeWindows(torch.utils.data.Dataset):
         self.state = torch.as_tensor(np.asarray(frames[STATE_KEY]))
         self.points = torch.as_tensor(np.asarray(frames[POINTS_KEY]))
         self.actions = torch.as_tensor(np.asarray(frames[ACTION_KEY]))
+        self.frame = torch.as_tensor(np.asarray(frames[TIME_KEY]))
         episode = np.asarray(frames["episode_index"])
         last = np.zeros_like(episode)
         for e in np.unique(episode):
@@ -174,7 +181,7 @@ class EpisodeWindows(torch.utils.data.Dataset):
         t = int(self.index[i])
         steps = torch.arange(t, t + self.horizon)
         pad = steps > self.last[t]
-        return {STATE_KEY: self.state[t], POINTS_KEY: self.points[t],
+        return {STATE_KEY: self.state[t], POINTS_KEY: self.points[t], TIME_KEY: self.frame[t],
                 ACTION_KEY: self.actions[torch.minimum(steps, self.last[t])], "action_is_pad": pad}
 
 

@@ -106,9 +106,20 @@ def test_the_cone_is_the_friction_that_runs():
 
 def test_a_short_lift_fails():
     r = ideal()
-    r.object_poses[PHASES.lifted, 2, 3] -= 0.05
-    r.tcp_poses[PHASES.lifted, 2, 3] -= 0.05
-    assert _verdict(r).cause == "slip_lift"
+    held = slice(PHASES.closed + 1, PHASES.lowered + 1)
+    low = np.minimum(r.object_poses[held, 2, 3], 0.15)  # it never rises above 15 cm
+    r.tcp_poses[held, 2, 3] += low - r.object_poses[held, 2, 3]
+    r.object_poses[held, 2, 3] = low
+    verdict = _verdict(r)
+    assert verdict.cause == "slip_lift" and verdict.figures["lift_m"] == pytest.approx(0.15)
+
+
+def test_a_lift_that_reaches_its_height_late_counts():
+    r = ideal()
+    late = slice(PHASES.lifted - 5, PHASES.lifted + 1)  # 5 frames behind at the end of the lift
+    r.tcp_poses[late, 2, 3] -= 0.02
+    r.object_poses[late, 2, 3] -= 0.02
+    assert _verdict(r).success
 
 
 def test_slipping_in_the_hand_during_the_lift_fails_even_if_it_comes_back():

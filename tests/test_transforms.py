@@ -156,3 +156,13 @@ def test_train_bc_trains_on_a_lerobot_dataset_and_saves_a_checkpoint(tmp_path, n
     bad = subprocess.run([sys.executable, str(script), "--dataset", str(tmp_path), "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "train_bc: error:" in bad.stderr
+
+
+def test_the_dataset_cards_are_current():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "datasets" / "cards.py"
+    proc = subprocess.run([sys.executable, str(script), "--check"], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]

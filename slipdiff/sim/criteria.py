@@ -6,9 +6,10 @@ every frame from the end of closing to the start of the release:
 - force closure (`no_force_closure`): both pads touch the object in every held frame, with contact
   normals inside the friction cones (arctan of the finger friction that the simulation runs) in
   every held frame, and at closing the pads touch within CONTACT_TOLERANCE of the mapped contacts;
-- lift (`slip_lift`): the object rises LIFT_HEIGHT (less LIFT_TOLERANCE), and in no frame of closing
-  to the end of the lift does it move in the hand by more than SLIP_TRANSLATION or SLIP_ROTATION
-  from where it sat at closing;
+- lift (`slip_lift`): while held, the object rises LIFT_HEIGHT (less LIFT_TOLERANCE) above where it
+  sat at closing (its highest point in the held phase: a policy that lifts a few frames late lifts
+  all the same), and in no frame of closing to the end of the lift does it move in the hand by more
+  than SLIP_TRANSLATION or SLIP_ROTATION from where it sat at closing;
 - transport (`slip_transport`): the same slip bound over the carry and the lowering;
 - placement (`placement`): at the end its centre is within PLACEMENT_TOLERANCE of the goal's and
   its orientation within PLACEMENT_ANGLE of the goal's (the paper says "the target pose" and gives
@@ -105,7 +106,7 @@ def judge(rollout, phases: Phases, contacts_object: np.ndarray, goal_pose: np.nd
         return Verdict(False, "no_force_closure", figures)
     lifting = np.arange(c, phases.lifted + 1)
     slip_t, slip_r = in_hand_motion(rollout, c, lifting)
-    lift = rollout.object_poses[phases.lifted, 2, 3] - obj_c[2, 3]
+    lift = rollout.object_poses[held, 2, 3].max() - obj_c[2, 3]
     figures.update(lift_m=float(lift), slip_lift_m=float(slip_t.max()), slip_lift_rad=float(slip_r.max()))
     if lift < LIFT_HEIGHT - LIFT_TOLERANCE or slip_t.max() > SLIP_TRANSLATION or slip_r.max() > SLIP_ROTATION:
         return Verdict(False, "slip_lift", figures)
