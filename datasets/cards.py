@@ -1,7 +1,9 @@
 """Write datasets/README.md: how to build, load and push the source and augmented datasets, and a card
 per built-in object (its category, its preset's parameter space, its source demo's figures).
 
-Run: python datasets/cards.py [--check]   (--check: exit 1 when README.md is not what this writes)
+Run: python datasets/cards.py [--check]   (--check: exit 1 when README.md is not what this writes,
+the source demos' figures aside: they are measured when the page is written, and a demo recorded on
+another machine lands a fraction of a millimetre elsewhere, coacd's parts not being bit for bit the same)
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from slipdiff.augmenter import Augmenter
 from slipdiff.objects import BUILTINS
 
 README = Path(__file__).with_name("README.md")
+DEMO_LINE = "Source demo (measured when this page was written):"
 
 HEAD = """# datasets/
 
@@ -57,7 +60,7 @@ def card(name: str) -> str:
                    f"| {sum(p['family'] == family.name for p in aug.space.points)} |\n"
                    for family in aug.space.families.values())
     return (f"\n### {name}\n\n{spec.description}. Category {spec.category}; {aug.mesh.num_vertices} vertices; regions "
-            f"{', '.join(sorted(aug.groups))}.\nSource demo: a grasp {1000 * aug.demo.width:.1f} mm wide, lifted "
+            f"{', '.join(sorted(aug.groups))}.\n{DEMO_LINE} a grasp {1000 * aug.demo.width:.1f} mm wide, lifted "
             f"{100 * demo['lift_m']:.1f} cm, placed {1000 * demo['placement_error_m']:.1f} mm from the goal "
             f"(pads {1000 * demo['contact_offset_m']:.1f} mm from the planned contacts).\n\n"
             f"| preset family | value ranges | preset points |\n|---|---|---|\n{rows}")
@@ -67,13 +70,17 @@ def page() -> str:
     return HEAD + "".join(card(name) for name in BUILTINS)
 
 
+def _structure(page_text: str) -> list[str]:
+    return [line for line in page_text.splitlines() if not line.startswith(DEMO_LINE)]
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true")
     args = parser.parse_args()
     text = page()
     if args.check:
-        if README.read_text() != text:
+        if _structure(README.read_text()) != _structure(text):
             print("datasets/README.md is out of date: run python datasets/cards.py", file=sys.stderr)
             return 1
         return 0
