@@ -2,8 +2,8 @@
 per built-in object (its category, its preset's parameter space, its source demo's figures).
 
 Run: python datasets/cards.py [--check]   (--check: exit 1 when README.md is not what this writes,
-the source demos' figures aside: they are measured when the page is written, and a demo recorded on
-another machine lands a fraction of a millimetre elsewhere, coacd's parts not being bit for bit the same)
+the measured line of each card aside: a built-in remeshed on another machine can have a few vertices
+more or less, and its demo, with coacd's parts not bit for bit the same, lands a millimetre elsewhere)
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from slipdiff.augmenter import Augmenter
 from slipdiff.objects import BUILTINS
 
 README = Path(__file__).with_name("README.md")
-DEMO_LINE = "Source demo (measured when this page was written):"
+DEMO_LINE = "Measured when this page was written:"
 
 HEAD = """# datasets/
 
@@ -59,8 +59,8 @@ def card(name: str) -> str:
     rows = "".join(f"| {family.name} | {', '.join(f'{k} {lo:g} to {hi:g}' for k, (lo, hi) in family.ranges.items()) or '-'} "
                    f"| {sum(p['family'] == family.name for p in aug.space.points)} |\n"
                    for family in aug.space.families.values())
-    return (f"\n### {name}\n\n{spec.description}. Category {spec.category}; {aug.mesh.num_vertices} vertices; regions "
-            f"{', '.join(sorted(aug.groups))}.\n{DEMO_LINE} a grasp {1000 * aug.demo.width:.1f} mm wide, lifted "
+    return (f"\n### {name}\n\n{spec.description}. Category {spec.category}; regions {', '.join(sorted(aug.groups))}.\n"
+            f"{DEMO_LINE} {aug.mesh.num_vertices} vertices; the source demo's grasp {1000 * aug.demo.width:.1f} mm wide, lifted "
             f"{100 * demo['lift_m']:.1f} cm, placed {1000 * demo['placement_error_m']:.1f} mm from the goal "
             f"(pads {1000 * demo['contact_offset_m']:.1f} mm from the planned contacts).\n\n"
             f"| preset family | value ranges | preset points |\n|---|---|---|\n{rows}")
