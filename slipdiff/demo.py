@@ -33,7 +33,7 @@ from .sim.clearance import robot_collision
 from .sim.collision import cache_dir
 from .sim.replay import actions_from_targets, targets_from_actions
 from .sim.validate import gripping_frames
-from .sim.criteria import CONTACT_TOLERANCE, PHASE_NAMES, Phases, judge
+from .sim.criteria import CONTACT_TOLERANCE, PHASE_NAMES, Phases, judge, phases_from_heights
 
 METRES_PER_UNIT = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 FPS = 20.0
@@ -316,9 +316,8 @@ def demo_from_trajectory(mesh: Mesh, fps: float, object_poses: np.ndarray, joint
     """A source demo from a recorded trajectory (e.g. teleoperation): object poses (T, 4, 4) in the robot
     base frame and joints (T, 9) (7 arm joints and 2 fingers).
 
-    What the scripted expert knows is inferred: the hand closed on the object in the last frame before
-    the object starts to rise (5 mm), the lift ends at 95 % of its highest point, the placement at
-    the last frame more than 3 mm above the final rest; the contacts are the mesh points nearest to
+    What the scripted expert knows is inferred: the phases from the object's height
+    (`sim.criteria.phases_from_heights`); the contacts are the mesh points nearest to
     the two pads at the closing frame; approach is where the hand is more than APPROACH from that
     grasp, descend the rest until the fingers start to close.
     """
@@ -331,14 +330,10 @@ def demo_from_trajectory(mesh: Mesh, fps: float, object_poses: np.ndarray, joint
     panda = load_panda()
     tcp = panda.fk(torch.as_tensor(joints[:, :7], dtype=torch.float64)).numpy()
     opening = joints[:, 7:].sum(1)
-    z = object_poses[:, 2, 3]
-    rising = np.flatnonzero(z > z[0] + 0.005)
-    if rising.size == 0:
+    phases = phases_from_heights(object_poses[:, 2, 3])
+    if phases is None:
         raise SlipdiffError("the object is never lifted in this trajectory: not a pick-and-place")
-    closed = int(rising[0]) - 1
-    lifted = int(np.flatnonzero(z >= z[0] + 0.95 * (z.max() - z[0]))[0])
-    held = np.flatnonzero(z > z[-1] + 0.003)
-    lowered = min(int(held[-1]) + 1, T - 1)
+    closed, lifted, lowered = phases.closed, phases.lifted, phases.lowered
     grasp = np.linalg.inv(object_poses[closed]) @ tcp[closed]
     pads = np.array([[0.0, opening[closed] / 2, 0.0], [0.0, -opening[closed] / 2, 0.0]])
     points = object_points(mesh)
@@ -363,6 +358,6 @@ def demo_from_trajectory(mesh: Mesh, fps: float, object_poses: np.ndarray, joint
     actions = actions if actions is not None else np.concatenate([joints[1:], joints[-1:]])
     centre = (points.min(0) + points.max(0)) / 2
     return Demo(name or mesh.name, fps, object_poses, tcp, opening, joints, actions, phase,
-                Phases(closed=closed, lifted=lifted, lowered=lowered, end=T - 1), grasp,
+                phases, grasp,
                 float(np.linalg.norm(contacts[0] - contacts[1])), face, bary, contacts, object_poses[0],
                 object_poses[-1], centre, metres_per_unit(mesh), {"inferred": True})

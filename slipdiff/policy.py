@@ -119,9 +119,11 @@ def rollout_policy(policy: PointCloudPolicy, job, local_points: np.ndarray, star
     """Run the policy closed loop on `job`'s object (a `sim.validate.Job`: its parts, start, goal and
     timeline): every `execute` frames it sees the measured state and the object's points where the
     simulation has the object, and its chunk's first `execute` actions are commanded. Returns the
-    rollout and the verdict of the main job's judge (on `job.contacts`: None skips the contacts check)."""
+    rollout and the verdict of the main job's judge (on `job.contacts`: None skips the contacts check),
+    its phases read from the rollout: a policy need not keep the demonstration's clock (closing and
+    lifting a second early is no failure), only do what the judge asks."""
     from .sim import ObjectModel, build_scene
-    from .sim.criteria import judge
+    from .sim.criteria import Verdict, judge, phases_from_heights
     from .sim.replay import run
 
     scene = build_scene(ObjectModel(job.parts), job.start, finger_friction=job.friction)
@@ -141,7 +143,11 @@ def rollout_policy(policy: PointCloudPolicy, job, local_points: np.ndarray, star
 
     policy.eval()
     rollout = run(scene, start_state[:7], float(start_state[7:].mean()), len(job.phase), command, fps=job.fps)
-    return rollout, judge(rollout, job.phases, job.contacts, job.goal, job.centre, job.friction)
+    heights = rollout.object_poses[:, 2, 3]
+    phases = phases_from_heights(heights)
+    if phases is None:
+        return rollout, Verdict(False, "slip_lift", {"lift_m": float(heights.max() - heights[0])})
+    return rollout, judge(rollout, phases, job.contacts, job.goal, job.centre, job.friction)
 
 
 class EpisodeWindows(torch.utils.data.Dataset):

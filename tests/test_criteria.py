@@ -13,7 +13,7 @@ import pytest
 import roma
 import torch
 
-from slipdiff.sim.criteria import PLACEMENT_ANGLE, Phases, judge
+from slipdiff.sim.criteria import PLACEMENT_ANGLE, Phases, judge, phases_from_heights
 from slipdiff.sim.replay import Rollout
 
 PHASES = Phases(closed=100, lifted=140, lowered=240, end=299)
@@ -158,3 +158,29 @@ def test_the_judge_reads_the_phases_it_is_given():
     r.touching[PHASES.lowered + 5] = False  # the release has begun: letting go is fine there
     assert _verdict(r).success
     assert not judge(r, replace(PHASES, lowered=PHASES.lowered + 5), CONTACTS, GOAL, CENTRE).success
+
+
+def _early(frames: int) -> Rollout:
+    """The ideal rollout run `frames` frames ahead of the timeline (a policy keeps its own clock)."""
+    r = ideal()
+    ahead = [np.concatenate([x[frames:], np.repeat(x[-1:], frames, 0)]) for x in
+             (r.object_poses, r.tcp_poses, r.qpos, r.touching, r.contact_points, r.contact_normals)]
+    return Rollout(*ahead)
+
+
+def test_the_phases_read_from_the_object_height_match_the_timeline():
+    read = phases_from_heights(ideal().object_poses[:, 2, 3])
+    assert read.closed == PHASES.closed and read.lowered == PHASES.lowered and read.end == PHASES.end
+    assert PHASES.lifted - 3 <= read.lifted < PHASES.lifted  # at 95 % of the rise: 2 of its 40 frames before the top
+    assert phases_from_heights(np.full(50, 0.03)) is None  # never lifted
+
+
+def test_a_rollout_ahead_of_the_clock_is_judged_on_its_own_phases():
+    r = _early(15)
+    assert not _verdict(r).success  # on the expert's clock it has lifted before "closing"
+    read = phases_from_heights(r.object_poses[:, 2, 3])
+    assert read.closed == PHASES.closed - 15
+    verdict = judge(r, read, CONTACTS, GOAL, CENTRE)
+    assert verdict.success, verdict
+    r.touching[read.closed + 30] = False  # and every criterion still holds on them
+    assert judge(r, read, CONTACTS, GOAL, CENTRE).cause == "no_force_closure"
