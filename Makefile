@@ -6,7 +6,16 @@ PY := $(VENV)/bin/python
 TORCH ?= torch==2.14.1 torchvision==0.29.1
 OUT ?= out
 
-.PHONY: setup demo test bench clean
+.PHONY: system setup demo test bench clean
+
+# FFmpeg's shared libraries, which lerobot's video decoder (torchcodec) loads, from Debian or Ubuntu
+# (needs root; on other systems install FFmpeg 4 to 7 yourself). Without them, write datasets with
+# --images png.
+FFMPEG_LIBS := libavcodec59 libavformat59 libavutil57 libswscale6 libswresample4 libavdevice59 libavfilter8
+system:
+	@if ldconfig -p | grep -q 'libavcodec\.so'; then echo "FFmpeg's libraries are there"; \
+	else apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+	  $(FFMPEG_LIBS) || apt-get install -y -qq --no-install-recommends ffmpeg; fi
 
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)

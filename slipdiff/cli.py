@@ -132,6 +132,8 @@ def _parser() -> argparse.ArgumentParser:
                    "friction cones (default 1.0)")
     g.add_argument("--image-size", type=_count(0), default=128, metavar="PIXELS",
                    help="front and wrist camera images, this many pixels square (default 128; 0: no cameras)")
+    g.add_argument("--images", choices=["video", "png"], default="video",
+                   help="how the dataset stores the cameras: video (default; MP4, H.264) or png (one file per frame)")
     g.add_argument("--seed", type=int, default=0, help="seed for choosing the preset's edit sets")
     g.add_argument("--keep-failures", action="store_true", help="keep failed simulated episodes too, flagged")
     g.set_defaults(run=_generate)
@@ -273,7 +275,7 @@ def _generate(args) -> int:
     sources = [Source(n) for n in names]
     sources += [Source(Path(p).stem, p, args.category, args.units, args.size, args.remesh) for p in args.mesh or []]
     summary = generate(sources, args.out, variants=args.variants, seed=args.seed, workers=args.workers,
-                       keep_failures=args.keep_failures, image_size=args.image_size, stage2=args.stage2,
+                       keep_failures=args.keep_failures, image_size=args.image_size, images=args.images, stage2=args.stage2,
                        friction=args.friction)
     failed = []
     for name, o in summary["objects"].items():

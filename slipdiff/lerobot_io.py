@@ -83,9 +83,26 @@ def open_dataset(root, repo_id: str = "slipdiff/dataset"):
         raise SlipdiffError(f"{root} is not a LeRobot dataset (no meta/info.json); give the folder that "
                             "`slipdiff generate` (OUT/dataset) or `slipdiff demo --out` wrote")
     try:
-        return import_lerobot()(repo_id, root=root)
+        ds = import_lerobot()(repo_id, root=root)
     except (OSError, ValueError, KeyError) as exc:
         raise SlipdiffError(f"{root}: unreadable LeRobot dataset ({type(exc).__name__}: {exc})") from None
+    if ds.meta.video_keys:
+        check_video_decoding(root / ds.meta.get_video_file_path(0, ds.meta.video_keys[0]))
+    return ds
+
+
+def check_video_decoding(video: Path) -> None:
+    """A one-line error where lerobot's video decoder (torchcodec) cannot open `video`: it needs
+    FFmpeg's shared libraries on the machine."""
+    try:
+        from torchcodec.decoders import VideoDecoder
+
+        VideoDecoder(str(video))
+    except Exception as exc:  # torchcodec says it in a page of traceback text
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise SlipdiffError(f"cannot decode {video.name} ({first}): lerobot decodes videos with torchcodec, which needs "
+                            "FFmpeg's libraries (`make system`, or apt install ffmpeg); or write the dataset with "
+                            "--images png") from None
 
 
 def pose_to_vector(T: np.ndarray) -> np.ndarray:
@@ -207,10 +224,19 @@ WRIST_KEY = "observation.images.wrist"
 CAMERA_KEYS = {"front": IMAGE_KEY, "wrist": WRIST_KEY}
 
 
-def episode_features(image_size: int, points: int) -> dict:
+# How the camera streams are stored: "video" (one MP4 per camera and episode, lerobot's own encoder) or
+# "png" (one image per frame). H.264: PyAV's own FFmpeg encodes it, and the FFmpeg 5 that torchcodec
+# decodes with on Debian 12 reads it back (lerobot's default, SVT-AV1, it does not).
+IMAGE_FORMATS = ("video", "png")
+VIDEO_CODEC = "h264"
+
+
+def episode_features(image_size: int, points: int, images: str = "video") -> dict:
     """Features of augmented episodes: the source demo's, the object's points, the cameras (none when
-    image_size is 0), the variant's edits, a success flag."""
-    cameras = {key: {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
+    image_size is 0; lerobot "video" or "image" features as `images` says), the variant's edits, a
+    success flag."""
+    dtype = "video" if images == "video" else "image"
+    cameras = {key: {"dtype": dtype, "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
                for key in CAMERA_KEYS.values()} if image_size else {}
     return {
         "observation.state": DEMO_FEATURES["observation.state"],
@@ -223,7 +249,7 @@ def episode_features(image_size: int, points: int) -> dict:
     }
 
 
-def write_episodes(root, episodes: list[dict], *, fps: float, image_size: int, repo_id: str,
+def write_episodes(root, episodes: list[dict], *, fps: float, image_size: int, repo_id: str, images: str = "video",
                    extra_meta: dict | None = None) -> Path:
     """Build a LeRobot dataset of `episodes` in a new folder next to `root` and point `root` at it.
 
@@ -232,8 +258,11 @@ def write_episodes(root, episodes: list[dict], *, fps: float, image_size: int, r
     state (T, 9), action (T, 9), object_pose (T, 7), object_points (T, P, 3), images {camera: (T, H, W,
     3) uint8}, edit_set
     (JSON text), success (bool), task (text), and object, variant, cause, grasp and figures for
-    `meta/slipdiff_episodes.json`. `meta/slipdiff.json` says the format and its conventions.
+    `meta/slipdiff_episodes.json`. `meta/slipdiff.json` says the format and its conventions. The
+    cameras are stored as `images` says (IMAGE_FORMATS): videos are encoded while the frames come in.
     """
+    if images not in IMAGE_FORMATS:
+        raise SlipdiffError(f"unknown --images {images!r}; choose one of {', '.join(IMAGE_FORMATS)}")
     LeRobotDataset = import_lerobot()
     root = Path(root)
     if root.exists() and not root.is_symlink():
@@ -241,8 +270,10 @@ def write_episodes(root, episodes: list[dict], *, fps: float, image_size: int, r
     build = new_folder(root.parent, f".{root.name}-")
     target = build / "lerobot"
     points = episodes[0]["object_points"].shape[1]
-    ds = LeRobotDataset.create(repo_id, fps=int(round(fps)), features=episode_features(image_size, points), root=target,
-                               robot_type=ROBOT_TYPE, use_videos=False)
+    video = images == "video" and image_size > 0
+    ds = LeRobotDataset.create(repo_id, fps=int(round(fps)), features=episode_features(image_size, points, images),
+                               root=target, robot_type=ROBOT_TYPE, use_videos=video, vcodec=VIDEO_CODEC,
+                               streaming_encoding=video)
     index = []
     for k, ep in enumerate(episodes):
         for t in range(len(ep["state"])):
@@ -262,7 +293,8 @@ def write_episodes(root, episodes: list[dict], *, fps: float, image_size: int, r
     ds.finalize()
     (target / "meta" / "slipdiff_episodes.json").write_text(json.dumps(index, indent=1))
     meta = {"kind": "augmented", "format": FORMAT, "action": ACTION_CONVENTION, "fps": fps,
-            "cameras": list(CAMERA_KEYS.values()) if image_size else [], **(extra_meta or {})}
+            "cameras": list(CAMERA_KEYS.values()) if image_size else [], "images": images if image_size else None,
+            **(extra_meta or {})}
     (target / META_FILE).write_text(json.dumps(meta, indent=1))
     link = root.parent / f".{root.name}.link"
     if link.is_symlink() or link.exists():

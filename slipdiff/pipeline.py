@@ -31,7 +31,7 @@ from .atomic import write_json, write_npz
 from .augment import augment, write_variants
 from .demo import FPS, METRES_PER_UNIT, cached_demo, object_points, turned_to_rest
 from .errors import SlipdiffError
-from .lerobot_io import pose_to_vector, write_episodes
+from .lerobot_io import IMAGE_FORMATS, pose_to_vector, write_episodes
 from .objects import builtin_names, load_object
 from .render import regions_picture
 from .report import write_report
@@ -172,12 +172,14 @@ def _record(k: int, edit_set: str, cause: str | None, grasp: str, figures: dict)
 
 
 def generate(sources: list[Source] | None = None, out="out", *, variants: int = 24, seed: int = 0, workers: int = 1,
-             keep_failures: bool = False, image_size: int = IMAGE_SIZE, stage2: str = "slipdiff",
+             keep_failures: bool = False, image_size: int = IMAGE_SIZE, images: str = "video", stage2: str = "slipdiff",
              friction: float = FRICTION, progress: bool = True) -> dict:
     """Run the main job; returns the summary also written to ``OUT/report/summary.json``.
 
     stage2: "slipdiff" or the paper's literal "paper" (see `transfer`); friction: the fingers'
-    friction in simulation and in the judge's cones; image_size 0 renders no camera.
+    friction in simulation and in the judge's cones; image_size 0 renders no camera; images: how the
+    dataset stores the cameras, "video" or "png" (not part of the run's configuration: the same folder
+    rerun with the other rewrites its dataset from the finished episodes).
     workers > 1 runs the rollouts in spawned processes: a script that calls this needs the usual
     ``if __name__ == "__main__":`` guard.
     """
@@ -189,6 +191,8 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
         raise SlipdiffError(f"unknown --stage2 {stage2!r}; choose one of {', '.join(STAGE2)}")
     if not friction > 0:
         raise SlipdiffError(f"the friction must be > 0, got {friction}")
+    if images not in IMAGE_FORMATS:
+        raise SlipdiffError(f"unknown --images {images!r}; choose one of {', '.join(IMAGE_FORMATS)}")
     if image_size < 0 or 0 < image_size < 16:
         raise SlipdiffError(f"--image-size must be 0 (no cameras) or at least 16 pixels, got {image_size}")
     out = Path(out)
@@ -205,7 +209,7 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
             results.append(_run_object(source, out, config, seconds, pool, progress))
             t = time.perf_counter()
             if k == len(sources) - 1 or t - built >= REBUILD_SECONDS:
-                dataset = _rebuild_dataset(out, config, results) or dataset
+                dataset = _rebuild_dataset(out, config, results, images) or dataset
                 built = time.perf_counter()
                 seconds["write"] += built - t
             summary = write_report(out, results, dict(seconds), time.perf_counter() - started, asdict(config), dataset)
@@ -294,7 +298,7 @@ def _task(name: str) -> str:
     return f"pick up the {name.replace('_', ' ')} and place it at the goal"
 
 
-def _rebuild_dataset(out: Path, config: Config, results: list[ObjectResult]) -> Path | None:
+def _rebuild_dataset(out: Path, config: Config, results: list[ObjectResult], images: str) -> Path | None:
     episodes = []
     for result in results:
         for k in range(result.variants):
@@ -312,7 +316,7 @@ def _rebuild_dataset(out: Path, config: Config, results: list[ObjectResult]) -> 
                                  **{k: record[k] for k in ("variant", "success", "cause", "grasp", "figures")}})
     if not episodes:
         return None
-    return write_episodes(out / "dataset", episodes, fps=FPS, image_size=config.image_size,
+    return write_episodes(out / "dataset", episodes, fps=FPS, image_size=config.image_size, images=images,
                           repo_id="slipdiff/augmented", extra_meta={"stage2": config.stage2, "friction": config.friction})
 
 

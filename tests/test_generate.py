@@ -69,6 +69,12 @@ def test_a_small_run_writes_a_dataset_that_lerobot_loads_and_a_report(small_run,
     assert batch["observation.state"].shape == (4, 9) and batch["action"].shape == (4, 3, 9)
     assert batch[IMAGE_KEY].shape == (4, 3, 64, 64) and batch[WRIST_KEY].shape == (4, 3, 64, 64)
     assert batch["episode.success"].all()
+    # the cameras are videos that decode to what was rendered, up to the codec's loss
+    assert info["features"][IMAGE_KEY]["dtype"] == "video" and meta["images"] == "video"
+    with np.load(run / "work" / "hex_nut" / "variant_000.npz") as e:
+        rendered = e["images_front"][[10, 150]].astype(np.float32) / 255
+    decoded = np.stack([ds[t][IMAGE_KEY].permute(1, 2, 0).numpy() for t in (10, 150)])
+    assert np.abs(decoded - rendered).mean() < 0.02 < np.abs(decoded - rendered[::-1]).mean()
     assert {e["object"] for e in _episodes(run)} == {"hex_nut"}
     assert all(e["grasp"] in ("kept", "adjusted", "raised", "replaced") and "lift_m" in e["figures"] for e in _episodes(run))
     for path in [run / "config.json", run / "report" / "summary.json", run / "report" / "index.html",
@@ -78,6 +84,11 @@ def test_a_small_run_writes_a_dataset_that_lerobot_loads_and_a_report(small_run,
     # the same command again: nothing to redo, nothing duplicated
     assert main(args) == 2
     assert len(_episodes(run)) == 2
+    # the same run with PNG frames rewrites its dataset from the finished episodes
+    assert main(args + ["--images", "png"]) == 2
+    info = json.loads((run / "dataset" / "meta" / "info.json").read_text())
+    assert info["features"][IMAGE_KEY]["dtype"] == "image" and len(_episodes(run)) == 2
+    assert main(args) == 2  # and back to videos, for the tests below
     # another configuration into the same folder is refused
     assert main([a if a != "2" else "3" for a in args]) == 2
     assert "another configuration" in capsys.readouterr().err

@@ -6,7 +6,7 @@ import torch
 
 from slipdiff.cli import main
 from slipdiff.errors import SlipdiffError
-from slipdiff.lerobot_io import import_lerobot, load_demo, pose_to_vector, save_demo, vector_to_pose
+from slipdiff.lerobot_io import check_video_decoding, import_lerobot, load_demo, pose_to_vector, save_demo, vector_to_pose
 
 
 def test_pose_vectors_round_trip():
@@ -68,3 +68,11 @@ def test_a_dataset_without_slipdiff_metadata_is_read_given_the_mesh(nut_demo, tm
 
     out = transfer(inferred, mesh, *scaled(mesh, 1.1, 1.1, 1.0))
     assert bool(solve_joints(inferred, out).ok.all())
+
+
+def test_a_video_that_cannot_be_decoded_is_a_one_line_error(tmp_path):
+    broken = tmp_path / "episode_000000.mp4"
+    broken.write_bytes(b"\x00\x00\x00\x18ftypmp42" + bytes(range(256)) * 4)  # an MP4 header, then noise
+    with pytest.raises(SlipdiffError, match="cannot decode episode_000000.mp4 .*--images png") as info:
+        check_video_decoding(broken)
+    assert "\n" not in str(info.value)
