@@ -21,7 +21,7 @@ $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q $(TORCH)
-	$(PY) -m pip install -q -e '.[test,lerobot]'
+	$(PY) -m pip install -q -e '.[test,lerobot,ray]'
 	$(PY) -m pip install -q --no-deps lerobot==0.4.4
 	touch $@
 

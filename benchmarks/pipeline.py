@@ -3,9 +3,11 @@ validated episodes per hour on this machine.
 
 One run of `slipdiff.pipeline.generate` on the built-in objects with the paper's protocol (24 variants
 each) in a fresh folder, everything included (demos from the cache, deformation, IK, collision checks,
-simulation, both cameras, dataset writing); with --real also on the real meshes of ../shared/meshes
+simulation, both cameras, the dataset written with video cameras); with --real also on the real meshes of ../shared/meshes
 and of the fetched collection (`slipdiff.realmeshes`, units inferred, categories from the
-catalogue). Then, in the same run and without cameras or dataset, the same objects again:
+catalogue). Then the same folder again with --images png and then video: nothing is simulated again, the dataset
+is written once in each form (the write stage's seconds and the dataset's size, video beside PNG). Then, in the same run
+and without cameras or dataset, the same objects again:
 - with the paper's literal Stage 2 (the hand keeps its pose relative to the object), and
 - with each finger friction of --sweep (the judge's friction cones follow the friction that runs).
 Per category: strict success (mapped contacts only: a replaced grasp counts as a failure), success
@@ -51,6 +53,13 @@ def main():
     wall = time.perf_counter() - t
     for name, o in summary["objects"].items():
         print(name, json.dumps(o))
+    # the main run rebuilds its dataset every REBUILD_SECONDS; these write it once each
+    rebuilt = {kind: generate(sources, root / "run", variants=args.variants, workers=args.workers, images=kind,
+                              progress=False) for kind in ("png", "video")}
+    images = {kind: {"write_seconds": round(s["seconds_by_stage"]["write"], 1),
+                     "dataset_mb": round(s["dataset"]["bytes"] / 1e6, 1) if s["dataset"] else None}
+              for kind, s in rebuilt.items()}
+    print("images", json.dumps(images))
     paper = generate(sources, root / "paper_stage2", variants=args.variants, workers=args.workers, stage2="paper",
                      image_size=0, progress=False)
     print("paper_stage2", json.dumps({n: o.get("success_rate") for n, o in paper["objects"].items()}))
@@ -68,7 +77,7 @@ def main():
         "wall_seconds": round(wall, 1), "categories": _rates(summary, "categories"),
         "strict": _rates(summary, "categories_strict"), "paper_stage2": _rates(paper, "categories"),
         "friction_sweep": sweep, "grasps": {c: t["grasps"] for c, t in summary["category_table"].items()},
-        "paper_table_i": PAPER_TABLE_I, "seconds_by_stage": summary["seconds_by_stage"],
+        "paper_table_i": PAPER_TABLE_I, "seconds_by_stage": summary["seconds_by_stage"], "images": images,
         "objects_failed": [n for n, o in summary["objects"].items() if "error" in o],
         "workers": args.workers, "variants": args.variants, "out": str(root)}))
 

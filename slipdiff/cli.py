@@ -124,6 +124,10 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--variants", type=_count(1), default=24, help="shape variants per object from its preset (default 24)")
     g.add_argument("--out", default="out", help="output folder (default: out); a resumed run needs the same options")
     g.add_argument("--workers", type=_count(1), default=max(1, (os.cpu_count() or 1)), help="simulation processes (default: the cores)")
+    g.add_argument("--backend", choices=["local", "ray"], default="local",
+                   help="where the rollouts run: local processes (default) or Ray tasks (a local Ray cluster of "
+                        "--workers CPUs, or the one at --address)")
+    g.add_argument("--address", help="a running Ray cluster to join: HOST:PORT or auto (with --backend ray)")
     g.add_argument("--stage2", choices=["slipdiff", "paper"], default="slipdiff",
                    help="Stage 2 of transfer: slipdiff's (default: the grasp re-centred on the mapped contacts, the fingers "
                         "widened, raised or replaced where it collides) or the paper's literal one (the hand keeps its pose "
@@ -276,7 +280,7 @@ def _generate(args) -> int:
     sources += [Source(Path(p).stem, p, args.category, args.units, args.size, args.remesh) for p in args.mesh or []]
     summary = generate(sources, args.out, variants=args.variants, seed=args.seed, workers=args.workers,
                        keep_failures=args.keep_failures, image_size=args.image_size, images=args.images, stage2=args.stage2,
-                       friction=args.friction)
+                       friction=args.friction, backend=args.backend, address=args.address)
     failed = []
     for name, o in summary["objects"].items():
         if "error" in o:

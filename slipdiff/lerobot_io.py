@@ -107,7 +107,7 @@ def check_video_decoding(video: Path) -> None:
 
 def pose_to_vector(T: np.ndarray) -> np.ndarray:
     """(..., 4, 4) -> (..., 7): position and unit quaternion (x, y, z, w)."""
-    q = roma.rotmat_to_unitquat(torch.as_tensor(T[..., :3, :3])).numpy()
+    q = roma.rotmat_to_unitquat(torch.tensor(T[..., :3, :3])).numpy()  # a copy: Ray hands out read-only arrays
     return np.concatenate([T[..., :3, 3], q], -1)
 
 

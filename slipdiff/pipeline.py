@@ -15,11 +15,9 @@ from __future__ import annotations
 
 import json
 import math
-import multiprocessing
 import os
 import time
 from collections import Counter
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -31,6 +29,7 @@ from .atomic import write_json, write_npz
 from .augment import augment, write_variants
 from .demo import FPS, METRES_PER_UNIT, cached_demo, object_points, turned_to_rest
 from .errors import SlipdiffError
+from .backends import open_backend
 from .lerobot_io import IMAGE_FORMATS, pose_to_vector, write_episodes
 from .objects import builtin_names, load_object
 from .render import regions_picture
@@ -173,15 +172,18 @@ def _record(k: int, edit_set: str, cause: str | None, grasp: str, figures: dict)
 
 def generate(sources: list[Source] | None = None, out="out", *, variants: int = 24, seed: int = 0, workers: int = 1,
              keep_failures: bool = False, image_size: int = IMAGE_SIZE, images: str = "video", stage2: str = "slipdiff",
-             friction: float = FRICTION, progress: bool = True) -> dict:
+             friction: float = FRICTION, backend: str = "local", address: str | None = None,
+             progress: bool = True) -> dict:
     """Run the main job; returns the summary also written to ``OUT/report/summary.json``.
 
     stage2: "slipdiff" or the paper's literal "paper" (see `transfer`); friction: the fingers'
     friction in simulation and in the judge's cones; image_size 0 renders no camera; images: how the
     dataset stores the cameras, "video" or "png" (not part of the run's configuration: the same folder
     rerun with the other rewrites its dataset from the finished episodes).
-    workers > 1 runs the rollouts in spawned processes: a script that calls this needs the usual
-    ``if __name__ == "__main__":`` guard.
+    backend: where the rollouts run (`slipdiff.backends`): "local", where workers > 1 runs them in
+    spawned processes (a script that calls this needs the usual ``if __name__ == "__main__":``
+    guard), or "ray", on a local Ray cluster of `workers` CPUs or the cluster at `address`. Either
+    gives the same episodes; neither is part of the run's configuration.
     """
     if variants < 1:
         raise SlipdiffError(f"--variants must be at least 1, got {variants}")
@@ -201,7 +203,7 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
     _check_config(out, config)
     seconds = Counter()
     results = []
-    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) if workers > 1 else None
+    pool = open_backend(backend, workers, address)
     started = built = time.perf_counter()
     dataset = None
     try:
@@ -212,10 +214,10 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
                 dataset = _rebuild_dataset(out, config, results, images) or dataset
                 built = time.perf_counter()
                 seconds["write"] += built - t
-            summary = write_report(out, results, dict(seconds), time.perf_counter() - started, asdict(config), dataset)
+            summary = write_report(out, results, dict(seconds), time.perf_counter() - started, asdict(config), dataset,
+                                   {"name": pool.name, "workers": pool.workers})
     finally:
-        if pool is not None:
-            pool.shutdown()
+        pool.shutdown()
     return summary
 
 
@@ -275,8 +277,8 @@ def _run_object(source: Source, out: Path, config: Config, seconds: Counter, poo
     p = demo.phases
     moments = np.array([p.closed - 30, p.closed, p.lifted, (p.lifted + p.lowered) // 2, p.end])
     t = time.perf_counter()
-    runs = pool.map(run_job, [j for _, _, j in todo]) if pool is not None else map(run_job, [j for _, _, j in todo])
-    for (b, path, job), (verdict, rollout) in tqdm(zip(todo, runs), total=len(todo), desc=f"simulate {mesh.name}",
+    runs = pool.map(run_job, [j for _, _, j in todo])
+    for (b, path, job), (verdict, rollout) in tqdm(zip(todo, runs), total=len(todo), desc=f"simulate {mesh.name} ({pool.name})",
                                                    disable=not progress, leave=False):
         records[b] = _record(b - 1, names[b], verdict.cause, moved.grasp_changes[b], verdict.figures)
         if rollout is None:  # the path collided: not simulated

@@ -123,7 +123,8 @@ def _filmstrip(out: Path, name: str, records: list) -> str | None:
     return str(picture.relative_to(out / "report"))
 
 
-def write_report(out: Path, results: list, seconds: dict, wall: float, config: dict, dataset: Path | None) -> dict:
+def write_report(out: Path, results: list, seconds: dict, wall: float, config: dict, dataset: Path | None,
+                 backend: dict | None = None) -> dict:
     """Write OUT/report/summary.json and OUT/report/index.html; return the summary.
 
     episodes_per_hour counts this run's validated episodes over its wall time, everything included.
@@ -134,7 +135,7 @@ def write_report(out: Path, results: list, seconds: dict, wall: float, config: d
                "episodes_per_hour": episodes / wall * 3600 if wall else 0.0,
                "seconds_by_stage": {s: round(seconds.get(s, 0.0), 2) for s in STAGES},
                "paper_table_i": PAPER_TABLE_I, "stage2": config["stage2"], "friction": config["friction"],
-               "dataset": dataset_info(dataset)}
+               "dataset": dataset_info(dataset), "backend": backend}
     write_json(out / "report" / "summary.json", summary)
     pictures = {r.name: _filmstrip(out, r.name, r.records) for r in results if not r.error}
     records = {r.name: r.records for r in results if not r.error}
@@ -195,6 +196,8 @@ def _page(summary: dict, pictures: dict, records: dict, config: dict) -> str:
         block.append(_variant_rows(records[name]))
         objects.append("\n".join(block))
     stages = ", ".join(f"{k} {v:.1f} s" for k, v in summary["seconds_by_stage"].items())
+    ran = summary.get("backend") or {"name": "local", "workers": 1}
+    stages += f"; rollouts on the {ran['name']} backend, {ran['workers']} workers"
     return f"""<!doctype html><html><head><meta charset=utf-8><title>slipdiff report</title>
 <style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}table{{border-collapse:collapse;margin:8px 0}}
 td,th{{border:1px solid #ccc;padding:3px 8px;font-size:13px}}img{{max-width:100%;display:block;margin:8px 0}}

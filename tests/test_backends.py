@@ -1,0 +1,58 @@
+"""The main job on a Ray cluster: the same episodes as the local backend, and clear errors."""
+
+import json
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from slipdiff.backends import open_backend
+from slipdiff.cli import main
+from slipdiff.errors import SlipdiffError
+from slipdiff.lerobot_io import IMAGE_KEY, open_dataset
+from slipdiff.pipeline import Source, generate
+
+EXE = str(Path(sys.executable).with_name("slipdiff"))
+
+
+def test_ray_and_local_give_the_same_variants_verdicts_and_episodes(tmp_path):
+    runs = {b: generate([Source("hex_nut")], tmp_path / b, variants=3, workers=2, image_size=32, backend=b,
+                        progress=False) for b in ("local", "ray")}
+    assert runs["ray"]["backend"] == {"name": "ray", "workers": 2} and runs["local"]["backend"]["name"] == "local"
+    assert runs["ray"]["objects"] == runs["local"]["objects"] and runs["ray"]["episodes"] >= 2
+    for k in range(3):
+        with np.load(tmp_path / "local" / "work" / "hex_nut" / f"variant_{k:03d}.npz") as a, \
+                np.load(tmp_path / "ray" / "work" / "hex_nut" / f"variant_{k:03d}.npz") as b:
+            assert json.loads(str(a["record"])) == json.loads(str(b["record"]))
+            assert set(a.files) == set(b.files)
+            for key in ("state", "action", "object_pose", "images_front"):
+                if key in a.files:
+                    assert np.array_equal(a[key], b[key]), key
+    ds = open_dataset(tmp_path / "ray" / "dataset")
+    assert ds.meta.features[IMAGE_KEY]["dtype"] == "video" and ds.num_episodes == runs["ray"]["episodes"]
+    assert "ray backend, 2 workers" in (tmp_path / "ray" / "report" / "index.html").read_text()
+
+
+def test_an_address_where_no_cluster_listens_is_a_one_line_error_in_seconds():
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    t = time.perf_counter()
+    with pytest.raises(SlipdiffError, match=f"cannot reach the Ray cluster at 127.0.0.1:{port}"):
+        open_backend("ray", 1, f"127.0.0.1:{port}")
+    assert time.perf_counter() - t < 15
+    with pytest.raises(SlipdiffError, match="HOST:PORT"):
+        open_backend("ray", 1, "nowhere")
+    with pytest.raises(SlipdiffError, match="--address is for --backend ray"):
+        open_backend("local", 1, "auto")
+
+
+def test_an_unknown_backend_is_refused_in_one_line(tmp_path):
+    proc = subprocess.run([EXE, "generate", "--objects", "hex_nut", "--backend", "spark", "--out", str(tmp_path / "o")],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "spark" in proc.stderr
+    assert main(["generate", "--objects", "hex_nut", "--address", "auto", "--out", str(tmp_path / "p")]) == 2
