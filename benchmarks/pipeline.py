@@ -13,7 +13,9 @@ and without cameras or dataset, the same objects again:
 Per category: strict success (mapped contacts only: a replaced grasp counts as a failure), success
 with replaced grasps, the paper's Stage 2, and the friction sweep.
 Last line: one JSON object.
-Run: python benchmarks/pipeline.py [--workers 2] [--variants 24] [--real] [--sweep 0.5,0.7,1.0]
+With --backend ray the main run is made a second time on a local Ray cluster of --workers CPUs, and
+both episodes-per-hour figures are printed.
+Run: python benchmarks/pipeline.py [--workers 2] [--variants 24] [--real] [--sweep 0.5,0.7,1.0] [--backend ray]
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ def main():
     parser.add_argument("--variants", type=int, default=24)
     parser.add_argument("--real", action="store_true", help="also the real meshes (../shared/meshes and the fetched ones)")
     parser.add_argument("--sweep", default="0.5,0.7,1.0", help="finger frictions to run (default 0.5,0.7,1.0)")
+    parser.add_argument("--backend", choices=["local", "ray"], default="local",
+                        help="ray: the main run again on a local Ray cluster of --workers CPUs, episodes per hour of both")
     parser.add_argument("--out", help="keep the runs here (default: a temporary folder)")
     args = parser.parse_args()
     sources = [Source(n) for n in builtin_names()]
@@ -53,6 +57,12 @@ def main():
     wall = time.perf_counter() - t
     for name, o in summary["objects"].items():
         print(name, json.dumps(o))
+    backends = {"local": round(summary["episodes"] / wall * 3600, 1)}
+    if args.backend == "ray":
+        t = time.perf_counter()
+        on_ray = generate(sources, root / "ray", variants=args.variants, workers=args.workers, backend="ray", progress=False)
+        backends["ray"] = round(on_ray["episodes"] / (time.perf_counter() - t) * 3600, 1)
+        print("backends", json.dumps(backends))
     # the main run rebuilds its dataset every REBUILD_SECONDS; these write it once each
     rebuilt = {kind: generate(sources, root / "run", variants=args.variants, workers=args.workers, images=kind,
                               progress=False) for kind in ("png", "video")}
@@ -73,7 +83,7 @@ def main():
         print(f"friction {friction:g}", json.dumps({n: o.get("success_rate") for n, o in run["objects"].items()}))
         sweep[f"{friction:g}"] = _rates(run, "categories")
     print(json.dumps({
-        "episodes": summary["episodes"], "episodes_per_hour": round(summary["episodes"] / wall * 3600, 1),
+        "episodes": summary["episodes"], "episodes_per_hour": backends["local"], "backends": backends,
         "wall_seconds": round(wall, 1), "categories": _rates(summary, "categories"),
         "strict": _rates(summary, "categories_strict"), "paper_stage2": _rates(paper, "categories"),
         "friction_sweep": sweep, "grasps": {c: t["grasps"] for c, t in summary["category_table"].items()},

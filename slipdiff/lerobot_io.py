@@ -271,9 +271,11 @@ def write_episodes(root, episodes: list[dict], *, fps: float, image_size: int, r
     target = build / "lerobot"
     points = episodes[0]["object_points"].shape[1]
     video = images == "video" and image_size > 0
+    # lerobot's streaming encoder drops a frame that finds its queue full: it holds a whole episode
+    frames = max(len(ep["state"]) for ep in episodes) + 1
     ds = LeRobotDataset.create(repo_id, fps=int(round(fps)), features=episode_features(image_size, points, images),
                                root=target, robot_type=ROBOT_TYPE, use_videos=video, vcodec=VIDEO_CODEC,
-                               streaming_encoding=video)
+                               streaming_encoding=video, encoder_queue_maxsize=frames)
     index = []
     for k, ep in enumerate(episodes):
         for t in range(len(ep["state"])):

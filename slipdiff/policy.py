@@ -30,50 +30,64 @@ class PointCloudPolicy(nn.Module):
     """(state (B, 9), object points (B, P, 3), frame index (B,)) -> action chunk (B, horizon, 9).
 
     The frame index tells the policy where it is in the timeline: while the hand holds still (the
-    fingers closing, the part settling) the state alone does not say when to lift."""
+    fingers closing, the part settling) the state alone does not say when to lift. It enters as
+    Fourier features, so that the policy can switch sharply from one phase to the next. relative:
+    the chunk is predicted as offsets from the observed state (what to do, not where the arm ends
+    up on this shape), as UMI and diffusion policy's relative actions; `act` adds the state back."""
 
     def __init__(self, horizon: int = 10, state_dim: int = 9, action_dim: int = 9, width: int = 256,
-                 state_noise: float = 0.003):
+                 state_noise: float = 0.003, relative: bool = True, frequencies: int = 8):
         super().__init__()
         # noise on the observed state while training (rad, m): closed loop the policy sees states a
         # little off the demonstrations', and learns to steer back to them (DART-style)
         self.horizon, self.action_dim, self.state_noise = horizon, action_dim, state_noise
+        self.relative, self.frequencies = relative, frequencies
         self.points = nn.Sequential(nn.Linear(3, 64), nn.ReLU(), nn.Linear(64, 128), nn.ReLU(), nn.Linear(128, width))
-        self.state = nn.Sequential(nn.Linear(state_dim + 1, 64), nn.ReLU())
-        self.head = nn.Sequential(nn.Linear(width + 64, 512), nn.ReLU(), nn.Linear(512, 512), nn.ReLU(),
+        self.state = nn.Sequential(nn.Linear(state_dim + 1 + 2 * frequencies, 128), nn.ReLU())
+        self.head = nn.Sequential(nn.Linear(width + 128, 512), nn.ReLU(), nn.Linear(512, 512), nn.ReLU(),
                                   nn.Linear(512, horizon * action_dim))
-        for name, size in (("state_mean", state_dim), ("state_std", state_dim), ("action_mean", action_dim),
-                           ("action_std", action_dim), ("points_mean", 3)):
-            self.register_buffer(name, torch.zeros(size) if "mean" in name else torch.ones(size))
+        for name, shape in (("state_mean", (state_dim,)), ("state_std", (state_dim,)), ("action_mean", (horizon, action_dim)),
+                            ("action_std", (horizon, action_dim)), ("points_mean", (3,))):
+            self.register_buffer(name, torch.zeros(shape) if "mean" in name else torch.ones(shape))
         self.register_buffer("points_std", torch.ones(()))
+
+    def _time(self, frame: torch.Tensor, dtype) -> torch.Tensor:
+        t = frame.to(dtype)[:, None] / EPISODE_FRAMES
+        k = torch.arange(1, self.frequencies + 1, dtype=dtype, device=frame.device) * math.pi
+        return torch.cat([t, torch.sin(k * t), torch.cos(k * t)], -1)
 
     def forward(self, state: torch.Tensor, points: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
         """Normalised action chunk (B, horizon, action_dim)."""
         s = (state - self.state_mean) / self.state_std
         p = (points - self.points_mean) / self.points_std
-        time = frame.to(s.dtype)[:, None] / EPISODE_FRAMES
-        features = torch.cat([self.points(p).amax(dim=1), self.state(torch.cat([s, time], -1))], -1)
+        features = torch.cat([self.points(p).amax(dim=1), self.state(torch.cat([s, self._time(frame, s.dtype)], -1))], -1)
         return self.head(features).view(-1, self.horizon, self.action_dim)
+
+    def _targets(self, actions: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """What the network predicts for `actions` (B, horizon, 9): offsets from the state, or the actions."""
+        return actions - state[:, None] if self.relative else actions
 
     @torch.no_grad()
     def act(self, state: torch.Tensor, points: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
         """Action chunks (B, horizon, action_dim) in the data's units."""
-        return self(state, points, frame) * self.action_std + self.action_mean
+        chunk = self(state, points, frame) * self.action_std + self.action_mean
+        return chunk + state[:, None] if self.relative else chunk
 
     def loss(self, batch: dict) -> torch.Tensor:
         """Mean absolute error on the normalised actions, padded steps left out."""
-        target = (batch[ACTION_KEY] - self.action_mean) / self.action_std
         state = batch[STATE_KEY] + self.state_noise * torch.randn_like(batch[STATE_KEY])
+        target = (self._targets(batch[ACTION_KEY], state) - self.action_mean) / self.action_std
         error = (self(state, batch[POINTS_KEY], batch[TIME_KEY]) - target).abs().mean(-1)
         keep = ~batch["action_is_pad"] if "action_is_pad" in batch else torch.ones_like(error, dtype=torch.bool)
         return (error * keep).sum() / keep.sum().clamp_min(1)
 
     def fit_normalisation(self, batches) -> None:
-        """Means and spreads of state, action and points from a few batches of the training data."""
+        """Means and spreads of state, action (per step of the chunk) and points from a few batches of
+        the training data."""
         states, actions, points = [], [], []
         for b in batches:
             states.append(b[STATE_KEY])
-            actions.append(b[ACTION_KEY].reshape(-1, self.action_dim))
+            actions.append(self._targets(b[ACTION_KEY], b[STATE_KEY]))
             points.append(b[POINTS_KEY].reshape(-1, 3))
         for name, x in (("state", torch.cat(states)), ("action", torch.cat(actions))):
             getattr(self, f"{name}_mean").copy_(x.mean(0))
@@ -199,7 +213,8 @@ def save_policy(policy: PointCloudPolicy, out, config: dict, losses: list[float]
 
     out = Path(out)
     write_atomic(out / "model.pt", lambda tmp: torch.save(policy.state_dict(), tmp))
-    write_json(out / "config.json", {"horizon": policy.horizon, "state_noise": policy.state_noise, **config})
+    write_json(out / "config.json", {"horizon": policy.horizon, "state_noise": policy.state_noise,
+                                     "relative": policy.relative, "frequencies": policy.frequencies, **config})
     write_json(out / "losses.json", [round(x, 6) for x in losses])
 
 
@@ -209,7 +224,8 @@ def load_policy(out) -> PointCloudPolicy:
     from pathlib import Path
 
     config = json.loads((Path(out) / "config.json").read_text())
-    policy = PointCloudPolicy(config["horizon"], state_noise=config["state_noise"])
+    policy = PointCloudPolicy(config["horizon"], state_noise=config["state_noise"], relative=config["relative"],
+                              frequencies=config["frequencies"])
     policy.load_state_dict(torch.load(Path(out) / "model.pt", weights_only=True))
     return policy
 

@@ -75,6 +75,11 @@ def test_a_small_run_writes_a_dataset_that_lerobot_loads_and_a_report(small_run,
         rendered = e["images_front"][[10, 150]].astype(np.float32) / 255
     decoded = np.stack([ds[t][IMAGE_KEY].permute(1, 2, 0).numpy() for t in (10, 150)])
     assert np.abs(decoded - rendered).mean() < 0.02 < np.abs(decoded - rendered[::-1]).mean()
+    from torchcodec.decoders import VideoDecoder  # every frame is in the videos: none dropped by the encoder
+
+    for key in (IMAGE_KEY, WRIST_KEY):
+        videos = sorted((run / "dataset" / "videos" / key).rglob("*.mp4"))
+        assert sum(VideoDecoder(str(v)).metadata.num_frames for v in videos) == info["total_frames"] == 600
     assert {e["object"] for e in _episodes(run)} == {"hex_nut"}
     assert all(e["grasp"] in ("kept", "adjusted", "raised", "replaced") and "lift_m" in e["figures"] for e in _episodes(run))
     for path in [run / "config.json", run / "report" / "summary.json", run / "report" / "index.html",

@@ -119,6 +119,21 @@ def test_a_policy_trains_on_the_transform_and_runs_closed_loop(nut):
                                                                            "slip_transport", "placement")
 
 
+@pytest.mark.parametrize("relative", [True, False])
+def test_the_policy_reproduces_the_chunks_it_was_fitted_on_in_the_data_units(relative):
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(1)
+    state = torch.rand(32, 9, generator=g) + torch.tensor([0.0, 0.5, 0.0, -2.0, 0.0, 2.0, 0.8, 0.02, 0.02])
+    steps = torch.arange(1, 5, dtype=torch.float32)[None, :, None]
+    action = state[:, None] + 0.01 * steps * torch.linspace(-1, 1, 9)  # moving on, each joint its own way
+    batch = {"observation.state": state, "action": action, "frame_index": torch.randint(0, 300, (32,), generator=g),
+             "observation.object_points": torch.rand(32, 16, 3, generator=g)}
+    policy = PointCloudPolicy(horizon=4, relative=relative, state_noise=0.0)
+    train(policy, [batch], 400, progress=False)
+    chunk = policy.act(state, batch["observation.object_points"], batch["frame_index"])
+    assert (chunk - action).abs().mean() < 0.1 * (action - state[:, None]).abs().mean()
+
+
 def test_the_experiment_runs_end_to_end_in_its_quick_form(tmp_path):
     import json
     import subprocess
