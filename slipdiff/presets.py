@@ -92,6 +92,8 @@ class Preset:
     def draw(self, generator: torch.Generator, count: int = 1) -> list[dict]:
         """`count` new points: a family with the share of the preset's points it has, each of its values
         uniform in its range."""
+        if count < 1:
+            return []
         names = [p["family"] for p in self.points]
         weights = torch.tensor([names.count(n) for n in self.families], dtype=torch.float64)
         picks = torch.multinomial(weights, count, replacement=True, generator=generator)

@@ -150,7 +150,7 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="tiny step counts: that the pieces fit, not the result")
     p.add_argument("--objects", nargs="+", help="built-in objects (default: mug and hex_nut; --quick: hex_nut)")
     p.add_argument("--seeds", type=int, help="training seeds per set (default 3; --quick 1)")
-    p.add_argument("--steps", type=int, help="gradient steps per policy (default 2000; --quick 20)")
+    p.add_argument("--steps", type=int, help="gradient steps per policy (default 1500; --quick 20)")
     p.add_argument("--held-out", type=int, help="held-out variants per object (default 10; --quick 1)")
     p.add_argument("--eval-mesh", action="append", default=[], help="another held-out real mesh (repeatable)")
     p.add_argument("--eval-category", action="append", default=[], help="its category (one per --eval-mesh)")
@@ -163,7 +163,7 @@ def main(argv=None) -> int:
     quick = args.quick
     objects = args.objects or (["hex_nut"] if quick else ["mug", "hex_nut"])
     seeds = args.seeds or (1 if quick else 3)
-    steps = args.steps or (20 if quick else 2000)
+    steps = args.steps or (20 if quick else 1500)
     held_out = args.held_out or (1 if quick else 10)
     device = pick_device(args.device)
     out = Path(args.out)
