@@ -333,7 +333,9 @@ def demo_from_trajectory(mesh: Mesh, fps: float, object_poses: np.ndarray, joint
     phases = phases_from_heights(object_poses[:, 2, 3])
     if phases is None:
         raise SlipdiffError("the object is never lifted in this trajectory: not a pick-and-place")
-    closed, lifted, lowered = phases.closed, phases.lifted, phases.lowered
+    closed, lifted = phases.closed, phases.lifted
+    lowered = min(phases.lowered + 1, T - 1)  # a recorded demo's placement: the first frame it is down
+    phases = replace(phases, lowered=lowered)
     grasp = np.linalg.inv(object_poses[closed]) @ tcp[closed]
     pads = np.array([[0.0, opening[closed] / 2, 0.0], [0.0, -opening[closed] / 2, 0.0]])
     points = object_points(mesh)

@@ -13,7 +13,7 @@ import pytest
 import roma
 import torch
 
-from slipdiff.sim.criteria import PLACEMENT_ANGLE, Phases, judge, phases_from_heights
+from slipdiff.sim.criteria import PLACEMENT_ANGLE, SETTLED, Phases, judge, phases_from_heights
 from slipdiff.sim.replay import Rollout
 
 PHASES = Phases(closed=100, lifted=140, lowered=240, end=299)
@@ -170,7 +170,8 @@ def _early(frames: int) -> Rollout:
 
 def test_the_phases_read_from_the_object_height_match_the_timeline():
     read = phases_from_heights(ideal().object_poses[:, 2, 3])
-    assert read.closed == PHASES.closed and read.lowered == PHASES.lowered and read.end == PHASES.end
+    assert read.closed == PHASES.closed and read.end == PHASES.end
+    assert read.lowered == PHASES.lowered - 1  # the last frame it is in the air: the hand may open once it is down
     assert PHASES.lifted - 3 <= read.lifted < PHASES.lifted  # at 95 % of the rise: 2 of its 40 frames before the top
     assert phases_from_heights(np.full(50, 0.03)) is None  # never lifted
 
@@ -184,3 +185,13 @@ def test_a_rollout_ahead_of_the_clock_is_judged_on_its_own_phases():
     assert verdict.success, verdict
     r.touching[read.closed + 30] = False  # and every criterion still holds on them
     assert judge(r, read, CONTACTS, GOAL, CENTRE).cause == "no_force_closure"
+
+
+def test_a_hand_that_opens_as_the_part_touches_down_has_held_it():
+    r = _early(15)
+    z = r.object_poses[:, 2, 3]
+    down = int(np.flatnonzero(z > z[-1] + SETTLED)[-1]) + 1  # the first frame the part is on the table
+    r.touching[down:] = False  # the fingers open in that very frame
+    assert judge(r, phases_from_heights(z), CONTACTS, GOAL, CENTRE).success
+    r.touching[down - 1] = False  # but not while it is still in the air
+    assert judge(r, phases_from_heights(z), CONTACTS, GOAL, CENTRE).cause == "no_force_closure"

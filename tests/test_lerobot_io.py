@@ -6,6 +6,7 @@ import torch
 
 from slipdiff.cli import main
 from slipdiff.errors import SlipdiffError
+from slipdiff.sim.criteria import CONTACT_TOLERANCE
 from slipdiff.lerobot_io import check_video_decoding, import_lerobot, load_demo, pose_to_vector, save_demo, vector_to_pose
 
 
@@ -60,7 +61,12 @@ def test_a_dataset_without_slipdiff_metadata_is_read_given_the_mesh(nut_demo, tm
     inferred = load_demo(root, mesh=mesh)
     assert abs(inferred.phases.closed - demo.phases.closed) <= 6
     assert abs(inferred.phases.lowered - demo.phases.lowered) <= 6
-    assert np.abs(inferred.contact_points - demo.contact_points).max() < 0.004
+    # the inferred contacts are where the pads' centres meet the mesh: on the same faces as the
+    # recorded ones (along the closing axis within a millimetre), within the judge's contact tolerance
+    # of them on the faces (the demo's grasp may sit higher on the part than its planned contacts)
+    offset = inferred.contact_points - demo.contact_points
+    axis = (demo.contact_points[1] - demo.contact_points[0]) / np.linalg.norm(demo.contact_points[1] - demo.contact_points[0])
+    assert np.abs(offset @ axis).max() < 0.001 and np.linalg.norm(offset, axis=1).max() < CONTACT_TOLERANCE
     assert abs(inferred.width - demo.width) < 0.001
     assert inferred.figures["inferred"]
     from conftest import scaled

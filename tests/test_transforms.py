@@ -150,6 +150,12 @@ def test_the_experiment_runs_end_to_end_in_its_quick_form(tmp_path):
     assert "fastener_hex_nut" in results["per_mesh"]  # the real nut of ../shared/meshes is a held-out shape
     assert (tmp_path / "table.md").exists() and (tmp_path / "plot.png").exists()
     assert (tmp_path / "policies" / "hex_nut-on_the_fly-0" / "model.pt").exists()
+    # the same policies judged again, without training: the same verdicts
+    proc = subprocess.run([sys.executable, str(script), "--out", str(tmp_path), "--quick", "--evaluate-only"],
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    again = json.loads((tmp_path / "results.json").read_text())
+    assert again["evaluate_only"] and again["per_mesh"] == results["per_mesh"]
 
 
 def test_train_bc_trains_on_a_lerobot_dataset_and_saves_a_checkpoint(tmp_path, nut_demo):

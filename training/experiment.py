@@ -37,7 +37,8 @@ from slipdiff.demo import object_points, plan_pick_and_place, planned_object_pat
 from slipdiff.ik import solve_path
 from slipdiff.lerobot_io import pose_to_vector, save_demo, write_episodes
 from slipdiff.pipeline import Source, generate
-from slipdiff.policy import EpisodeWindows, PointCloudPolicy, pick_device, rollout_policy, save_policy, train
+from slipdiff.policy import (EpisodeWindows, PointCloudPolicy, load_policy, pick_device, rollout_policy, save_policy,
+                             train)
 from slipdiff.realmeshes import real_sources
 from slipdiff.robot import load_panda
 from slipdiff.render import bar_chart
@@ -154,6 +155,8 @@ def main(argv=None) -> int:
     p.add_argument("--held-out", type=int, help="held-out variants per object (default 10; --quick 1)")
     p.add_argument("--eval-mesh", action="append", default=[], help="another held-out real mesh (repeatable)")
     p.add_argument("--eval-category", action="append", default=[], help="its category (one per --eval-mesh)")
+    p.add_argument("--evaluate-only", action="store_true",
+                   help="judge the policies already in DIR/policies again (after a change to the judge), no training")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--device", default="auto")
     args = p.parse_args(argv)
@@ -171,20 +174,24 @@ def main(argv=None) -> int:
     extra = [Source(Path(m).stem, m, c) for m, c in zip(args.eval_mesh, args.eval_category)]
     rows, per_mesh = [], {}
     for name in objects:
-        data = training_data(name, out, 2 if quick else 24, args.workers)
-        aug = data["augmenter"]
+        data = None if args.evaluate_only else training_data(name, out, 2 if quick else 24, args.workers)
+        aug = Augmenter(name) if data is None else data["augmenter"]
         reals = [s for s in real_sources(SHARED, fetched=False) if s.category == aug.category][: 1 if quick else None]
         jobs = evaluation_jobs(aug, held_out, reals + [s for s in extra if s.category == aug.category])
-        print(f"{name}: {data['episodes']} episodes for (b) and (d); {len(jobs)} held-out shapes", flush=True)
+        made = f"{data['episodes']} episodes for (b) and (d)" if data else "the policies trained before"
+        print(f"{name}: {made}; {len(jobs)} held-out shapes", flush=True)
         for kind in SETS:
             for seed in range(seeds):
-                torch.manual_seed(seed)
-                policy = PointCloudPolicy(HORIZON)
+                folder = out / "policies" / f"{name}-{kind}-{seed}"
                 t = time.perf_counter()
-                losses = train(policy, loader(kind, data, seed, args.workers), steps, device=device, progress=not quick)
-                policy.cpu()
-                save_policy(policy, out / "policies" / f"{name}-{kind}-{seed}", {"object": name, "set": kind, "seed": seed,
-                                                                                  "steps": steps}, losses)
+                if args.evaluate_only:
+                    policy, losses = load_policy(folder), json.loads((folder / "losses.json").read_text())
+                else:
+                    torch.manual_seed(seed)
+                    policy = PointCloudPolicy(HORIZON)
+                    losses = train(policy, loader(kind, data, seed, args.workers), steps, device=device, progress=not quick)
+                    policy.cpu()
+                    save_policy(policy, folder, {"object": name, "set": kind, "seed": seed, "steps": steps}, losses)
                 for shape, job, points, start in jobs:
                     _, verdict = rollout_policy(policy, job, points, start)
                     rows.append({"object": name, "set": kind, "seed": seed, "shape": shape, "success": verdict.success,
@@ -194,7 +201,8 @@ def main(argv=None) -> int:
                 print(f"  {kind:<11} seed {seed}: {sum(done)}/{len(done)} held-out shapes, train {time.perf_counter() - t:.0f} s, "
                       f"loss {np.mean(losses[-20:]):.4f}", flush=True)
     results = summarise(rows, per_mesh, seeds)
-    results.update(objects=objects, steps=steps, minutes=round((time.perf_counter() - started) / 60, 1), quick=quick)
+    results.update(objects=objects, steps=steps, minutes=round((time.perf_counter() - started) / 60, 1), quick=quick,
+                   evaluate_only=args.evaluate_only)
     write_json(out / "results.json", results)
     write_json(out / "rollouts.json", rows)
     write_text(out / "table.md", table(results))

@@ -52,15 +52,16 @@ SETTLED = 0.003  # m above where it ends: the object is down at the goal
 def phases_from_heights(z: np.ndarray) -> Phases | None:
     """The phases of a rollout that keeps no timeline of its own (a policy's, a recorded one), read
     from the object's height in each frame: closed in the last frame before it rises RISEN above
-    where it started, lifted when it first reaches 95 % of its highest rise, lowered in the frame
-    after the last one more than SETTLED above where it ends. None when it never rises."""
+    where it started, lifted when it first reaches 95 % of its highest rise, lowered in the last
+    frame it is more than SETTLED above where it ends (the last frame it is surely held: a hand may
+    open as soon as the part is down). None when it never rises."""
     rising = np.flatnonzero(z > z[0] + RISEN)
     if rising.size == 0:
         return None
     closed = max(int(rising[0]) - 1, 0)
     lifted = int(np.flatnonzero(z >= z[0] + 0.95 * (z.max() - z[0]))[0])
     above = np.flatnonzero(z > z[-1] + SETTLED)
-    lowered = min(int(above[-1]) + 1 if above.size else lifted, len(z) - 1)
+    lowered = int(above[-1]) if above.size else lifted
     return Phases(closed=closed, lifted=lifted, lowered=max(lowered, lifted), end=len(z) - 1)
 
 
