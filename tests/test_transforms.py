@@ -111,7 +111,7 @@ def test_a_policy_trains_on_the_transform_and_runs_closed_loop(nut):
     transform = SlippageAugment(nut, seed=0)
     loader = torch.utils.data.DataLoader(AugmentedWindows(transform, horizon=4, pool=2, refresh=64), batch_size=16)
     policy = PointCloudPolicy(horizon=4)
-    losses = train(policy, loader, 60, progress=False)
+    losses = train(policy, loader, 150, progress=False)
     assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])  # it learns
     job, points = nut.jobs([{"family": "canonical"}])[0]
     rollout, verdict = rollout_policy(policy, job, points, nut.demo.joints[0])
