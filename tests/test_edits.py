@@ -311,8 +311,11 @@ def test_bracket_roles_take_whole_plates_and_the_boss_around_the_bore(joint):
     assert len(base) > 1 and all(abs(float(r.fit.normal @ base[0].fit.normal)) > 0.99 for r in base)
     assert len(flange) > 1 and all(abs(float(r.fit.normal @ base[0].fit.normal)) < 0.1 for r in flange)
     bore = max(groups["holes"], key=lambda r: r.fit.radius)
-    (boss,) = groups["bosses"]
-    assert abs(float(boss.fit.axis @ bore.fit.axis)) > 0.99 and boss.fit.radius > bore.fit.radius
+    # the boss around the bore: one cylinder, which a remesh may leave as one region or split in two
+    bosses = groups["bosses"]
+    assert 1 <= len(bosses) <= 2
+    assert all(abs(float(b.fit.axis @ bore.fit.axis)) > 0.99 and b.fit.radius > bore.fit.radius for b in bosses)
+    assert max(b.fit.radius for b in bosses) < 1.01 * min(b.fit.radius for b in bosses)
 
 
 def test_a_stretch_runs_exactly_along_a_face_direction(joint):
