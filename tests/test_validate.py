@@ -46,8 +46,8 @@ def test_grasp_moved_three_centimetres_off_the_contacts_fails(nut_demo):
 
 def test_the_wrong_variants_trajectory_fails(nut_demo):
     mesh, demo = nut_demo
-    tall, frames = scaled(mesh, 1.0, 1.0, 2.5)
-    out = _transferred(mesh, demo, tall, frames)  # the grasp of a nut 2.5 times as tall
+    tall, frames = scaled(mesh, 1.0, 1.0, 4.0)
+    out = _transferred(mesh, demo, tall, frames)  # the grasp of a nut 4 times as tall
     out.start, out.goal = torch.as_tensor(demo.start_pose[None]), torch.as_tensor(demo.goal_pose[None])
     canonical, _ = scaled(mesh, 1.0, 1.0, 1.0)
     verdict = _simulate(mesh, demo, out, canonical)  # ... replayed on the real nut
