@@ -124,7 +124,7 @@ def _filmstrip(out: Path, name: str, records: list) -> str | None:
 
 
 def write_report(out: Path, results: list, seconds: dict, wall: float, config: dict, dataset: Path | None,
-                 backend: dict | None = None) -> dict:
+                 backend: dict) -> dict:
     """Write OUT/report/summary.json and OUT/report/index.html; return the summary.
 
     episodes_per_hour counts this run's validated episodes over its wall time, everything included.
@@ -196,8 +196,7 @@ def _page(summary: dict, pictures: dict, records: dict, config: dict) -> str:
         block.append(_variant_rows(records[name]))
         objects.append("\n".join(block))
     stages = ", ".join(f"{k} {v:.1f} s" for k, v in summary["seconds_by_stage"].items())
-    ran = summary.get("backend") or {"name": "local", "workers": 1}
-    stages += f"; rollouts on the {ran['name']} backend, {ran['workers']} workers"
+    stages += f"; rollouts on the {summary['backend']['name']} backend, {summary['backend']['workers']} workers"
     return f"""<!doctype html><html><head><meta charset=utf-8><title>slipdiff report</title>
 <style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}table{{border-collapse:collapse;margin:8px 0}}
 td,th{{border:1px solid #ccc;padding:3px 8px;font-size:13px}}img{{max-width:100%;display:block;margin:8px 0}}
