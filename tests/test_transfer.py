@@ -1,5 +1,7 @@
 """Trajectory transfer: identity, known deformations, the pre-simulation checks, IK and gradients."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -92,6 +94,13 @@ def test_transfer_is_differentiable_in_the_vertices(nut_demo):
 
 def test_a_grasp_too_low_for_the_table_is_raised_keeping_the_mapped_contacts(nut_demo):
     mesh, demo = nut_demo
+    # The premise, whatever grasp the recording chose: a demo whose fingertips reach 1 mm above the
+    # table, below its contacts (the hand and every TCP pose moved along the approach).
+    opening = min(MAX_OPENING, demo.width + OPENING_MARGIN)
+    clearance = lowest_hand_point(demo.grasp, opening) - object_points(mesh)[:, 2].min()
+    step = np.eye(4)
+    step[2, 3] = (clearance - 0.001) / -demo.grasp[2, 2]
+    demo = dataclasses.replace(demo, grasp=demo.grasp @ step, tcp_poses=demo.tcp_poses @ step)
     vertices, frames = scaled(mesh, 1, 1, 0.6)  # a flat nut: the mapped grasp puts the fingertips into the table
     mapped = transfer(demo, mesh, vertices, frames, adjust=False)
     out = transfer(demo, mesh, vertices, frames)
