@@ -14,6 +14,7 @@ import torch
 from tqdm import tqdm
 
 from .deform import SlippageSolver
+from .devices import resolve_device
 from .edits import Compiled, EditError, EditSet, compile_edits, name_regions, object_frame
 from .mesh import Mesh
 from .presets import preset
@@ -59,12 +60,14 @@ class Augmentation:
 def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str | None = None,
             variants: int | None = None, seed: int = 0, iterations: int = 60, tol: float = 1e-3,
             mode: str = "slippage", regions: list[Region] | None = None, score: bool = True,
-            compile: bool = False, progress: bool = False) -> Augmentation:
+            compile: bool = False, device="cpu", progress: bool = False) -> Augmentation:
     """Make variants of `mesh` from `edit_sets` (default: the category's preset).
 
     variants: how many of the edit sets to make (a seeded sample when fewer than the preset has).
     mode: 'slippage' or 'arap'. Variants whose edit sets share handles and regions are solved together.
     compile: torch.compile the solver's local step (pays off from a few dozen variants).
+    device: where the solver runs ("auto", "cpu", "cuda"; see `slipdiff.devices`); the variants come
+    back on the CPU.
     """
     regions = regions if regions is not None else detect_regions(mesh)
     groups = name_regions(mesh, regions, category or mesh.category)
@@ -77,19 +80,20 @@ def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str
     if variants is not None and variants < len(edit_sets):
         edit_sets = random.Random(seed).sample(list(edit_sets), variants)
     out = solve_edit_sets(mesh, regions, groups, frame, edit_sets, iterations=iterations, tol=tol, mode=mode, score=score,
-                          compile=compile, progress=progress)
+                          compile=compile, device=device, progress=progress)
     return Augmentation(mesh, regions, groups, frame, out)
 
 
 def solve_edit_sets(mesh: Mesh, regions: list[Region], groups: dict, frame, edit_sets: list[EditSet], *,
                     iterations: int = 60, tol: float = 1e-3, mode: str = "slippage", score: bool = True,
                     compile: bool = False, progress: bool = False, solvers: dict | None = None,
-                    dtype: torch.dtype = torch.float64) -> list[Variant]:
+                    dtype: torch.dtype = torch.float64, device="cpu") -> list[Variant]:
     """Compile and solve edit sets; those that share handles and regions are solved together, by one
     factorisation. solvers: a cache {constraint key: SlippageSolver} kept between calls (an
-    `Augmenter` keeps one), so a handle set is factorised once; dtype: the solver's (the vertices
-    come back in float64)."""
+    `Augmenter` keeps one), so a handle set is factorised once; dtype and device: the solver's (the
+    vertices come back in float64, on the CPU)."""
     solvers = {} if solvers is None else solvers
+    device = resolve_device(device)
     compiled = [compile_edits(mesh, regions, groups, frame, es) for es in edit_sets]
     batches: dict[tuple, list[int]] = {}
     for k, c in enumerate(compiled):
@@ -97,12 +101,14 @@ def solve_edit_sets(mesh: Mesh, regions: list[Region], groups: dict, frame, edit
     out: list[Variant | None] = [None] * len(compiled)
     bar = tqdm(total=len(compiled), desc=f"deform {mesh.name}", disable=not progress)
     for key, members in batches.items():
-        if (key, mode, dtype) not in solvers:
-            solvers[key, mode, dtype] = SlippageSolver(mesh.vertices, mesh.faces, compiled[members[0]].constraints,
-                                                       mode=mode, compile=compile, dtype=dtype)
-        result = solvers[key, mode, dtype].solve(torch.stack([compiled[k].targets for k in members]), iterations=iterations, tol=tol)
+        if (key, mode, dtype, device) not in solvers:
+            solvers[key, mode, dtype, device] = SlippageSolver(mesh.vertices, mesh.faces, compiled[members[0]].constraints,
+                                                               mode=mode, compile=compile, dtype=dtype, device=device)
+        result = solvers[key, mode, dtype, device].solve(torch.stack([compiled[k].targets for k in members]),
+                                                         iterations=iterations, tol=tol)
+        vertices, rotations = result.vertices.double().cpu(), result.rotations.double().cpu()  # once per batch
         for b, k in enumerate(members):
-            v = Variant(compiled[k].edit_set, result.vertices[b].double(), result.rotations[b].double(), int(result.iterations[b]),
+            v = Variant(compiled[k].edit_set, vertices[b], rotations[b], int(result.iterations[b]),
                         float(result.residual[b]), bool(result.converged[b]))
             if score:
                 v.figures = quality(mesh, regions, groups, compiled[k], v.vertices)

@@ -22,6 +22,7 @@ import torch
 from .augment import Variant, solve_edit_sets
 from .correspondence import map_points, surface_samples
 from .demo import Demo, cached_demo, object_points
+from .devices import resolve_device
 from .edits import EditSet, name_regions, object_frame
 from .errors import SlipdiffError
 from .lerobot_io import pose_to_vector
@@ -52,12 +53,13 @@ class Augmenter:
     frame; stage2: "slipdiff" or "paper"; compile: torch.compile the solver's local step (a one-off
     compile of seconds per process, then about twice as fast); dtype: the solver's (float32 by default:
     training data, not gradients: on the mug the shapes differ from float64's by at most 3e-4 of the
-    object's size, and the solve takes half the time).
+    object's size, and the solve takes half the time); device: where the solver and the IK run ("auto",
+    "cpu", "cuda"; see `slipdiff.devices`; the episodes come back on the CPU).
     """
 
     def __init__(self, source, category: str | None = None, demo: Demo | None = None, *, ranges: dict | None = None,
                  points: int = POINTS, iterations: int = ITERATIONS, stage2: str = "slipdiff", compile: bool = False,
-                 dtype: torch.dtype = torch.float32, units=None, size=None):
+                 dtype: torch.dtype = torch.float32, units=None, size=None, device="cpu"):
         self.mesh = _load(source, category, units, size)
         if self.mesh.category not in CATEGORIES:
             raise SlipdiffError(f"{self.mesh.name}: unknown category {self.mesh.category!r}; choose one of "
@@ -69,6 +71,7 @@ class Augmenter:
         self.space = category_preset(self.category, set(self.groups)).restricted(ranges or {})
         self.demo = demo if demo is not None else cached_demo(self.mesh)
         self.iterations, self.stage2, self.compile, self.dtype = iterations, stage2, compile, dtype
+        self.device = resolve_device(device)
         self.sample_faces, self.sample_barycentric = surface_samples(self.mesh, points)
         self._solvers: dict = {}
 
@@ -87,7 +90,7 @@ class Augmenter:
         edit_sets = [self.space.edit_set(p) for p in params if p["family"] != CANONICAL]
         solved = iter(solve_edit_sets(self.mesh, self.regions, self.groups, self.frame, edit_sets,
                                       iterations=self.iterations, score=False, compile=self.compile, solvers=self._solvers,
-                                      dtype=self.dtype))
+                                      dtype=self.dtype, device=self.device))
         out = []
         for p in params:
             if p["family"] == CANONICAL:
@@ -105,7 +108,7 @@ class Augmenter:
         R = torch.stack([v.rotations.detach() for v in variants])
         moved = transfer(self.demo, self.mesh, V, R, stage2=self.stage2)
         moved.collision = check_collisions(self.demo, self.mesh, V, moved)
-        solve_joints(self.demo, moved)
+        solve_joints(self.demo, moved, device=self.device)
         metric = [object_points(self.mesh, v) for v in V]
         return variants, moved, metric
 

@@ -32,6 +32,10 @@ REMESH_HELP = ("remesh isotropically to this edge length (unit box, e.g. 0.02), 
                "splits edges longer than 0.05, 'off' leaves the triangles as they are")
 
 
+DEVICE_HELP = ("where the deformation solver and the IK run: auto (default: a CUDA GPU where torch sees one, else the "
+               "CPU), cpu, or cuda (cuda:N); simulation and dataset writing run on the CPUs")
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors (`slipdiff generate: error: ...`), exit code 2."""
 
@@ -101,6 +105,7 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--max-edge", type=float, help="split edges longer than this (unit box) before deforming")
     a.add_argument("--remesh", type=_remesh, default="auto", metavar="EDGE|auto|off", help=REMESH_HELP)
     a.add_argument("--compile", action="store_true", help="torch.compile the solver (a one-off compile; faster from a few dozen variants)")
+    a.add_argument("--device", default="auto", metavar="auto|cpu|cuda", help=DEVICE_HELP)
     a.set_defaults(run=_augment)
 
     d = sub.add_parser("demo", help="record a source pick-and-place demonstration with the scripted expert")
@@ -139,6 +144,7 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--images", choices=["video", "png"], default="video",
                    help="how the dataset stores the cameras: video (default; MP4, H.264) or png (one file per frame)")
     g.add_argument("--seed", type=int, default=0, help="seed for choosing the preset's edit sets")
+    g.add_argument("--device", default="auto", metavar="auto|cpu|cuda", help=DEVICE_HELP)
     g.add_argument("--keep-failures", action="store_true", help="keep failed simulated episodes too, flagged")
     g.set_defaults(run=_generate)
 
@@ -205,9 +211,11 @@ def _inspect(args) -> int:
 
 def _augment(args) -> int:
     from .augment import augment, write_variants
+    from .devices import resolve_device
     from .edits import EditSet, parse_edit
     from .objects import load_object
 
+    resolve_device(args.device)  # a bad --device fails before the mesh is read
     mesh = load_object(args.mesh, max_edge=args.max_edge, remesh=args.remesh)
     category = args.preset or mesh.category
     edit_sets = None
@@ -217,7 +225,7 @@ def _augment(args) -> int:
         print("slipdiff: error: this mesh has no category; pass --preset CATEGORY or --edit SPEC", file=sys.stderr)
         return 2
     aug = augment(mesh, edit_sets, category=category, variants=None if args.edit else args.variants, seed=args.seed,
-                  iterations=args.iterations, compile=args.compile, progress=True)
+                  iterations=args.iterations, compile=args.compile, device=args.device, progress=True)
     refused = [v for v in aug.variants if v.problem]
     if args.edit and refused:
         raise SlipdiffError(refused[0].problem)
@@ -280,7 +288,7 @@ def _generate(args) -> int:
     sources += [Source(Path(p).stem, p, args.category, args.units, args.size, args.remesh) for p in args.mesh or []]
     summary = generate(sources, args.out, variants=args.variants, seed=args.seed, workers=args.workers,
                        keep_failures=args.keep_failures, image_size=args.image_size, images=args.images, stage2=args.stage2,
-                       friction=args.friction, backend=args.backend, address=args.address)
+                       friction=args.friction, backend=args.backend, address=args.address, device=args.device)
     failed = []
     for name, o in summary["objects"].items():
         if "error" in o:

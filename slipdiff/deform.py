@@ -230,8 +230,9 @@ class SlippageSolver:
         # each entry contiguous, so the compiled local step runs vectorised (six times faster than (N, B, 4))
         q = torch.zeros(4, n, B, dtype=self.dtype, device=self.device)
         q[0] = 1.0
-        done_at = torch.full((B,), iterations, dtype=torch.long)
-        residual = torch.zeros(B, dtype=self.dtype)
+        # convergence is tracked on the device: one flag per iteration crosses to the host (the early stop)
+        done_at = torch.full((B,), iterations, dtype=torch.long, device=self.device)
+        residual = torch.zeros(B, dtype=self.dtype, device=self.device)
         turns = None
         spread = self.spread[:, None]
         mixer = _Anderson(ANDERSON_DEPTH) if accelerate else None
@@ -248,15 +249,15 @@ class SlippageSolver:
                 x_new = self._global(b, proj, t, self.factor, self.coupling)
             else:
                 x_new = self._global(b, None, t, self.factor, self.coupling)
-            step, reach = (m.cpu() for m in self._moves(x_new.detach(), x.detach(), self.rest))
+            step, reach = self._moves(x_new.detach(), x.detach(), self.rest)
             x = mixer.next(x, x_new) if mixer is not None else x_new
             newly = (step < tol * reach + 1e-7) & (done_at == iterations)
-            done_at[newly] = it + 1
+            done_at = torch.where(newly, it + 1, done_at)
             residual = step
             if bool((done_at < iterations).all()):
                 break
         R = _quat_to_matrix(q.permute(1, 2, 0))  # the last local step's rotations, as the loop used them
-        return DeformResult(x.transpose(0, 1), R.transpose(0, 1), done_at, residual, done_at < iterations)
+        return DeformResult(x.transpose(0, 1), R.transpose(0, 1), done_at.cpu(), residual.cpu(), (done_at < iterations).cpu())
 
     def _covariance(self, x: torch.Tensor) -> torch.Tensor:
         """M_i = sum_j w_ij (x_i - x_j)(p_i - p_j)^T for x (N, B, 3); entries first: shape (3, 3, N, B)."""
@@ -360,14 +361,11 @@ class _Anderson:
         for k, old in enumerate(self.dG):
             mixed = mixed - gamma[:, k][None, :, None] * old
         self.plain = worse
-        if bool(worse.any()):
-            keep = ~worse
-            self.f = torch.where(keep[None, :, None], f, self.f)
-            self.g = torch.where(keep[None, :, None], g, self.g)
-            self.norm = torch.where(keep, norm, self.norm)
-            return torch.where(worse[None, :, None], self.g, mixed)
-        self.f, self.g, self.norm = f, g, norm
-        return mixed
+        keep = ~worse  # branch-free, so nothing waits on the device
+        self.f = torch.where(keep[None, :, None], f, self.f)
+        self.g = torch.where(keep[None, :, None], g, self.g)
+        self.norm = torch.where(keep, norm, self.norm)
+        return torch.where(worse[None, :, None], self.g, mixed)
 
 
 def _sparse(m: sp.spmatrix, dtype, device) -> torch.Tensor:

@@ -27,9 +27,11 @@ from tqdm import tqdm
 
 from .atomic import write_json, write_npz
 from .augment import augment, write_variants
-from .demo import FPS, METRES_PER_UNIT, cached_demo, object_points, turned_to_rest
-from .errors import SlipdiffError
 from .backends import open_backend
+from .correspondence import points_in_world, surface_samples
+from .demo import FPS, METRES_PER_UNIT, cached_demo, object_points, turned_to_rest
+from .devices import resolve_device
+from .errors import SlipdiffError
 from .lerobot_io import IMAGE_FORMATS, pose_to_vector, write_episodes
 from .objects import builtin_names, load_object
 from .render import regions_picture
@@ -37,7 +39,6 @@ from .report import write_report
 from .sim import convex_parts
 from .sim.replay import actions_from_targets, targets_from_actions
 from .sim.scene import CAMERAS, FRICTION
-from .correspondence import points_in_world, surface_samples
 from .sim.validate import job_arrays, job_from_arrays, run_job, variant_job
 from .transfer import STAGE2, check_collisions, solve_joints, transfer
 
@@ -173,7 +174,7 @@ def _record(k: int, edit_set: str, cause: str | None, grasp: str, figures: dict)
 def generate(sources: list[Source] | None = None, out="out", *, variants: int = 24, seed: int = 0, workers: int = 1,
              keep_failures: bool = False, image_size: int = IMAGE_SIZE, images: str = "video", stage2: str = "slipdiff",
              friction: float = FRICTION, backend: str = "local", address: str | None = None,
-             progress: bool = True) -> dict:
+             device="cpu", progress: bool = True) -> dict:
     """Run the main job; returns the summary also written to ``OUT/report/summary.json``.
 
     stage2: "slipdiff" or the paper's literal "paper" (see `transfer`); friction: the fingers'
@@ -183,7 +184,8 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
     backend: where the rollouts run (`slipdiff.backends`): "local", where workers > 1 runs them in
     spawned processes (a script that calls this needs the usual ``if __name__ == "__main__":``
     guard), or "ray", on a local Ray cluster of `workers` CPUs or the cluster at `address`. Either
-    gives the same episodes; neither is part of the run's configuration.
+    gives the same episodes; neither is part of the run's configuration. device: where the deformation
+    and the IK run ("auto", "cpu", "cuda"; see `slipdiff.devices`), not part of the configuration either.
     """
     if variants < 1:
         raise SlipdiffError(f"--variants must be at least 1, got {variants}")
@@ -197,6 +199,7 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
         raise SlipdiffError(f"unknown --images {images!r}; choose one of {', '.join(IMAGE_FORMATS)}")
     if image_size < 0 or 0 < image_size < 16:
         raise SlipdiffError(f"--image-size must be 0 (no cameras) or at least 16 pixels, got {image_size}")
+    device = resolve_device(device)
     out = Path(out)
     sources = sources or [Source(n) for n in builtin_names()]
     config = Config([asdict(s) for s in sources], variants, seed, keep_failures, image_size, stage2, friction)
@@ -208,20 +211,21 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
     dataset = None
     try:
         for k, source in enumerate(tqdm(sources, desc="objects", disable=not progress)):
-            results.append(_run_object(source, out, config, seconds, pool, progress))
+            results.append(_run_object(source, out, config, seconds, pool, device, progress))
             t = time.perf_counter()
             if k == len(sources) - 1 or t - built >= REBUILD_SECONDS:
                 dataset = _rebuild_dataset(out, config, results, images) or dataset
                 built = time.perf_counter()
                 seconds["write"] += built - t
             summary = write_report(out, results, dict(seconds), time.perf_counter() - started, asdict(config), dataset,
-                                   {"name": pool.name, "workers": pool.workers})
+                                   {"name": pool.name, "workers": pool.workers, "device": str(device)})
     finally:
         pool.shutdown()
     return summary
 
 
-def _run_object(source: Source, out: Path, config: Config, seconds: Counter, pool, progress: bool) -> ObjectResult:
+def _run_object(source: Source, out: Path, config: Config, seconds: Counter, pool, device: torch.device,
+                progress: bool) -> ObjectResult:
     t = time.perf_counter()
     try:
         mesh, note = _load(source)
@@ -239,7 +243,7 @@ def _run_object(source: Source, out: Path, config: Config, seconds: Counter, poo
     work = out / "work" / mesh.name
     t = time.perf_counter()
     try:
-        aug = augment(mesh, category=mesh.category, variants=config.variants, seed=config.seed)
+        aug = augment(mesh, category=mesh.category, variants=config.variants, seed=config.seed, device=device)
     except SlipdiffError as exc:
         result.error = str(exc)
         return result
@@ -255,7 +259,7 @@ def _run_object(source: Source, out: Path, config: Config, seconds: Counter, poo
     moved.collision = check_collisions(demo, mesh, vertices, moved)
     seconds["transfer"] += time.perf_counter() - t
     t = time.perf_counter()
-    solve_joints(demo, moved)
+    solve_joints(demo, moved, device=device)
     seconds["ik"] += time.perf_counter() - t
     canonical, faces = object_points(mesh), mesh.faces.numpy()
     samples = surface_samples(mesh, POINTS)  # the points a policy sees, the same on every variant

@@ -228,14 +228,3 @@ def load_policy(out) -> PointCloudPolicy:
                               frequencies=config["frequencies"])
     policy.load_state_dict(torch.load(Path(out) / "model.pt", weights_only=True))
     return policy
-
-
-def pick_device(name: str = "auto") -> str:
-    """'cuda' where asked for and there, 'cpu' where asked for; auto: CUDA when there is a GPU."""
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda" and not torch.cuda.is_available():
-        raise SlipdiffError("--device cuda: no CUDA GPU is available here; use --device cpu or auto")
-    if name not in ("cpu", "cuda"):
-        raise SlipdiffError(f"--device must be cpu, cuda or auto, not {name!r}")
-    return name

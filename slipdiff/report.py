@@ -196,7 +196,8 @@ def _page(summary: dict, pictures: dict, records: dict, config: dict) -> str:
         block.append(_variant_rows(records[name]))
         objects.append("\n".join(block))
     stages = ", ".join(f"{k} {v:.1f} s" for k, v in summary["seconds_by_stage"].items())
-    stages += f"; rollouts on the {summary['backend']['name']} backend, {summary['backend']['workers']} workers"
+    stages += (f"; deformation and IK on {summary['backend']['device']}, rollouts on the {summary['backend']['name']} "
+               f"backend, {summary['backend']['workers']} workers")
     return f"""<!doctype html><html><head><meta charset=utf-8><title>slipdiff report</title>
 <style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}table{{border-collapse:collapse;margin:8px 0}}
 td,th{{border:1px solid #ccc;padding:3px 8px;font-size:13px}}img{{max-width:100%;display:block;margin:8px 0}}

@@ -27,7 +27,7 @@ Stages 1 and 2 are torch ops, differentiable in the variant's vertices (and so i
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import roma
@@ -37,6 +37,7 @@ import trimesh
 from . import se3
 from .correspondence import face_normals, local_frames, map_points, surface_samples
 from .demo import APPROACH, PHASES, Demo, min_jerk
+from .devices import resolve_device
 from .errors import SlipdiffError
 from .grasp import (MAX_NORMAL_ANGLE, OPENING_MARGIN, antipodal_grasps, clear_of_table, half_turn, hand_boxes, hand_points, lowest_hand_point,
                     hand_collides, pad_misses, points_in_boxes, points_in_fingers)
@@ -285,10 +286,15 @@ def check_collisions(demo: Demo, mesh: Mesh, vertices: torch.Tensor, out: Transf
     return collision | (lowest < 0.0)
 
 
-def solve_joints(demo: Demo, out: Transfer, panda: Panda | None = None) -> PathResult:
-    """Joint paths for the transferred TCP poses, seeded with the source demo's joints."""
-    panda = panda or load_panda()
+def solve_joints(demo: Demo, out: Transfer, panda: Panda | None = None, *, device="cpu") -> PathResult:
+    """Joint paths for the transferred TCP poses, seeded with the source demo's joints.
+
+    The IK runs on `panda`'s device (default: the Panda chain on `device`, see `slipdiff.devices`);
+    the paths come back on the device of the TCP poses."""
+    panda = panda or load_panda(device=resolve_device(device))
     B = out.tcp_poses.shape[0]
-    seeds = torch.as_tensor(demo.targets[0], dtype=panda.dtype)[None].expand(B, -1, -1)
-    out.joints = solve_path(panda, out.tcp_poses.to(panda.dtype), seeds=seeds)
+    seeds = torch.as_tensor(demo.targets[0], dtype=panda.dtype, device=panda.device)[None].expand(B, -1, -1)
+    path = solve_path(panda, out.tcp_poses.to(panda.device, panda.dtype), seeds=seeds)
+    home = out.tcp_poses.device
+    out.joints = PathResult(*(getattr(path, f.name).to(home) for f in fields(PathResult)))
     return out.joints

@@ -4,6 +4,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from slipdiff.cli import main
 
@@ -88,6 +89,10 @@ def test_inspect_remeshes_a_cad_export_unless_told_off(capsys, shared_meshes):
     (["generate", "--stage2", "mine"], "invalid choice: 'mine'"),
     (["generate", "--friction", "0"], "--friction: must be > 0"),
     (["generate", "--mesh", "cup.stl"], "--mesh needs --category"),
+    (["generate", "--device", "tpu"], "unknown device 'tpu'"),
+    (["augment", "mug", "--device", "tpu", "--out", "x"], "unknown device 'tpu'"),
+    pytest.param(["generate", "--objects", "mug", "--device", "cuda"], "--device cuda: torch sees no CUDA GPU",
+                 marks=pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is here")),
 ])
 def test_bad_arguments_get_one_line_and_exit_code_2(capsys, tmp_path, args, message):
     code, out, err = _run(capsys, *args, *([] if "--out" in args else ["--out", str(tmp_path / "run")]))

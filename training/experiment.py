@@ -34,10 +34,11 @@ from slipdiff.atomic import write_json, write_text
 from slipdiff.augmenter import CANONICAL, Augmenter
 from slipdiff.correspondence import points_in_world, surface_samples
 from slipdiff.demo import object_points, plan_pick_and_place, planned_object_path
+from slipdiff.devices import resolve_device
 from slipdiff.ik import solve_path
 from slipdiff.lerobot_io import pose_to_vector, save_demo, write_episodes
 from slipdiff.pipeline import Source, generate
-from slipdiff.policy import (EpisodeWindows, PointCloudPolicy, load_policy, pick_device, rollout_policy, save_policy,
+from slipdiff.policy import (EpisodeWindows, PointCloudPolicy, load_policy, rollout_policy, save_policy,
                              train)
 from slipdiff.realmeshes import real_sources
 from slipdiff.robot import load_panda
@@ -168,7 +169,7 @@ def main(argv=None) -> int:
     seeds = args.seeds or (1 if quick else 3)
     steps = args.steps or (20 if quick else 1500)
     held_out = args.held_out or (1 if quick else 10)
-    device = pick_device(args.device)
+    device = resolve_device(args.device)
     out = Path(args.out)
     started = time.perf_counter()
     extra = [Source(Path(m).stem, m, c) for m, c in zip(args.eval_mesh, args.eval_category)]

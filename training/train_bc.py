@@ -17,8 +17,9 @@ import sys
 
 import torch
 
+from slipdiff.devices import resolve_device
 from slipdiff.errors import SlipdiffError
-from slipdiff.policy import EpisodeWindows, PointCloudPolicy, pick_device, save_policy, train
+from slipdiff.policy import EpisodeWindows, PointCloudPolicy, save_policy, train
 from slipdiff.transforms import AugmentedWindows, SlippageAugment
 
 
@@ -51,7 +52,7 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="auto", help="cpu, cuda or auto")
     args = p.parse_args(argv)
     try:
-        device = pick_device(args.device)
+        device = resolve_device(args.device)
         torch.manual_seed(args.seed)
         policy = PointCloudPolicy(args.horizon)
         losses = train(policy, loader_for(args), args.steps, lr=args.lr, device=device,
