@@ -62,6 +62,19 @@ class _QuietVideoBackend(logging.Filter):
         return "torchcodec" not in str(record.msg)
 
 
+def _quiet_encoder() -> None:
+    """FFmpeg's own log threshold at errors: lerobot's encoder hands logging back to FFmpeg's default
+    callback after each video, which would print x264's statistics (about 25 lines a video) at INFO.
+    PyAV does not expose av_log_set_level, so it is called in the libavutil that PyAV loaded."""
+    import ctypes
+    import glob
+
+    import av
+
+    for lib in glob.glob(str(Path(av.__file__).resolve().parents[1] / "av.libs" / "libavutil*.so*")):
+        ctypes.CDLL(lib).av_log_set_level(av.logging.ERROR)
+
+
 def import_lerobot():
     """The `LeRobotDataset` class, or a one-line error saying how to install lerobot."""
     logging.getLogger().addFilter(_QuietVideoBackend())
@@ -271,6 +284,8 @@ def write_episodes(root, episodes: list[dict], *, fps: float, image_size: int, r
     target = build / "lerobot"
     points = episodes[0]["object_points"].shape[1]
     video = images == "video" and image_size > 0
+    if video:
+        _quiet_encoder()
     # lerobot's streaming encoder drops a frame that finds its queue full: it holds a whole episode
     frames = max(len(ep["state"]) for ep in episodes) + 1
     ds = LeRobotDataset.create(repo_id, fps=int(round(fps)), features=episode_features(image_size, points, images),

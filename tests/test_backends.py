@@ -22,7 +22,7 @@ EXE = str(Path(sys.executable).with_name("slipdiff"))
 def test_ray_and_local_give_the_same_variants_verdicts_and_episodes(tmp_path):
     runs = {b: generate([Source("hex_nut")], tmp_path / b, variants=3, workers=2, image_size=32, backend=b,
                         progress=False) for b in ("local", "ray")}
-    assert runs["ray"]["backend"] == {"name": "ray", "workers": 2} and runs["local"]["backend"]["name"] == "local"
+    assert runs["ray"]["backend"] == {"name": "ray", "workers": 2, "device": "cpu"} and runs["local"]["backend"]["name"] == "local"
     assert runs["ray"]["objects"] == runs["local"]["objects"] and runs["ray"]["episodes"] >= 2
     for k in range(3):
         with np.load(tmp_path / "local" / "work" / "hex_nut" / f"variant_{k:03d}.npz") as a, \

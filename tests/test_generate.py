@@ -46,6 +46,7 @@ def test_a_small_run_writes_a_dataset_that_lerobot_loads_and_a_report(small_run,
     assert proc.returncode == 2 and "hex_nut" in proc.stdout
     errors = [line for line in proc.stderr.splitlines() if line.startswith("slipdiff: ")]
     assert len(errors) == 2 and "crate: " in errors[0] and "nope: " in errors[1] and "Traceback" not in proc.stderr
+    assert "libx264" not in proc.stderr and "mp4 @" not in proc.stderr  # the encoder's statistics stay quiet
     summary = json.loads((run / "report" / "summary.json").read_text())
     nut = summary["objects"]["hex_nut"]
     assert nut["successes"] == 2 and summary["categories"]["fastener"] == 1.0
@@ -57,6 +58,8 @@ def test_a_small_run_writes_a_dataset_that_lerobot_loads_and_a_report(small_run,
     page = (run / "report" / "index.html").read_text()
     assert "Table I" in page and "frames/hex_nut.png" in page and (run / "report" / "frames" / "hex_nut.png").exists()
     assert page.count("<tr class=ok>") == 2 and "arctan(1)" in page and "observation.images.wrist" in page
+    assert summary["backend"]["device"] == ("cuda" if torch.cuda.is_available() else "cpu")  # --device auto
+    assert f"deformation and IK on {summary['backend']['device']}" in page
 
     info = json.loads((run / "dataset" / "meta" / "info.json").read_text())
     assert {"observation.images.front", "observation.images.wrist"} <= set(info["features"])
