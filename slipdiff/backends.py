@@ -2,7 +2,8 @@
 
 A backend maps a function over jobs and yields the results in the jobs' order, so that the one
 writer, the driver, stores each finished episode as it comes (resumable: a killed driver loses no
-finished episode, and a rerun redoes only what is missing).
+finished episode, and a rerun redoes only what is missing); `submit` runs one call as a task (the main
+job prepares the next object that way: deformation, transfer and IK while the rollouts run).
 
 - `local`: the driver itself with one worker, else that many spawned processes.
 - `ray`: one Ray task per job. With no address a local Ray cluster is started for the run, `workers`
@@ -15,8 +16,9 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import pickle
 import socket
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
 
 from .errors import SlipdiffError
 
@@ -36,6 +38,17 @@ class LocalBackend:
 
     def map(self, fn, jobs: list):
         return self._pool.map(fn, jobs) if self._pool is not None else map(fn, jobs)
+
+    def submit(self, fn, *args) -> Future:
+        if self._pool is None:
+            return run_now(fn, *args)
+        # the result comes back as plain pickled bytes: torch sends tensors between processes through
+        # shared memory otherwise, which the worker may reuse before the driver reads them
+        sent = self._pool.submit(_pickled, fn, *args)
+        out = Future()
+        sent.add_done_callback(lambda f: out.set_exception(f.exception()) if f.exception() else
+                               out.set_result(pickle.loads(f.result())))
+        return out
 
     def shutdown(self) -> None:
         if self._pool is not None:
@@ -67,15 +80,31 @@ class RayBackend:
         self.workers = int(ray.cluster_resources().get("CPU", workers))
         self._remote = {}
 
-    def map(self, fn, jobs: list):
+    def _task(self, fn):
         if fn not in self._remote:
             self._remote[fn] = self._ray.remote(max_retries=RAY_TASK_RETRIES)(fn)
-        remote = self._remote[fn]
-        refs = [remote.remote(job) for job in jobs]
+        return self._remote[fn]
+
+    def map(self, fn, jobs: list):
+        refs = [self._task(fn).remote(job) for job in jobs]
         return (self._ray.get(ref) for ref in refs)
+
+    def submit(self, fn, *args) -> Future:
+        return self._task(fn).remote(*args).future()
 
     def shutdown(self) -> None:
         self._ray.shutdown()
+
+
+def _pickled(fn, *args) -> bytes:
+    return pickle.dumps(fn(*args))
+
+
+def run_now(fn, *args) -> Future:
+    """`fn(*args)` run here and now, as a finished future."""
+    done = Future()
+    done.set_result(fn(*args))
+    return done
 
 
 def _reachable(address: str) -> None:

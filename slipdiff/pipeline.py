@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from .atomic import write_json, write_npz
 from .augment import augment, write_variants
-from .backends import open_backend
+from .backends import open_backend, run_now
 from .correspondence import points_in_world, surface_samples
 from .demo import FPS, METRES_PER_UNIT, cached_demo, object_points, turned_to_rest
 from .devices import resolve_device
@@ -210,8 +210,15 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
     started = built = time.perf_counter()
     dataset = None
     try:
+        # each object is prepared on the backend one object ahead of the rollouts (on the device, by
+        # the driver itself, where the device is a GPU)
+        prepare = pool.submit if device.type == "cpu" else run_now
+        ahead = prepare(prepare_object, sources[0], out, config, str(device))
         for k, source in enumerate(tqdm(sources, desc="objects", disable=not progress)):
-            results.append(_run_object(source, out, config, seconds, pool, device, progress))
+            prepared = ahead.result()
+            if k + 1 < len(sources):
+                ahead = prepare(prepare_object, sources[k + 1], out, config, str(device))
+            results.append(_simulate_object(prepared, out / "report", seconds, pool, progress))
             t = time.perf_counter()
             if k == len(sources) - 1 or t - built >= REBUILD_SECONDS:
                 dataset = _rebuild_dataset(out, config, results, images) or dataset
@@ -224,31 +231,46 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
     return summary
 
 
-def _run_object(source: Source, out: Path, config: Config, seconds: Counter, pool, device: torch.device,
-                progress: bool) -> ObjectResult:
+@dataclass
+class Prepared:
+    """One object made ready to simulate (`prepare_object`): its verdicts so far and the rollouts to run."""
+
+    result: ObjectResult
+    seconds: Counter
+    records: dict = field(default_factory=dict)  # variant index b (0: the canonical) -> record
+    todo: list = field(default_factory=list)  # (b, npz path, Job, the variant's points in metres, grasp change)
+    refused: list = field(default_factory=list)  # (npz path, record) of variants the pre-simulation checks failed
+    augmentation: object = None  # the `Augmentation`, for the report's pictures
+    names: list = field(default_factory=list)  # edit-set name of each b
+    edits: list = field(default_factory=list)  # edit set (dict) of each b
+    faces: np.ndarray | None = None
+    samples: tuple | None = None  # the surface points a policy sees, the same on every variant
+    moments: np.ndarray | None = None
+
+
+def prepare_object(source: Source, out: Path, config: Config, device: str = "cpu") -> Prepared:
+    """Load, demo, deform, transfer, check collisions and solve the IK of one object, and make the jobs
+    of the variants not yet simulated: a task of its own on the backend, so the next object is being
+    prepared while this one's rollouts run. It reads finished episodes' records from `out` and writes
+    nothing: the driver is the one writer."""
+    seconds = Counter()
     t = time.perf_counter()
     try:
         mesh, note = _load(source)
     except SlipdiffError as exc:
-        return ObjectResult(source.name, source.category, error=str(exc))
-    result = ObjectResult(mesh.name, mesh.category, note=note)
+        return Prepared(ObjectResult(source.name, source.category, error=str(exc)), seconds)
+    prepared = Prepared(ObjectResult(mesh.name, mesh.category, note=note), seconds)
     try:
         if mesh.category is None:
             raise SlipdiffError("no category: pass --category for a mesh file")
         demo = cached_demo(mesh)
-    except SlipdiffError as exc:
-        result.error = str(exc)
-        return result
-    seconds["demo"] += time.perf_counter() - t
-    work = out / "work" / mesh.name
-    t = time.perf_counter()
-    try:
+        seconds["demo"] += time.perf_counter() - t
+        t = time.perf_counter()
         aug = augment(mesh, category=mesh.category, variants=config.variants, seed=config.seed, device=device)
     except SlipdiffError as exc:
-        result.error = str(exc)
-        return result
-    write_variants(aug, out / "report" / "variants" / mesh.name)
-    regions_picture(mesh, aug.regions, out / "report" / "objects" / f"{mesh.name}.png")
+        prepared.result.error = str(exc)
+        return prepared
+    prepared.augmentation = aug
     seconds["deform"] += time.perf_counter() - t
     vertices = torch.cat([mesh.vertices[None], torch.stack([v.vertices for v in aug.variants])])
     frames = torch.cat([torch.eye(3, dtype=torch.float64).expand(1, mesh.num_vertices, 3, 3),
@@ -261,42 +283,60 @@ def _run_object(source: Source, out: Path, config: Config, seconds: Counter, poo
     t = time.perf_counter()
     solve_joints(demo, moved, device=device)
     seconds["ik"] += time.perf_counter() - t
-    canonical, faces = object_points(mesh), mesh.faces.numpy()
-    samples = surface_samples(mesh, POINTS)  # the points a policy sees, the same on every variant
-    parts = convex_parts(canonical, faces)
+    canonical, prepared.faces = object_points(mesh), mesh.faces.numpy()
+    prepared.samples = surface_samples(mesh, POINTS)
+    parts = convex_parts(canonical, prepared.faces)
     causes = moved.causes()
-    names = ["canonical"] + [v.edit_set.name for v in aug.variants]
-    todo, records = [], {}
+    prepared.names = ["canonical"] + [v.edit_set.name for v in aug.variants]
+    prepared.edits = [{"name": "canonical", "edits": []}] + [v.edit_set.to_dict() for v in aug.variants]
+    work = out / "work" / mesh.name
     for b in range(len(vertices)):
         path = work / ("canonical.npz" if b == 0 else f"variant_{b - 1:03d}.npz")
         if path.exists():
             with np.load(path) as done:
-                records[b] = json.loads(str(done["record"]))
+                prepared.records[b] = json.loads(str(done["record"]))
         elif causes[b] is not None:
-            records[b] = _record(b - 1, names[b], causes[b], moved.grasp_changes[b], {})
-            write_npz(path, record=np.array(json.dumps(records[b])))
+            prepared.records[b] = _record(b - 1, prepared.names[b], causes[b], moved.grasp_changes[b], {})
+            prepared.refused.append((path, prepared.records[b]))
         else:
-            todo.append((b, path, variant_job(demo, canonical, faces, parts, object_points(mesh, vertices[b]), moved, b,
-                                              config.image_size, config.friction)))
+            points = object_points(mesh, vertices[b])
+            job = variant_job(demo, canonical, prepared.faces, parts, points, moved, b, config.image_size, config.friction)
+            prepared.todo.append((b, path, job, points, moved.grasp_changes[b]))
     p = demo.phases
-    moments = np.array([p.closed - 30, p.closed, p.lifted, (p.lifted + p.lowered) // 2, p.end])
+    prepared.moments = np.array([p.closed - 30, p.closed, p.lifted, (p.lifted + p.lowered) // 2, p.end])
+    return prepared
+
+
+def _simulate_object(prepared: Prepared, pictures: Path, seconds: Counter, pool, progress: bool) -> ObjectResult:
+    """Run the prepared object's rollouts on the backend and store each finished episode as it comes."""
+    seconds.update(prepared.seconds)
+    result, records = prepared.result, prepared.records
+    if result.error is not None:
+        return result
     t = time.perf_counter()
-    runs = pool.map(run_job, [j for _, _, j in todo])
-    for (b, path, job), (verdict, rollout) in tqdm(zip(todo, runs), total=len(todo), desc=f"simulate {mesh.name} ({pool.name})",
-                                                   disable=not progress, leave=False):
-        records[b] = _record(b - 1, names[b], verdict.cause, moved.grasp_changes[b], verdict.figures)
+    aug = prepared.augmentation
+    write_variants(aug, pictures / "variants" / result.name)
+    regions_picture(aug.mesh, aug.regions, pictures / "objects" / f"{result.name}.png")
+    for path, record in prepared.refused:
+        write_npz(path, record=np.array(json.dumps(record)))
+    seconds["pictures"] += time.perf_counter() - t
+    t = time.perf_counter()
+    runs = pool.map(run_job, [job for _, _, job, _, _ in prepared.todo])
+    for (b, path, job, points, grasp), (verdict, rollout) in tqdm(zip(prepared.todo, runs), total=len(prepared.todo),
+                                                                 desc=f"simulate {result.name} ({pool.name})",
+                                                                 disable=not progress, leave=False):
+        records[b] = _record(b - 1, prepared.names[b], verdict.cause, grasp, verdict.figures)
         if rollout is None:  # the path collided: not simulated
             write_npz(path, record=np.array(json.dumps(records[b])))
             continue
-        edit = aug.variants[b - 1].edit_set.to_dict() if b else {"name": "canonical", "edits": []}
         images = {f"images_{c}": v for c, v in rollout.images.items()}
         write_npz(path, True, record=np.array(json.dumps(records[b])), state=rollout.qpos,
                   action=actions_from_targets(job.q, job.fingers), object_pose=pose_to_vector(rollout.object_poses),
-                  object_points=points_in_world(object_points(mesh, vertices[b]), faces, samples, rollout.object_poses),
-                  edit_set=np.array(json.dumps(edit)), task=np.array(_task(mesh.name)), moments=moments, **images,
-                  **{f"job_{k}": v for k, v in job_arrays(job).items()})
+                  object_points=points_in_world(points, prepared.faces, prepared.samples, rollout.object_poses),
+                  edit_set=np.array(json.dumps(prepared.edits[b])), task=np.array(_task(result.name)),
+                  moments=prepared.moments, **images, **{f"job_{k}": v for k, v in job_arrays(job).items()})
     seconds["simulate"] += time.perf_counter() - t
-    result.records = [records[b] for b in range(1, len(vertices))]
+    result.records = [records[b] for b in range(1, len(records))]
     return result
 
 
