@@ -22,6 +22,9 @@ from .quality import quality
 from .regions import Region, detect_regions
 
 
+COPY_TOLERANCE = 0.002  # a variant none of whose vertices moved more than this (of the object's size) is a copy
+
+
 @dataclass
 class Variant:
     edit_set: EditSet
@@ -31,6 +34,7 @@ class Variant:
     residual: float
     converged: bool
     figures: dict = field(default_factory=dict)
+    copy: str | None = None  # why the variant is the canonical shape over again (see COPY_TOLERANCE), or None
 
     @property
     def problem(self) -> str | None:
@@ -55,6 +59,7 @@ class Augmentation:
     groups: dict
     frame: object
     variants: list[Variant]
+    copies: list[dict] = field(default_factory=list)  # edit sets that changed nothing: {"edit_set", "reason"}
 
 
 def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str | None = None,
@@ -64,6 +69,9 @@ def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str
     """Make variants of `mesh` from `edit_sets` (default: the category's preset).
 
     variants: how many of the edit sets to make (a seeded sample when fewer than the preset has).
+    An edit set whose result moves no vertex by more than COPY_TOLERANCE of the object's size is no
+    variant: it is listed in `copies` with the edits that found nothing to move, and the next edit set
+    of the sample's order is made instead (while there are edit sets left).
     mode: 'slippage' or 'arap'. Variants whose edit sets share handles and regions are solved together.
     compile: torch.compile the solver's local step (pays off from a few dozen variants).
     device: where the solver runs ("auto", "cpu", "cuda"; see `slipdiff.devices`); the variants come
@@ -77,11 +85,24 @@ def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str
     if variants is not None and variants > len(edit_sets):
         raise EditError(f"asked for {variants} variants, but there are {len(edit_sets)} edit sets; ask for at most "
                         f"{len(edit_sets)} or pass more edit sets")
+    spare: list[EditSet] = []
     if variants is not None and variants < len(edit_sets):
-        edit_sets = random.Random(seed).sample(list(edit_sets), variants)
-    out = solve_edit_sets(mesh, regions, groups, frame, edit_sets, iterations=iterations, tol=tol, mode=mode, score=score,
-                          compile=compile, device=device, progress=progress)
-    return Augmentation(mesh, regions, groups, frame, out)
+        chosen = random.Random(seed).sample(list(edit_sets), variants)
+        spare = random.Random(seed + 1).sample([e for e in edit_sets if e not in chosen], len(edit_sets) - variants)
+        edit_sets = chosen
+    options = dict(iterations=iterations, tol=tol, mode=mode, score=score, compile=compile, device=device, progress=progress)
+    made, copies = [], []
+    while edit_sets:
+        found = 0
+        for v in solve_edit_sets(mesh, regions, groups, frame, edit_sets, **options):
+            if v.copy is None:
+                made.append(v)
+                continue
+            copies.append({"edit_set": v.edit_set.name, "reason": v.copy,
+                           "replaced_by": spare[found].name if found < len(spare) else None})
+            found += 1
+        edit_sets, spare = spare[:found], spare[found:]
+    return Augmentation(mesh, regions, groups, frame, made, copies)
 
 
 def solve_edit_sets(mesh: Mesh, regions: list[Region], groups: dict, frame, edit_sets: list[EditSet], *,
@@ -110,12 +131,25 @@ def solve_edit_sets(mesh: Mesh, regions: list[Region], groups: dict, frame, edit
         for b, k in enumerate(members):
             v = Variant(compiled[k].edit_set, vertices[b], rotations[b], int(result.iterations[b]),
                         float(result.residual[b]), bool(result.converged[b]))
+            v.copy = _copy_reason(mesh, compiled[k], v.vertices)
             if score:
                 v.figures = quality(mesh, regions, groups, compiled[k], v.vertices)
             out[k] = v
             bar.update(1)
     bar.close()
     return out
+
+
+def _copy_reason(mesh: Mesh, compiled: Compiled, vertices: torch.Tensor) -> str | None:
+    """Why a solved shape is the canonical one over again (no vertex moved COPY_TOLERANCE), or None."""
+    largest = float((vertices - mesh.vertices).norm(dim=1).max())
+    if largest >= COPY_TOLERANCE:
+        return None
+    idle = [f"{edit} ({count} vertices) moves them at most {move:.2%} of the object's size"
+            for edit, (count, move) in compiled.moves.items() if move < COPY_TOLERANCE]
+    why = "; ".join(idle) if idle else "its edits undo one another or are held back by preserved features"
+    return (f"edit set {compiled.edit_set.name!r} moves no vertex by more than {largest:.2%} of the object's size "
+            f"(a copy of the canonical shape, not a variant): {why}")
 
 
 def compile_all(aug: Augmentation) -> list[Compiled]:

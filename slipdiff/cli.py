@@ -229,6 +229,11 @@ def _augment(args) -> int:
     refused = [v for v in aug.variants if v.problem]
     if args.edit and refused:
         raise SlipdiffError(refused[0].problem)
+    if args.edit and aug.copies:
+        raise SlipdiffError(f"{aug.copies[0]['reason']}; nothing written")
+    for c in aug.copies:
+        print(f"no variant: {c['reason']}; " + (f"made {c['replaced_by']!r} instead" if c["replaced_by"] else
+                                                "no edit set left to draw"), file=sys.stderr)
     aug.variants = [v for v in aug.variants if not v.problem]
     written = write_variants(aug, args.out)
     figures = [v.figures for v in aug.variants]
@@ -298,7 +303,8 @@ def _generate(args) -> int:
         else:
             causes = ", ".join(f"{k} {v}" for k, v in o["failures"].items())
             print(f"{name:<14} {o['successes']:>3}/{o['variants']:<3} {100 * o['success_rate']:5.1f} % "
-                  f"(strict {100 * o['strict_success_rate']:5.1f} %)  {causes}" + (f"  ({o['note']})" if o.get("note") else ""))
+                  f"(strict {100 * o['strict_success_rate']:5.1f} %)  {causes}" + (f"  ({o['note']})" if o.get("note") else "")
+                  + (f"  ({len(o['copies'])} edit sets changed nothing: see the report)" if o.get("copies") else ""))
     rates = ", ".join(f"{c} {100 * r:.1f} %" for c, r in summary["categories"].items())
     print(f"{summary['episodes']} validated episodes ({summary['episodes_per_hour']:.0f}/hour){'; ' + rates if rates else ''}")
     if summary["dataset"]:

@@ -195,6 +195,9 @@ class Compiled:
     targets: torch.Tensor  # (H, 3) unit frame
     preserved: dict[str, torch.Tensor]  # preserved group name -> vertex ids (for quality figures)
     reference: torch.Tensor  # (N, 3) the shape each preserved vertex keeps up to a rigid motion
+    # per edit (its kind and region): the vertices it edits and the largest move of their targets
+    # (unit frame), to say which edit of a set that changes nothing found nothing to move
+    moves: dict[str, tuple[int, float]] = field(default_factory=dict)
 
 
 def name_regions(mesh: Mesh, regions: list[Region], category: str | None) -> dict[str, list[Region]]:
@@ -250,6 +253,7 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
     bulged: set[int] = set()
     stretches: list[tuple[Stretch, list[Region]]] = []
     done: dict[type, torch.Tensor] = {}
+    moves: dict[str, tuple[int, float]] = {}
     for edit in edit_set.edits:
         group = _group(groups, edit.region, edit)
         ids = torch.unique(torch.cat([r.vertices for r in group]))
@@ -273,6 +277,7 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
             vid = vid[~mapped[vid]]
             targets[vid] = _apply(edit, region, group, groups, frame, targets[vid], p)
             mapped[vid] = True
+        moves[f"{type(edit).__name__.lower()} on {edit.region!r}"] = (len(ids), float((targets[ids] - p[ids]).norm(dim=1).max()))
         if isinstance(edit, Bulge):
             bulged.update(id(r) for r in group)
         if isinstance(edit, Stretch):
@@ -347,7 +352,7 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
         direction = r.fit.axis if isinstance(r.fit, CylinderFit) else r.fit.normal if isinstance(r.fit, PlaneFit) else None
         slip.append(SlipRegion("support" if _supports(r, frame) else r.kind, r.vertices, direction))
     slip += [SlipRegion("rigid", piece) for piece in rigid_pieces if not bool(carried[piece].all())]
-    return Compiled(edit_set, Constraints(handles, slip), targets[handles], preserved, reference)
+    return Compiled(edit_set, Constraints(handles, slip), targets[handles], preserved, reference, moves)
 
 
 def _follow_stretches(group: list[Region], stretches, frame: ObjectFrame, rest: torch.Tensor) -> torch.Tensor | None:

@@ -158,6 +158,7 @@ class ObjectResult:
     records: list = field(default_factory=list)  # per variant: see `_record`
     error: str | None = None
     note: str | None = None
+    copies: list = field(default_factory=list)  # edit sets that changed nothing (`Augmentation.copies`)
 
     @property
     def variants(self) -> int:
@@ -270,7 +271,7 @@ def prepare_object(source: Source, out: Path, config: Config, device: str = "cpu
     except SlipdiffError as exc:
         prepared.result.error = str(exc)
         return prepared
-    prepared.augmentation = aug
+    prepared.augmentation, prepared.result.copies = aug, aug.copies
     seconds["deform"] += time.perf_counter() - t
     vertices = torch.cat([mesh.vertices[None], torch.stack([v.vertices for v in aug.variants])])
     frames = torch.cat([torch.eye(3, dtype=torch.float64).expand(1, mesh.num_vertices, 3, 3),

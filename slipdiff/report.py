@@ -26,7 +26,7 @@ from .transfer import GRASP_CHANGES
 
 MOMENTS = ("approach", "grasp", "lift", "carry", "place")
 PAPER_TABLE_I = {"gear": 91.7, "fastener": 87.5, "bracket": 95.8, "container": 87.5}
-STAGES = ("demo", "deform", "transfer", "ik", "simulate", "write")
+STAGES = ("demo", "deform", "transfer", "ik", "pictures", "simulate", "write")
 
 
 def _rates(records: list[dict]) -> dict:
@@ -45,7 +45,7 @@ def success_table(results: list) -> dict:
     """Per object and per category: variants, successes, the rates, grasp changes, failure causes."""
     objects, by_category = {}, {}
     for r in results:
-        extra = {"note": r.note} if r.note else {}
+        extra = ({"note": r.note} if r.note else {}) | ({"copies": r.copies} if r.copies else {})
         if r.error:
             objects[r.name] = {"category": r.category, "error": r.error} | extra
             continue
@@ -189,6 +189,9 @@ def _page(summary: dict, pictures: dict, records: dict, config: dict) -> str:
                  f"<p>{o['successes']} of {o['variants']} variants validated ({100 * o['success_rate']:.1f} %; strict, "
                  f"on the mapped contacts: {100 * o['strict_success_rate']:.1f} %); failures: {causes}"
                  f"{'; ' + e(o['note']) if o.get('note') else ''}</p>",
+                 *[f"<p class=err>no variant: {e(c['reason'])}; "
+                   f"{'made ' + repr(c['replaced_by']) + ' instead' if c['replaced_by'] else 'no edit set left to draw'}</p>"
+                   for c in o.get("copies", [])],
                  f"<img src='objects/{e(name)}.png' alt='slippable regions of {e(name)}'>",
                  f"<img src='variants/{e(name)}/variants.png' alt='variants of {e(name)}'>"]
         if pictures.get(name):

@@ -419,3 +419,26 @@ def test_a_boss_carried_by_a_stretch_moves_with_its_centre_and_blends_in(anchor)
         variant = augment(mesh, [es], category="bracket", regions=regions).variants[0]
         # x0.8: 0.6 %; x1.3: 1.1 % since torch 2.14 (it was under 1 % with torch 2.13), still fold-free
         assert variant.figures["inverted_faces"] == 0 and variant.figures["slippage_residual"] < 0.012
+
+
+def test_an_edit_set_that_changes_nothing_is_no_variant_and_the_next_set_is_made():
+    import random
+
+    mesh, regions, _, _ = edit_context("hex_nut")
+    noop = EditSet("bore as it is", (Radial("bore", 1.0), Preserve("flats", "fixed")))
+    sets = [noop, EditSet("bore x1.1", (Radial("bore", 1.1), Preserve("flats", "fixed"))),
+            EditSet("bore x0.9", (Radial("bore", 0.9), Preserve("flats", "fixed")))]
+    seed = next(s for s in range(50) if noop in random.Random(s).sample(sets, 2))
+    aug = augment(mesh, sets, variants=2, seed=seed, regions=regions, score=False)
+    assert sorted(v.edit_set.name for v in aug.variants) == ["bore x0.9", "bore x1.1"]  # the spare one drawn instead
+    (copy,) = aug.copies
+    assert copy["edit_set"] == "bore as it is" and copy["replaced_by"] in ("bore x0.9", "bore x1.1")
+    assert "a copy of the canonical shape" in copy["reason"] and "radial on 'bore'" in copy["reason"]
+    every = augment(mesh, sets, regions=regions, score=False)  # nothing left to draw: two variants, one copy
+    assert len(every.variants) == 2 and [c["replaced_by"] for c in every.copies] == [None]
+
+
+def test_cli_refuses_an_edit_that_changes_nothing(tmp_path, capsys):
+    code = main(["augment", "hex_nut", "--edit", "radial:bore:1.0", "--out", str(tmp_path / "v")])
+    err = capsys.readouterr().err
+    assert code == 2 and "moves no vertex" in err and "nothing written" in err and not (tmp_path / "v").exists()
