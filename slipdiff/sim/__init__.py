@@ -7,6 +7,11 @@ says otherwise; it must be chosen before mujoco is imported.
 import os
 import sys
 
+# Mesa's EGL renderer loads an LLVM of its own; loading triton's (torch.compile's, which roma imports)
+# into a process that has rendered crashes it (SIGSEGV: a worker that ran rollouts and then prepares an
+# object). Imported first, both live together.
+import torch._dynamo  # noqa: F401
+
 if sys.platform.startswith("linux"):
     os.environ.setdefault("MUJOCO_GL", "egl")
 
