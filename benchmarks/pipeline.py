@@ -63,7 +63,7 @@ def main():
         on_ray = generate(sources, root / "ray", variants=args.variants, workers=args.workers, backend="ray", progress=False)
         backends["ray"] = round(on_ray["episodes"] / (time.perf_counter() - t) * 3600, 1)
         print("backends", json.dumps(backends))
-    # the main run rebuilds its dataset every REBUILD_SECONDS; these write it once each
+    # the main run writes its dataset beside the rollouts; these reruns simulate nothing and write it once each
     rebuilt = {kind: generate(sources, root / "run", variants=args.variants, workers=args.workers, images=kind,
                               progress=False) for kind in ("png", "video")}
     images = {kind: {"write_seconds": round(s["seconds_by_stage"]["write"], 1),

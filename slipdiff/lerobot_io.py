@@ -262,66 +262,98 @@ def episode_features(image_size: int, points: int, images: str = "video") -> dic
     }
 
 
-def write_episodes(root, episodes: list[dict], *, fps: float, image_size: int, repo_id: str, images: str = "video",
-                   extra_meta: dict | None = None) -> Path:
-    """Build a LeRobot dataset of `episodes` in a new folder next to `root` and point `root` at it.
+class EpisodeWriter:
+    """A LeRobot dataset built episode by episode in a new folder next to `root`; `finish` points
+    `root` at it.
 
     root is a symbolic link swapped atomically (os.replace), so whoever opens it sees the previous
-    complete dataset or the new complete one, never a half-written one. Each episode is a dict with
-    state (T, 9), action (T, 9), object_pose (T, 7), object_points (T, P, 3), images {camera: (T, H, W,
-    3) uint8}, edit_set
-    (JSON text), success (bool), task (text), and object, variant, cause, grasp and figures for
+    complete dataset or the new complete one, never a half-written one (a writer that never finishes
+    leaves `root` as it was). Each episode is a dict with state (T, 9), action (T, 9), object_pose
+    (T, 7), object_points (T, P, 3), images {camera: (T, H, W, 3) uint8}, edit_set (JSON text),
+    success (bool), task (text), and object, variant, cause, grasp and figures for
     `meta/slipdiff_episodes.json`. `meta/slipdiff.json` says the format and its conventions. The
     cameras are stored as `images` says (IMAGE_FORMATS): videos are encoded while the frames come in.
     """
-    if images not in IMAGE_FORMATS:
-        raise SlipdiffError(f"unknown --images {images!r}; choose one of {', '.join(IMAGE_FORMATS)}")
-    LeRobotDataset = import_lerobot()
-    root = Path(root)
-    if root.exists() and not root.is_symlink():
-        raise SlipdiffError(f"{root} is not a dataset written by slipdiff; move it away")
-    build = new_folder(root.parent, f".{root.name}-")
-    target = build / "lerobot"
-    points = episodes[0]["object_points"].shape[1]
-    video = images == "video" and image_size > 0
-    if video:
-        _quiet_encoder()
-    # lerobot's streaming encoder drops a frame that finds its queue full: it holds a whole episode
-    frames = max(len(ep["state"]) for ep in episodes) + 1
-    ds = LeRobotDataset.create(repo_id, fps=int(round(fps)), features=episode_features(image_size, points, images),
-                               root=target, robot_type=ROBOT_TYPE, use_videos=video, vcodec=VIDEO_CODEC,
-                               streaming_encoding=video, encoder_queue_maxsize=frames)
-    index = []
-    for k, ep in enumerate(episodes):
+
+    def __init__(self, root, *, fps: float, image_size: int, repo_id: str, images: str = "video",
+                 extra_meta: dict | None = None):
+        if images not in IMAGE_FORMATS:
+            raise SlipdiffError(f"unknown --images {images!r}; choose one of {', '.join(IMAGE_FORMATS)}")
+        self.root = Path(root)
+        if self.root.exists() and not self.root.is_symlink():
+            raise SlipdiffError(f"{self.root} is not a dataset written by slipdiff; move it away")
+        self.fps, self.image_size, self.repo_id, self.images = fps, image_size, repo_id, images
+        self.extra_meta = extra_meta or {}
+        current = self.root.resolve().parent if self.root.is_symlink() else None
+        for stale in self.root.parent.glob(f".{self.root.name}-*"):  # builds of writers that never finished
+            if stale.is_dir() and stale.resolve() != current:
+                shutil.rmtree(stale, ignore_errors=True)
+        self.index: list[dict] = []
+        self._ds = self._target = None
+
+    def _create(self, points: int):
+        LeRobotDataset = import_lerobot()
+        video = self.images == "video" and self.image_size > 0
+        if video:
+            _quiet_encoder()
+        self._target = new_folder(self.root.parent, f".{self.root.name}-") / "lerobot"
+        # lerobot's streaming encoder drops a frame that finds its queue full: 0 is a queue without a
+        # bound (it holds what the encoder has not taken yet)
+        self._ds = LeRobotDataset.create(self.repo_id, fps=int(round(self.fps)),
+                                         features=episode_features(self.image_size, points, self.images),
+                                         root=self._target, robot_type=ROBOT_TYPE, use_videos=video, vcodec=VIDEO_CODEC,
+                                         streaming_encoding=video, encoder_queue_maxsize=0)
+
+    def add(self, ep: dict) -> None:
+        """Append one episode (see the class notes)."""
+        if self._ds is None:
+            self._create(ep["object_points"].shape[1])
+        ds = self._ds
         for t in range(len(ep["state"])):
             ds.add_frame({"observation.state": ep["state"][t].astype(np.float32),
                           "action": ep["action"][t].astype(np.float32),
                           "observation.object_pose": ep["object_pose"][t].astype(np.float32),
                           POINTS_KEY: ep["object_points"][t],
-                          **{CAMERA_KEYS[c]: images[t] for c, images in ep["images"].items() if image_size},
+                          **{CAMERA_KEYS[c]: images[t] for c, images in ep["images"].items() if self.image_size},
                           "variant.edit_set": ep["edit_set"],
                           "episode.success": np.array([bool(ep["success"])]), "task": ep["task"]})
-        index.append({"episode_index": k, "object": ep["object"], "variant": int(ep["variant"]),
-                      "success": bool(ep["success"]), "cause": ep.get("cause"), "grasp": ep.get("grasp"),
-                      "figures": ep.get("figures", {}), "edit_set": json.loads(ep["edit_set"])})
+        self.index.append({"episode_index": len(self.index), "object": ep["object"], "variant": int(ep["variant"]),
+                           "success": bool(ep["success"]), "cause": ep.get("cause"), "grasp": ep.get("grasp"),
+                           "figures": ep.get("figures", {}), "edit_set": json.loads(ep["edit_set"])})
         with warnings.catch_warnings():  # lerobot's statistics convert the bool flag to uint8 and say so
             warnings.simplefilter("ignore", RuntimeWarning)
             ds.save_episode()
-    ds.finalize()
-    (target / "meta" / "slipdiff_episodes.json").write_text(json.dumps(index, indent=1))
-    meta = {"kind": "augmented", "format": FORMAT, "action": ACTION_CONVENTION, "fps": fps,
-            "cameras": list(CAMERA_KEYS.values()) if image_size else [], "images": images if image_size else None,
-            **(extra_meta or {})}
-    (target / META_FILE).write_text(json.dumps(meta, indent=1))
-    link = root.parent / f".{root.name}.link"
-    if link.is_symlink() or link.exists():
-        link.unlink()
-    os.symlink(target.relative_to(root.parent), link)
-    previous = root.resolve() if root.is_symlink() else None
-    os.replace(link, root)
-    if previous is not None and previous != target.resolve():
-        shutil.rmtree(previous.parent, ignore_errors=True)
-    return root
+
+    def finish(self) -> Path | None:
+        """Close the dataset and swap it in at `root`; None (and `root` as it was) without episodes."""
+        if self._ds is None:
+            return None
+        self._ds.finalize()
+        target = self._target
+        (target / "meta" / "slipdiff_episodes.json").write_text(json.dumps(self.index, indent=1))
+        meta = {"kind": "augmented", "format": FORMAT, "action": ACTION_CONVENTION, "fps": self.fps,
+                "cameras": list(CAMERA_KEYS.values()) if self.image_size else [],
+                "images": self.images if self.image_size else None, **self.extra_meta}
+        (target / META_FILE).write_text(json.dumps(meta, indent=1))
+        root = self.root
+        link = root.parent / f".{root.name}.link"
+        if link.is_symlink() or link.exists():
+            link.unlink()
+        os.symlink(target.relative_to(root.parent), link)
+        previous = root.resolve() if root.is_symlink() else None
+        os.replace(link, root)
+        if previous is not None and previous != target.resolve():
+            shutil.rmtree(previous.parent, ignore_errors=True)
+        return root
+
+
+def write_episodes(root, episodes: list[dict], **options) -> Path | None:
+    """A LeRobot dataset of `episodes` at `root`, swapped in atomically (`EpisodeWriter`, whose
+    keyword options it takes: fps, image_size, repo_id, images, extra_meta)."""
+    writer = EpisodeWriter(root, **options)
+    for ep in episodes:
+        writer.add(ep)
+    return writer.finish()
 
 
 def push(out, repo_id: str, *, private: bool = False) -> str:

@@ -4,11 +4,11 @@ For each object (built-ins by name, or a user's mesh with its category): its sou
 scripted expert records it first), the category preset's variants, the demo transferred to every
 variant and solved for joints, every variant replayed in MuJoCo with the camera on and judged. Each
 finished episode is written at once to ``OUT/work/OBJECT/variant_NNN.npz`` (atomically); after every
-object the report is rewritten, and the dataset ``OUT/dataset`` is rebuilt from the finished episodes
-and swapped in atomically at the end and whenever REBUILD_SECONDS have passed since the last build
-(writing images is the slowest stage, so it is not redone after every object). So a killed run
-leaves a dataset that loads (the last one built), and the same command resumes where it stopped,
-without duplicating or losing episodes. An ``OUT`` made with another configuration is refused.
+object the report is rewritten, and the dataset ``OUT/dataset`` is written in a thread while the
+rollouts run (`DatasetStream`) and swapped in atomically at the end and whenever REBUILD_SECONDS
+have passed since the last swap. So a killed run leaves a dataset that loads (the last one swapped
+in), and the same command resumes where it stopped, without duplicating or losing episodes. An
+``OUT`` made with another configuration is refused.
 """
 
 from __future__ import annotations
@@ -16,6 +16,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import queue
+import threading
 import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field
@@ -32,7 +34,7 @@ from .correspondence import points_in_world, surface_samples
 from .demo import FPS, METRES_PER_UNIT, cached_demo, object_points, turned_to_rest
 from .devices import resolve_device
 from .errors import SlipdiffError
-from .lerobot_io import IMAGE_FORMATS, pose_to_vector, write_episodes
+from .lerobot_io import IMAGE_FORMATS, EpisodeWriter, pose_to_vector
 from .objects import builtin_names, load_object
 from .render import regions_picture
 from .report import write_report
@@ -208,8 +210,8 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
     seconds = Counter()
     results = []
     pool = open_backend(backend, workers, address)
-    started = built = time.perf_counter()
-    dataset = None
+    started = time.perf_counter()
+    stream = DatasetStream(out, config, images)
     try:
         # each object is prepared on the backend one object ahead of the rollouts (on the device, by
         # the driver itself, where the device is a GPU)
@@ -220,13 +222,15 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
             if k + 1 < len(sources):
                 ahead = prepare(prepare_object, sources[k + 1], out, config, str(device))
             results.append(_simulate_object(prepared, out / "report", seconds, pool, progress))
-            t = time.perf_counter()
-            if k == len(sources) - 1 or t - built >= REBUILD_SECONDS:
-                dataset = _rebuild_dataset(out, config, results, images) or dataset
-                built = time.perf_counter()
-                seconds["write"] += built - t
-            summary = write_report(out, results, dict(seconds), time.perf_counter() - started, asdict(config), dataset,
-                                   {"name": pool.name, "workers": pool.workers, "device": str(device)})
+            last = k == len(sources) - 1
+            stream.add(results[-1], last)
+            if last:
+                t = time.perf_counter()
+                stream.finish()
+                seconds["write_wait"] += time.perf_counter() - t
+            seconds["write"] = stream.seconds
+            summary = write_report(out, results, dict(seconds), time.perf_counter() - started, asdict(config),
+                                   stream.dataset, {"name": pool.name, "workers": pool.workers, "device": str(device)})
     finally:
         pool.shutdown()
     return summary
@@ -345,26 +349,79 @@ def _task(name: str) -> str:
     return f"pick up the {name.replace('_', ' ')} and place it at the goal"
 
 
-def _rebuild_dataset(out: Path, config: Config, results: list[ObjectResult], images: str) -> Path | None:
-    episodes = []
-    for result in results:
-        for k in range(result.variants):
-            path = out / "work" / result.name / f"variant_{k:03d}.npz"
-            if not path.exists():
+def _finished_episodes(out: Path, config: Config, result: ObjectResult):
+    """The episodes of `result` that go into the dataset (validated, or all simulated ones with
+    keep_failures), read back from their npz files, in variant order."""
+    for k in range(result.variants):
+        path = out / "work" / result.name / f"variant_{k:03d}.npz"
+        if not path.exists():
+            continue
+        with np.load(path) as e:
+            record = json.loads(str(e["record"]))
+            if "state" not in e.files or not (record["success"] or config.keep_failures):
                 continue
-            with np.load(path) as e:
-                record = json.loads(str(e["record"]))
-                if "state" not in e.files or not (record["success"] or config.keep_failures):
-                    continue
-                episodes.append({"state": e["state"], "action": e["action"], "object_pose": e["object_pose"],
-                                 "object_points": e["object_points"],
-                                 "images": {c: e[f"images_{c}"] for c in CAMERAS if f"images_{c}" in e.files},
-                                 "edit_set": str(e["edit_set"]), "task": str(e["task"]), "object": result.name,
-                                 **{k: record[k] for k in ("variant", "success", "cause", "grasp", "figures")}})
-    if not episodes:
-        return None
-    return write_episodes(out / "dataset", episodes, fps=FPS, image_size=config.image_size, images=images,
-                          repo_id="slipdiff/augmented", extra_meta={"stage2": config.stage2, "friction": config.friction})
+            yield {"state": e["state"], "action": e["action"], "object_pose": e["object_pose"],
+                   "object_points": e["object_points"],
+                   "images": {c: e[f"images_{c}"] for c in CAMERAS if f"images_{c}" in e.files},
+                   "edit_set": str(e["edit_set"]), "task": str(e["task"]), "object": result.name,
+                   **{k: record[k] for k in ("variant", "success", "cause", "grasp", "figures")}}
+
+
+class DatasetStream:
+    """OUT/dataset written in a thread while the rollouts run: each object's episodes are added as the
+    object is done, and the dataset is swapped in at the end and, on a long run, whenever
+    REBUILD_SECONDS have passed (then the next build starts over with every episode so far), so a
+    killed run leaves the last complete dataset."""
+
+    def __init__(self, out: Path, config: Config, images: str):
+        self.out, self.config, self.images = out, config, images
+        self.dataset: Path | None = None  # the last dataset swapped in
+        self.seconds = 0.0  # spent writing, in the thread
+        self._done: list[ObjectResult] = []
+        self._queue: queue.Queue = queue.Queue()
+        self._error: BaseException | None = None
+        self._writer = self._new_writer()
+        self._thread = threading.Thread(target=self._run, name="dataset writer", daemon=True)
+        self._thread.start()
+
+    def _new_writer(self) -> EpisodeWriter:
+        return EpisodeWriter(self.out / "dataset", fps=FPS, image_size=self.config.image_size, images=self.images,
+                             repo_id="slipdiff/augmented",
+                             extra_meta={"stage2": self.config.stage2, "friction": self.config.friction})
+
+    def add(self, result: ObjectResult, last: bool) -> None:
+        """Queue a finished object's episodes; after the last one the dataset is swapped in."""
+        self._queue.put((result, last))
+
+    def _run(self) -> None:
+        swapped = time.perf_counter()
+        try:
+            while True:
+                result, last = self._queue.get()
+                t = time.perf_counter()
+                self._done.append(result)
+                for episode in _finished_episodes(self.out, self.config, result):
+                    self._writer.add(episode)
+                if last or time.perf_counter() - swapped >= REBUILD_SECONDS:
+                    self.dataset = self._writer.finish() or self.dataset
+                    swapped = time.perf_counter()
+                    if last:
+                        self.seconds += time.perf_counter() - t
+                        return
+                    self._writer = self._new_writer()
+                    for done in self._done:
+                        for episode in _finished_episodes(self.out, self.config, done):
+                            self._writer.add(episode)
+                self.seconds += time.perf_counter() - t
+        except BaseException as exc:  # raised in the driver by `finish`
+            self._error = exc
+
+    def finish(self) -> Path | None:
+        """Wait for the writer; the dataset's path (None when no episode validated)."""
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self.dataset
 
 
 def replay_episode(out, episode: int = 0) -> dict:

@@ -26,7 +26,9 @@ from .transfer import GRASP_CHANGES
 
 MOMENTS = ("approach", "grasp", "lift", "carry", "place")
 PAPER_TABLE_I = {"gear": 91.7, "fastener": 87.5, "bracket": 95.8, "container": 87.5}
-STAGES = ("demo", "deform", "transfer", "ik", "pictures", "simulate", "write")
+# seconds per stage; preparing an object (demo to IK) runs beside the rollouts and the dataset writer
+# in a thread beside both: write_wait is what is left of the writing after the last rollout
+STAGES = ("demo", "deform", "transfer", "ik", "pictures", "simulate", "write", "write_wait")
 
 
 def _rates(records: list[dict]) -> dict:

@@ -153,19 +153,19 @@ def test_kill_minus_nine_leaves_a_loadable_dataset_and_the_rerun_completes(tmp_p
     env = {**os.environ, "SLIPDIFF_REBUILD_SECONDS": "0"}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 240
-    while not (run / "work" / "hex_screw").exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.2)
+    while not (run / "dataset").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.1)  # the first object's dataset swapped in: the second object is on its way
     os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    assert proc.wait() == -signal.SIGKILL, "killed while running"
     LeRobotDataset = import_lerobot()
-    assert (run / "dataset").exists(), "the first object's dataset was built before the kill"
     first = LeRobotDataset("slipdiff/augmented", root=run / "dataset")
-    assert first.num_episodes == 2
+    assert first.num_episodes == 2 and {e["object"] for e in _episodes(run)} == {"hex_nut"}
     assert subprocess.run(cmd, env=env, capture_output=True).returncode == 0
     episodes = _episodes(run)
     keys = [(e["object"], e["variant"]) for e in episodes]
     assert len(keys) == len(set(keys)) == 4
     assert LeRobotDataset("slipdiff/augmented", root=run / "dataset").num_episodes == 4
+    assert len(list(run.glob(".dataset-*"))) == 1  # the killed run's unfinished build was cleared away
 
 
 @pytest.mark.parametrize("extent,category,unit", [(95.0, "container", "mm"), (9.5, "container", "cm"),
