@@ -82,10 +82,28 @@ def import_lerobot():
         import datasets
 
         datasets.disable_progress_bars()
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+        from lerobot.datasets import lerobot_dataset
     except (ImportError, RuntimeError) as exc:
         raise SlipdiffError(f"LeRobot datasets need the 'lerobot' package ({exc}); run `make setup`") from None
-    return LeRobotDataset
+    embed = getattr(lerobot_dataset, "embed_images", None)
+    if embed is not None and not getattr(embed, "skips_tables_without_images", False):
+        lerobot_dataset.embed_images = _embed_where_needed(embed)
+    return lerobot_dataset.LeRobotDataset
+
+
+def _embed_where_needed(embed):
+    """lerobot's `embed_images`, skipped for an episode table that has no image (or other embedded)
+    feature: lerobot 0.4.4 runs it row by row on every episode, where it returns the table unchanged
+    (1.2 s of the 2.7 s it takes to save a 300-frame episode whose cameras are videos)."""
+    from datasets.features.features import require_storage_embed
+
+    def embed_images(dataset):
+        if not any(require_storage_embed(feature) for feature in dataset.features.values()):
+            return dataset
+        return embed(dataset)
+
+    embed_images.skips_tables_without_images, embed_images.original = True, embed
+    return embed_images
 
 
 def open_dataset(root, repo_id: str = "slipdiff/dataset"):

@@ -1,5 +1,7 @@
 """Source demos as LeRobot datasets: written by lerobot, loaded by LeRobotDataset unchanged, read back."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -82,3 +84,38 @@ def test_a_video_that_cannot_be_decoded_is_a_one_line_error(tmp_path):
     with pytest.raises(SlipdiffError, match="cannot decode episode_000000.mp4 .*--images png") as info:
         check_video_decoding(broken)
     assert "\n" not in str(info.value)
+
+
+def _synthetic_episodes(count=2, frames=12, size=16, points=8):
+    g = np.random.default_rng(0)
+    return [{"state": g.normal(size=(frames, 9)), "action": g.normal(size=(frames, 9)),
+             "object_pose": g.normal(size=(frames, 7)), "object_points": g.normal(size=(frames, points, 3)).astype(np.float32),
+             "images": {c: g.integers(0, 255, (frames, size, size, 3), dtype=np.uint8) for c in ("front", "wrist")},
+             "edit_set": json.dumps({"name": f"e{k}", "edits": []}), "success": True, "task": "pick it", "object": "o",
+             "variant": k, "figures": {}} for k in range(count)]
+
+
+@pytest.mark.parametrize("images", ["video", "png"])
+def test_skipping_lerobots_empty_embedding_pass_writes_the_same_data(tmp_path, images):
+    import pyarrow.parquet as pq
+    from lerobot.datasets import lerobot_dataset
+
+    from slipdiff.lerobot_io import write_episodes
+
+    episodes = _synthetic_episodes()
+    options = dict(fps=20, image_size=16, repo_id="t/t", images=images)
+    import_lerobot()
+    patched = lerobot_dataset.embed_images
+    assert patched.skips_tables_without_images
+    write_episodes(tmp_path / "patched", episodes, **options)
+    lerobot_dataset.embed_images = patched.original  # lerobot's own
+    try:
+        write_episodes(tmp_path / "lerobot", episodes, **options)
+    finally:
+        lerobot_dataset.embed_images = patched
+
+    def table(root):
+        (path,) = sorted((root / "data").rglob("*.parquet"))
+        return pq.read_table(path).to_pydict()
+
+    assert table(tmp_path / "patched") == table(tmp_path / "lerobot")
