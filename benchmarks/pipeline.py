@@ -87,7 +87,8 @@ def main():
         "wall_seconds": round(wall, 1), "categories": _rates(summary, "categories"),
         "strict": _rates(summary, "categories_strict"), "paper_stage2": _rates(paper, "categories"),
         "friction_sweep": sweep, "grasps": {c: t["grasps"] for c, t in summary["category_table"].items()},
-        "paper_table_i": PAPER_TABLE_I, "seconds_by_stage": summary["seconds_by_stage"], "images": images,
+        "paper_table_i": PAPER_TABLE_I, "seconds_by_stage": summary["seconds_by_stage"],
+        "seconds_by_stage_without_cameras": paper["seconds_by_stage"], "images": images,
         "objects_failed": [n for n, o in summary["objects"].items() if "error" in o],
         "workers": args.workers, "variants": args.variants, "out": str(root)}))
 
