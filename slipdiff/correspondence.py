@@ -57,5 +57,6 @@ def points_in_world(vertices: np.ndarray, faces: np.ndarray, samples: tuple[torc
                     poses: np.ndarray) -> np.ndarray:
     """(T, P, 3) float32: the surface samples of a mesh with `vertices` (N, 3) (object frame) placed by
     the object poses (T, 4, 4), frame by frame (what a policy sees of the object)."""
-    local = map_points(torch.as_tensor(vertices)[None], torch.as_tensor(faces), *samples)[0].numpy()
+    # copies: arrays from Ray's object store are read-only
+    local = map_points(torch.tensor(vertices)[None], torch.tensor(faces), *samples)[0].numpy()
     return (np.einsum("tij,pj->tpi", poses[:, :3, :3], local) + poses[:, None, :3, 3]).astype(np.float32)

@@ -277,7 +277,7 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
             vid = vid[~mapped[vid]]
             targets[vid] = _apply(edit, region, group, groups, frame, targets[vid], p)
             mapped[vid] = True
-        moves[f"{type(edit).__name__.lower()} on {edit.region!r}"] = (len(ids), float((targets[ids] - p[ids]).norm(dim=1).max()))
+        moves[f"{type(edit).__name__.lower()} on {edit.region!r}"] = (len(ids), float((targets[ids] - p[ids]).detach().norm(dim=1).max()))
         if isinstance(edit, Bulge):
             bulged.update(id(r) for r in group)
         if isinstance(edit, Stretch):
