@@ -90,7 +90,9 @@ def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str
         chosen = random.Random(seed).sample(list(edit_sets), variants)
         spare = random.Random(seed + 1).sample([e for e in edit_sets if e not in chosen], len(edit_sets) - variants)
         edit_sets = chosen
-    options = dict(iterations=iterations, tol=tol, mode=mode, score=score, compile=compile, device=device, progress=progress)
+    # one solver cache for the first sets and the ones drawn in place of copies
+    options = dict(iterations=iterations, tol=tol, mode=mode, score=score, compile=compile, device=device, progress=progress,
+                   solvers={})
     made, copies = [], []
     while edit_sets:
         found = 0

@@ -394,27 +394,27 @@ class DatasetStream:
         self._queue.put((result, last))
 
     def _run(self) -> None:
-        swapped = time.perf_counter()
+        swapped, last = time.perf_counter(), False
         try:
-            while True:
+            while not last:
                 result, last = self._queue.get()
                 t = time.perf_counter()
                 self._done.append(result)
-                for episode in _finished_episodes(self.out, self.config, result):
-                    self._writer.add(episode)
-                if last or time.perf_counter() - swapped >= REBUILD_SECONDS:
+                self._add(result)
+                if last or t - swapped >= REBUILD_SECONDS:
                     self.dataset = self._writer.finish() or self.dataset
                     swapped = time.perf_counter()
-                    if last:
-                        self.seconds += time.perf_counter() - t
-                        return
-                    self._writer = self._new_writer()
-                    for done in self._done:
-                        for episode in _finished_episodes(self.out, self.config, done):
-                            self._writer.add(episode)
+                    if not last:  # the next build starts over with every episode so far
+                        self._writer = self._new_writer()
+                        for done in self._done:
+                            self._add(done)
                 self.seconds += time.perf_counter() - t
         except BaseException as exc:  # raised in the driver by `finish`
             self._error = exc
+
+    def _add(self, result: ObjectResult) -> None:
+        for episode in _finished_episodes(self.out, self.config, result):
+            self._writer.add(episode)
 
     def finish(self) -> Path | None:
         """Wait for the writer; the dataset's path (None when no episode validated)."""
