@@ -42,6 +42,7 @@ FPS = 20.0
 DEMO_CONTACT_MARGIN = 0.5
 APPROACH = 0.10  # m above the grasp, along the approach axis
 REST_TOLERANCE_DEGREES = 1.0  # a mesh whose nearest resting pose is within this of its own stands as given
+MIN_TIPPING_DEGREES = 10.0  # a resting pose that tips at a smaller tilt (a tube on its side, 180/N for an N-gon) rolls away
 LIFT = 0.20  # m
 # Phase name and duration (s); 15 s in all, 300 steps at 20 Hz.
 PHASES = tuple(zip(PHASE_NAMES, (3.0, 1.5, 1.2, 2.0, 3.0, 2.0, 0.7, 1.6)))
@@ -81,17 +82,40 @@ def resting_turn(mesh: Mesh) -> np.ndarray:
 
     Quasi-static: trimesh's stable poses of the convex hull about the centre of mass; the one whose
     downward direction is nearest the mesh's -z is the pose it tips into (MuJoCo lets the CGAL anchor
-    fall 20.3 degrees; this gives 20.4).
+    fall 20.3 degrees; this gives 20.4). Poses it leaves at a tilt under MIN_TIPPING_DEGREES (a tube
+    lying on its side rolls away when it is put down) are passed over for the nearest steadier one.
     """
-    poses, _ = trimesh.poses.compute_stable_poses(mesh.to_trimesh())
+    tm = mesh.to_trimesh()
+    poses, _ = trimesh.poses.compute_stable_poses(tm)
+    margins = np.array([tipping_margin(tm, T) for T in poses])
+    steady = margins >= MIN_TIPPING_DEGREES if (margins >= MIN_TIPPING_DEGREES).any() else margins == margins.max()
     down = np.array([T[:3, :3].T @ [0.0, 0.0, -1.0] for T in poses])
-    nearest = down[int(np.argmax(-down[:, 2]))]
+    nearest = down[int(np.argmax(np.where(steady, -down[:, 2], -np.inf)))]
     if -nearest[2] >= np.cos(np.radians(REST_TOLERANCE_DEGREES)):
         return np.eye(3)
     # about nearest x (-z): the turn that tips it over onto that face, without any spin about z
     axis = np.cross(nearest, [0.0, 0.0, -1.0])
-    rotvec = axis / np.linalg.norm(axis) * np.arccos(np.clip(-nearest[2], -1, 1))
+    axis = axis / np.linalg.norm(axis) if np.linalg.norm(axis) > 1e-9 else np.array([1.0, 0.0, 0.0])  # upside down
+    rotvec = axis * np.arccos(np.clip(-nearest[2], -1, 1))
     return roma.rotvec_to_rotmat(torch.as_tensor(rotvec)).numpy()
+
+
+def tipping_margin(tm: trimesh.Trimesh, pose: np.ndarray) -> float:
+    """Degrees that `tm`, resting in `pose` (a stable pose of trimesh's), can be tilted before it tips:
+    the least angle, seen from the centre of mass, between straight down and an edge of the support
+    polygon. About 180/N for an N-gon prism lying on a facet, 0 where it rests on a line or a point."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    points = trimesh.transform_points(tm.convex_hull.vertices, pose)
+    com = trimesh.transform_points(tm.center_mass[None], pose)[0]
+    low = points[:, 2].min()
+    base = points[points[:, 2] < low + 1e-4 * float(tm.extents.max()), :2]
+    try:
+        edges = ConvexHull(base).equations  # (k, 3): inside where normal . xy + offset <= 0
+    except (QhullError, ValueError):
+        return 0.0
+    inside = -float((edges[:, :2] @ com[:2] + edges[:, 2]).max())
+    return float(np.degrees(np.arctan2(max(inside, 0.0), com[2] - low)))
 
 
 def turned_to_rest(mesh: Mesh) -> tuple[Mesh, float]:

@@ -14,6 +14,7 @@ which assigns the same names to detected regions by category rules; so presets a
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
@@ -641,7 +642,8 @@ def _gear_roles(mesh, regions):
     """Bore, body and teeth, the way a built-in gear labels them: the teeth are what lies more than
     TEETH_FROM of the tooth height above the root circle, so each tooth is a piece of its own and
     moves as one in a 'teeth kept' edit; the rest is the body. The root circle is the least radius of
-    the outer boundary of the gear's largest face."""
+    the outer boundary of the gear's largest face. Where that gives no set of teeth (a bevel gear,
+    whose root is a cone), root and tip are taken per slice along the axis (`_teeth_by_slices`)."""
     cyl, planes = _axis_rules(mesh, regions)
     bores = [r for r in cyl if r.inward]
     faces = _perpendicular_planes(planes, bores[0].fit.axis)[:2] if bores else []
@@ -649,20 +651,58 @@ def _gear_roles(mesh, regions):
         return {}
     bore = bores[0]
     d = mesh.vertices - bore.fit.center
-    r = (d - (d @ bore.fit.axis)[:, None] * bore.fit.axis).norm(dim=1)
+    z = d @ bore.fit.axis
+    radial = d - z[:, None] * bore.fit.axis
+    r = radial.norm(dim=1)
     outline = _outer_boundary(mesh, faces[0], r)
     root, tip = float(r[outline].min()), float(r.max())
-    teeth = r > root + TEETH_FROM * (tip - root)
+    by_circle = (r > root + TEETH_FROM * (tip - root), root) if tip - root >= MIN_TOOTH_HEIGHT * tip else None
+    for candidate in (by_circle, _teeth_by_slices(bore, z, radial, r)):
+        if candidate is not None and _are_teeth(mesh, *candidate, r):
+            teeth = candidate[0]
+            break
+    else:
+        teeth = torch.zeros_like(r, dtype=torch.bool)
     body = ~teeth
     body[bore.vertices] = False
     groups = {"bore": [bore], "body": [_vertex_region(mesh, body)]}
-    # teeth: at least MIN_TEETH pieces, nearly every one reaching the tip circle (a cup's outside with
-    # its handle is no set of teeth: only the handle reaches that far), and as high as a gear's (the
-    # facets of a polygonal cup are not)
-    tips = [bool((r[piece] > tip - 0.1 * (tip - root)).any()) for piece in pieces(mesh, torch.nonzero(teeth).squeeze(1))]
-    if sum(tips) >= MIN_TEETH and sum(tips) >= 0.8 * len(tips) and tip - root >= MIN_TOOTH_HEIGHT * tip:
+    if teeth.any():
         groups["teeth"] = [_vertex_region(mesh, teeth)]
     return groups
+
+
+def _are_teeth(mesh: Mesh, teeth: torch.Tensor, root: float, r: torch.Tensor) -> bool:
+    """At least MIN_TEETH pieces, nearly every one reaching the tip circle (a cup's outside with its
+    handle is no set of teeth: only the handle reaches that far)."""
+    tip = float(r.max())
+    tips = [bool((r[piece] > tip - 0.1 * (tip - root)).any()) for piece in pieces(mesh, torch.nonzero(teeth).squeeze(1))]
+    return sum(tips) >= MIN_TEETH and sum(tips) >= 0.8 * len(tips)
+
+
+def _teeth_by_slices(bore: Region, z: torch.Tensor, radial: torch.Tensor, r: torch.Tensor,
+                     slices: int = 16, phases: int = 8) -> tuple[torch.Tensor, float] | None:
+    """Teeth of a gear whose root radius changes along the axis (a bevel gear). The tooth count N is
+    the strongest angular frequency of the outermost vertices; then, per slice along the axis, root
+    and tip are the least and largest outer radius over the tooth's phase (all N teeth pooled into
+    `phases` bins, so that no bin is empty), and the teeth are what lies TEETH_FROM of the slice's
+    tooth height above its root. Returns the teeth and the least root, or None where no slice has
+    teeth as high as MIN_TOOTH_HEIGHT."""
+    from .fit import _tangent_basis
+
+    basis = _tangent_basis(bore.fit.axis)
+    theta = torch.atan2(radial @ basis[:, 1], radial @ basis[:, 0])
+    outer = theta[r > 0.9 * r.max()].to(torch.complex128)
+    counts = torch.arange(MIN_TEETH, 121)
+    n = int(counts[torch.exp(1j * counts[:, None] * outer[None]).mean(1).abs().argmax()])
+    zs = ((z - z.min()) / (z.max() - z.min()) * slices).long().clamp(max=slices - 1)
+    phase = ((theta * n / (2 * math.pi)) % 1.0 * phases).long().clamp(max=phases - 1)
+    envelope = torch.full((slices * phases,), -1.0, dtype=r.dtype).scatter_reduce(0, zs * phases + phase, r, "amax")
+    envelope = envelope.view(slices, phases)
+    root, tip = envelope.min(1).values, envelope.max(1).values
+    toothed = (envelope >= 0).all(1) & (tip - root >= MIN_TOOTH_HEIGHT * float(r.max()))
+    if not toothed.any():
+        return None
+    return toothed[zs] & (r > (root + TEETH_FROM * (tip - root))[zs]), float(root[toothed].min())
 
 
 def _outer_boundary(mesh: Mesh, region: Region, r: torch.Tensor) -> torch.Tensor:

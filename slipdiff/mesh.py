@@ -176,6 +176,7 @@ def _clean(tm: trimesh.Trimesh, repairs: list[str]) -> trimesh.Trimesh:
     tm.remove_unreferenced_vertices()
     if len(tm.vertices) < n:
         repairs.append(f"merged {n - len(tm.vertices)} duplicate vertices")
+    tm = _split_needles(tm, repairs)
     for what, mask in (("degenerate", trimesh.Trimesh.nondegenerate_faces), ("duplicate", trimesh.Trimesh.unique_faces)):
         keep = mask(tm)
         dropped = int((~keep).sum())
@@ -186,6 +187,39 @@ def _clean(tm: trimesh.Trimesh, repairs: list[str]) -> trimesh.Trimesh:
     if len(tm.faces) == 0:
         raise MeshError("every face is degenerate (zero area); the mesh has no surface")
     return tm
+
+
+def _split_needles(tm: trimesh.Trimesh, repairs: list[str], rounds: int = 8) -> trimesh.Trimesh:
+    """Zero-area triangles with three distinct corners on a line (CAD exports have them): split the
+    neighbour across the long edge at the middle corner and drop the needle. Dropping the needle alone
+    would open a slit that no cap can close; this keeps a closed surface closed and the shape exact."""
+    v, faces = np.asarray(tm.vertices), np.asarray(tm.faces)
+    split = 0
+    for _ in range(rounds):
+        flat = ~trimesh.Trimesh(v, faces, process=False).nondegenerate_faces()
+        needles = [i for i in np.nonzero(flat)[0] if len(set(faces[i].tolist())) == 3]
+        if not needles:
+            break
+        owner = {(int(a), int(b)): i for i, f in enumerate(faces) for a, b in zip(f, np.roll(f, -1))}
+        drop, new = set(), []
+        for i in needles:
+            f = faces[i]
+            k = int(np.argmax(np.linalg.norm(v[np.roll(f, -1)] - v[f], axis=1)))  # the long edge f[k] -> f[k+1]
+            a, c, b = (int(f[(k + m) % 3]) for m in range(3))
+            j = owner.get((c, a))
+            if j is None or i in drop or j in drop:
+                continue
+            d = next(int(x) for x in faces[j] if x not in (a, c))
+            drop |= {i, j}
+            new += [[c, b, d], [b, a, d]]
+        if not new:
+            break
+        faces = np.vstack([np.delete(faces, sorted(drop), axis=0), np.array(new, dtype=faces.dtype)])
+        split += len(new) // 2
+    if not split:
+        return tm
+    repairs.append(f"split {split} zero-area triangles into their neighbours")
+    return trimesh.Trimesh(v, faces, process=False)
 
 
 def _merge_close(v: np.ndarray, faces: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:

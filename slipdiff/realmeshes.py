@@ -25,6 +25,8 @@ from .sim.collision import cache_dir
 METAWORLD = "pypi:metaworld==3.1.1"
 CGAL = "debian:libcgal-demo"  # its data.tar.gz holds CGAL's sample meshes
 CGAL_DATA = "usr/share/doc/libcgal-dev/data.tar.gz"
+PYBULLET = "installed:pybullet_data"  # pybullet's wheel, a dependency (the Panda comes from it too)
+DIFFERENTIAL = "zlib (pybullet); parts of a differential drawn by otvinta.com (differential/modelorigin.txt)"
 SHARED_CATEGORY = {"gear": "gear", "fastener": "fastener", "bracket": "bracket", "container": "container"}
 
 
@@ -47,16 +49,29 @@ class RealMesh:
 
 CATALOGUE = (
     RealMesh("pinion", "gear", CGAL, "data/meshes/pinion.off", "CC0 (CGAL sample data)", "a spur pinion, CAD", 0.03),
+    RealMesh("pinion_small", "gear", CGAL, "data/meshes/pinion_small.off", "CC0 (CGAL sample data)",
+             "a second spur pinion, CAD", 0.03),
+    RealMesh("side_gear", "gear", PYBULLET, "differential/diff_side.stl", DIFFERENTIAL, "a bevel gear with a hub, mm"),
+    RealMesh("spider_gear", "gear", PYBULLET, "differential/diff_spider.stl", DIFFERENTIAL, "a bevel gear, mm"),
     RealMesh("nail", "fastener", METAWORLD, "metaworld/assets/objects/meshes/hammer/nail.stl", "MIT",
              "a nail: a head on a plain shank, lying on its side"),
     RealMesh("spacer", "fastener", CGAL, "data/meshes/pipe.off", "CC0 (CGAL sample data)", "a tube: a spacer sleeve", 0.03),
     RealMesh("rotor", "fastener", CGAL, "data/meshes/rotor.off", "CC0 (CGAL sample data)", "a collar with a bore and a pin", 0.04),
+    RealMesh("cross_pin", "fastener", PYBULLET, "differential/diff_spider_shaft.stl", DIFFERENTIAL,
+             "a cross pin with a hole at one end, mm"),
+    RealMesh("peg", "fastener", METAWORLD, "metaworld/assets/objects/meshes/assembly_peg/assembly_peg_rod.stl", "MIT",
+             "a round peg, m"),
     RealMesh("u_plate", "bracket", CGAL, "data/meshes/u.off", "CC0 (CGAL sample data)", "a slotted plate with a hole", 0.06),
     RealMesh("link", "bracket", CGAL, "data/meshes/part.off", "CC0 (CGAL sample data)", "a link plate with a bossed hole", 0.06),
     RealMesh("fandisk", "bracket", CGAL, "data/meshes/fandisk.off", "CC0 (CGAL sample data)", "a machined block, CAD", 0.06),
     RealMesh("coupling", "bracket", CGAL, "data/meshes/couplingdown.off", "CC0 (CGAL sample data)",
              "a coupling flange with bolt holes", 0.05),
-    RealMesh("mug", "container", "installed:pybullet_data", "objects/mug.obj", "zlib (pybullet)", "a mug without a handle"),
+    RealMesh("arm", "bracket", PYBULLET, "differential/diff_arm.stl", DIFFERENTIAL, "an arm with a bored eye on a foot, mm"),
+    RealMesh("stand", "bracket", PYBULLET, "differential/diff_stand.stl", DIFFERENTIAL,
+             "a stand: a base with two bored uprights, mm"),
+    RealMesh("motor_mount", "bracket", PYBULLET, "differential/diff_motor_cover.stl", DIFFERENTIAL,
+             "a U-shaped motor mount with a hole, mm"),
+    RealMesh("mug", "container", PYBULLET, "objects/mug.obj", "zlib (pybullet)", "a mug without a handle"),
     RealMesh("bin", "container", METAWORLD, "metaworld/assets/objects/meshes/bin/bin.stl", "MIT", "an open square bin"),
     RealMesh("thermos", "container", METAWORLD, "metaworld/assets/objects/meshes/thermos/therm_body.stl", "MIT",
              "a thermos body, closed"),

@@ -62,6 +62,19 @@ def test_repairs_degenerate_duplicate_faces_winding_and_small_holes():
     assert "degenerate" in text and "duplicate" in text and "filled 1 holes" in text
 
 
+def test_a_zero_area_needle_of_a_cad_export_is_split_into_its_neighbour_not_left_as_a_slit():
+    box = _box((0.04, 0.02, 0.01))
+    v, f = np.asarray(box.vertices), np.asarray(box.faces)
+    a, c, e = (int(x) for x in f[0])  # the face (a, c, e) is split at b into two, beside the needle (a, c, b)
+    b = len(v)
+    v = np.vstack([v, (v[a] + v[c]) / 2])  # b on the edge a-c: (a, c, b) has no area
+    faces = np.vstack([f[1:], [[a, b, e], [b, c, e], [a, c, b]]])
+    assert trimesh.Trimesh(v, faces, process=False).is_watertight
+    mesh = prepare((v, faces), remesh=None)
+    assert mesh.watertight and any("split 1 zero-area" in r for r in mesh.repairs)
+    assert mesh.to_trimesh().volume * mesh.scale**3 == pytest.approx(0.04 * 0.02 * 0.01, rel=1e-9)
+
+
 def test_overlapping_parts_are_joined_and_disjoint_parts_kept():
     a, b = _box((0.04, 0.04, 0.04)), _box((0.04, 0.04, 0.04))
     b.apply_translation([0.02, 0, 0])

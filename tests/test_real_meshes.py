@@ -5,11 +5,12 @@ preset of its own."""
 import manifold3d as mf
 import numpy as np
 import pytest
+import torch
 import trimesh
 
 from slipdiff import detect_regions, prepare
 from slipdiff.augment import augment
-from slipdiff.edits import compile_edits, name_regions, object_frame
+from slipdiff.edits import compile_edits, name_regions, object_frame, pieces
 from slipdiff.pipeline import _load
 from slipdiff.presets import preset
 from slipdiff.realmeshes import CATALOGUE, real_sources
@@ -27,6 +28,17 @@ def test_a_fetched_real_mesh_is_prepared_and_its_preset_compiles(entry):
     assert len(sets) == 24
     compiled = [compile_edits(mesh, regions, groups, frame, es) for es in sets]
     assert all(len(c.constraints.handles) for c in compiled)
+
+
+@pytest.mark.parametrize("name", ["side_gear", "spider_gear"])
+def test_a_bevel_gear_gets_one_piece_per_tooth_although_its_root_is_a_cone(name):
+    """The differential's bevel gears have 20 teeth each; the root circle of their largest face finds none."""
+    source = next(s for s in real_sources(None) if s.name == f"gear_{name}")
+    mesh, _ = _load(source)
+    groups = name_regions(mesh, detect_regions(mesh), "gear")
+    teeth = [p for p in pieces(mesh, groups["teeth"][0].vertices) if len(p) > 10]
+    assert len(teeth) == 20
+    assert not bool(torch.isin(groups["teeth"][0].vertices, groups["body"][0].vertices).any())
 
 
 def test_a_bolt_without_a_thread_gets_head_and_shank_edits(tmp_path):
