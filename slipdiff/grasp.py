@@ -30,6 +30,7 @@ HAND_BOX = ((-0.032, 0.032), (-0.104, 0.104), (-0.131, HAND_BOTTOM))
 OPENING_MARGIN = 0.01  # extra opening before closing, m
 TABLE_CLEARANCE = 0.004  # fingertips stay this far above the table, m
 MAX_NORMAL_ANGLE = np.radians(15)  # between a contact normal and the closing axis
+GRASP_SAMPLES = 6000  # surface points a grasp is searched and its pads checked on (`pad_misses` needs them this dense)
 COLLISION_STRIDE = 3  # every third surface sample is enough to find the hand inside the object
 MAX_TILT = np.radians(40)  # of the closing axis from horizontal (a plate's sloped rim)
 
@@ -198,7 +199,7 @@ def surface_samples(mesh: trimesh.Trimesh, count: int, seed: int = 0):
     return np.asarray(points), np.asarray(faces), mesh.face_normals[faces]
 
 
-def antipodal_grasps(mesh: trimesh.Trimesh, *, table_height: float = 0.0, samples: int = 6000,
+def antipodal_grasps(mesh: trimesh.Trimesh, *, table_height: float = 0.0, samples: int = GRASP_SAMPLES,
                      candidates: int = 600, seed: int = 0, max_width: float = MAX_OPENING - OPENING_MARGIN,
                      approach: float = 0.1, near: tuple[np.ndarray, float] | None = None) -> list[Grasp]:
     """Collision-free antipodal grasps on `mesh` (object frame, metres, resting on z = table_height), best first.

@@ -39,7 +39,7 @@ from .correspondence import face_normals, local_frames, map_points, surface_samp
 from .demo import APPROACH, PHASES, Demo, min_jerk
 from .devices import resolve_device
 from .errors import SlipdiffError
-from .grasp import (MAX_NORMAL_ANGLE, OPENING_MARGIN, antipodal_grasps, clear_of_table, half_turn, hand_boxes, hand_points, lowest_hand_point,
+from .grasp import (GRASP_SAMPLES, MAX_NORMAL_ANGLE, OPENING_MARGIN, antipodal_grasps, clear_of_table, half_turn, hand_boxes, hand_points, lowest_hand_point,
                     hand_collides, pad_misses, points_in_boxes, points_in_fingers)
 from .ik import PathResult, solve_path
 from .mesh import Mesh
@@ -169,11 +169,12 @@ def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Te
     if adjust:
         # A replacement grasp is a new choice, not a function of the edit: it carries no gradient.
         grasp, contacts, width = grasp.clone(), contacts.clone(), width.clone()
-        collides = _grasp_collides(mesh, samples, points, grasp, width)
+        pads = surface_samples(mesh, GRASP_SAMPLES, seed=1)
+        collides = _grasp_collides(mesh, samples, pads, points, grasp, width)
         for b in torch.nonzero(collides & ~curvature)[:, 0].tolist():
             higher = clear_of_table(grasp[b].detach().numpy(), float(width[b]), float(points[b, :, 2].amin()))
             higher = None if higher is None else torch.as_tensor(higher, dtype=grasp.dtype)
-            if higher is not None and not _grasp_collides(mesh, samples, points[b:b + 1], higher[None], width[b:b + 1])[0]:
+            if higher is not None and not _grasp_collides(mesh, samples, pads, points[b:b + 1], higher[None], width[b:b + 1])[0]:
                 grasp[b], collides[b], raised[b] = higher, False, True
         for b in torch.nonzero(curvature | collides)[:, 0].tolist():
             found = _nearby_grasp(points[b].detach(), faces, grasp[b].detach())
@@ -225,17 +226,18 @@ def _from_start(demo: Demo, tcp: torch.Tensor) -> torch.Tensor:
     return torch.cat([approach, tcp[:, steps[-1] + 1:]], 1) if steps[0] == 0 else tcp
 
 
-def _grasp_collides(mesh, samples, points, grasp, width) -> torch.Tensor:
-    """(B,) the open hand at the grasp, swept along the approach, meets the variant or comes within
-    1 mm of the table (the variant's lowest point), or a pad sits on an edge."""
-    fid, bary = samples
-    surface = map_points(points.detach(), mesh.faces, fid, bary).numpy()
+def _grasp_collides(mesh, samples, pads, points, grasp, width) -> torch.Tensor:
+    """(B,) the open hand at the grasp, swept along the approach, meets the variant (at the points
+    `samples`) or comes within 1 mm of the table (the variant's lowest point), or a pad sits on an edge
+    (at the denser points `pads`, as dense as those the demo's grasp was checked on)."""
+    surface = map_points(points.detach(), mesh.faces, *samples).numpy()
+    dense = map_points(points.detach(), mesh.faces, *pads).numpy()
     table = points.detach()[..., 2].amin(-1)
     out = torch.zeros(points.shape[0], dtype=torch.bool)
     for b in range(points.shape[0]):
         G, w = grasp[b].detach().numpy(), float(width[b])
         opening = min(MAX_OPENING, w + OPENING_MARGIN)
-        out[b] = hand_collides(surface[b], G, opening, sweep=APPROACH) or pad_misses(surface[b], G, w) \
+        out[b] = hand_collides(surface[b], G, opening, sweep=APPROACH) or pad_misses(dense[b], G, w) \
             or lowest_hand_point(G, opening) < float(table[b]) + 0.001
     return out
 

@@ -150,3 +150,17 @@ def test_the_papers_stage2_keeps_the_hand_on_the_object_and_the_finger_commands(
     assert torch.allclose(paper.contacts, ours.contacts)  # both judged on the mapped contacts
     with pytest.raises(SlipdiffError, match="unknown Stage 2"):
         transfer(demo, mesh, vertices, frames, stage2="mine")
+
+
+def test_the_demo_grasp_of_a_large_real_part_is_kept_on_its_own_shape():
+    """A 10 cm stand: its pads were checked on the grasp search's dense samples, and transfer checks
+    them as densely (on the sparser collision samples a pad found no surface under it, and every
+    variant's grasp was replaced)."""
+    from slipdiff.demo import cached_demo
+    from slipdiff.pipeline import _load
+    from slipdiff.realmeshes import real_sources
+
+    mesh, _ = _load(next(s for s in real_sources(None) if s.name == "bracket_stand"))
+    demo = cached_demo(mesh)
+    out = transfer(demo, mesh, *scaled(mesh, 1, 1, 1))
+    assert out.grasp_changes == ["kept"] and not out.replaced.any()
