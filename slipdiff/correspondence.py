@@ -36,16 +36,22 @@ def local_frames(rotations: torch.Tensor, faces: torch.Tensor, face_ids: torch.T
     return roma.special_procrustes(blend)
 
 
+def sample_evenly(surface: trimesh.Trimesh, count: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """trimesh's even surface sampling (points, face ids), without its "only got N/M samples!" log
+    line: it may return fewer than `count`, which the callers make up for."""
+    quiet = logging.getLogger("trimesh.sample")
+    level, quiet.level = quiet.level, logging.ERROR
+    try:
+        return trimesh.sample.sample_surface_even(surface, count, seed=seed)
+    finally:
+        quiet.setLevel(level)
+
+
 def surface_samples(mesh, count: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     """`count` fixed surface points of a `Mesh`, evenly spread, as (face ids (P,), barycentric (P, 3)):
     carried by Phi, the same points on every variant."""
     surface = mesh.to_trimesh()
-    quiet = logging.getLogger("trimesh.sample")
-    level, quiet.level = quiet.level, logging.ERROR  # "only got N/M samples!": topped up below
-    try:
-        points, faces = trimesh.sample.sample_surface_even(surface, count, seed=seed)
-    finally:
-        quiet.setLevel(level)
+    points, faces = sample_evenly(surface, count, seed)
     if len(faces) < count:  # even sampling may fall short: top up at random
         more, more_faces = trimesh.sample.sample_surface(surface, count - len(faces), seed=seed + 1)
         points, faces = np.concatenate([points, more]), np.concatenate([faces, more_faces])

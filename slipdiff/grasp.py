@@ -16,6 +16,7 @@ import numpy as np
 import torch
 import trimesh
 
+from .correspondence import sample_evenly
 from .robot import MAX_OPENING, PAD_HALF_LENGTH, PAD_HALF_WIDTH
 
 # Franka hand in the TCP frame, from the collision meshes that ship with the URDF (m).
@@ -193,7 +194,7 @@ def _tcp_frame(centre: np.ndarray, closing: np.ndarray) -> np.ndarray:
 
 def surface_samples(mesh: trimesh.Trimesh, count: int, seed: int = 0):
     """Evenly spread surface points, their face ids and face normals."""
-    points, faces = trimesh.sample.sample_surface_even(mesh, count, seed=seed)
+    points, faces = sample_evenly(mesh, count, seed)
     if len(points) < count // 2:  # sample_surface_even can return few points on thin meshes
         points, faces = trimesh.sample.sample_surface(mesh, count, seed=seed)
     return np.asarray(points), np.asarray(faces), mesh.face_normals[faces]

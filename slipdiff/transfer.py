@@ -191,11 +191,23 @@ def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Te
     tcp = _from_start(demo, objects @ correction[:, None] @ in_object)
     fingers = torch.as_tensor(demo.targets[1], dtype=points.dtype)[None].expand(B, -1)
     if stage2 == "slipdiff":
-        fingers = (fingers + (width[:, None] - demo.width) / 2).clamp(-GRIP_SQUEEZE, MAX_OPENING / 2)
+        fingers = fingers + (width[:, None] - demo.width) / 2
+        fingers = torch.cat([fingers[:, :demo.phases.lowered + 1], fingers[:, demo.phases.lowered + 1:] + _held_drift(demo)], 1)
+        fingers = fingers.clamp(-GRIP_SQUEEZE, MAX_OPENING / 2)
     out = Transfer(objects, tcp, fingers, grasp, width, contacts, start, goal, cf, cb, curvature, replaced, raised, samples)
     out.grasp_changes = _grasp_changes(correction.detach(), width.detach() - demo.width, raised, replaced, stage2)
     out.seconds = {"stage1": t1 - t0, "stage2": (t2 - t1) + (time.perf_counter() - t3), "checks_and_adjust": t3 - t2}
     return out
+
+
+def _held_drift(demo: Demo) -> float:
+    """How far the object moved along the closing axis in the source demo's hand while held (it
+    slides within the slip tolerance). The hand opens this much wider to release and retreat: the
+    path up is the source's, relative to where the object came to lie, so one pad is that much
+    nearer the wall it let go of (a finger inside a narrower mug's wall then scrapes it)."""
+    in_object = np.linalg.inv(demo.object_poses) @ demo.tcp_poses
+    closed, lowered = in_object[demo.phases.closed], in_object[demo.phases.lowered]
+    return float(abs((lowered[:3, 3] - closed[:3, 3]) @ closed[:3, 1]))
 
 
 def _grasp_changes(correction: torch.Tensor, width_change: torch.Tensor, raised: torch.Tensor, replaced: torch.Tensor,

@@ -38,8 +38,9 @@ def test_wider_variant_widens_the_grasp_and_sits_on_the_table(nut_demo):
     for pose, source in ((out.start[0], demo.object_poses[0]), (out.goal[0], demo.object_poses[-1])):
         resting = se3.apply(torch.as_tensor(source), canonical)[:, 2].min()
         assert abs(se3.apply(pose, points)[:, 2].min() - resting) < 1e-5
-    # the fingers open for the new width and squeeze the same
-    assert abs((out.fingers[0] - torch.as_tensor(demo.targets[1])).max().item() - 0.1 * demo.width) < 1e-7
+    # the fingers open for the new width and squeeze the same (after release also by what the nut slid while held)
+    wider = (out.fingers[0] - torch.as_tensor(demo.targets[1])).numpy() - 0.1 * demo.width
+    assert np.abs(wider[:demo.phases.lowered + 1]).max() < 1e-7 and 0 <= wider[demo.phases.lowered + 1:].min() < 1e-4
     assert out.grasp_changes == ["adjusted"]
     # the grasp is mapped, not replaced, and the joints follow
     path = solve_joints(demo, out)
@@ -164,3 +165,18 @@ def test_the_demo_grasp_of_a_large_real_part_is_kept_on_its_own_shape():
     demo = cached_demo(mesh)
     out = transfer(demo, mesh, *scaled(mesh, 1, 1, 1))
     assert out.grasp_changes == ["kept"] and not out.replaced.any()
+
+
+def test_the_hand_opens_wider_by_what_the_object_slid_in_it_before_it_lets_go(nut_demo):
+    """The path up after release is the source's relative to where the object came to lie: had it slid
+    3 mm along the closing axis while held, one pad would leave 3 mm nearer its wall."""
+    mesh, demo = nut_demo
+    closed, lowered = demo.phases.closed, demo.phases.lowered
+    slid = demo.object_poses.copy()  # along the hand's closing axis, 3 mm by the time it is put down
+    share = np.clip((np.arange(len(slid)) - closed) / (lowered - closed), 0, 1)
+    slid[:, :3, 3] += 0.003 * share[:, None] * demo.tcp_poses[:, :3, 1]
+    out = transfer(dataclasses.replace(demo, object_poses=slid), mesh, *scaled(mesh, 1, 1, 1))
+    still = transfer(demo, mesh, *scaled(mesh, 1, 1, 1))
+    widened = (out.fingers - still.fingers)[0].numpy()
+    assert np.abs(widened[:lowered + 1]).max() < 1e-12
+    assert widened[lowered + 1:] == pytest.approx(0.003, abs=1e-4)
