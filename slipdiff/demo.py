@@ -24,7 +24,7 @@ import trimesh
 from . import se3
 from .atomic import write_npz
 from .errors import SlipdiffError
-from .grasp import OPENING_MARGIN, Grasp, antipodal_grasps, half_turn
+from .grasp import Grasp, antipodal_grasps, half_turn, opening_for
 from .ik import solve_path
 from .mesh import Mesh
 from .robot import GRIP_SQUEEZE, MAX_OPENING, load_panda
@@ -42,7 +42,9 @@ FPS = 20.0
 DEMO_CONTACT_MARGIN = 0.5
 APPROACH = 0.10  # m above the grasp, along the approach axis
 REST_TOLERANCE_DEGREES = 1.0  # a mesh whose nearest resting pose is within this of its own stands as given
-MIN_TIPPING_DEGREES = 10.0  # a resting pose that tips at a smaller tilt (a tube on its side, 180/N for an N-gon) rolls away
+# A resting pose that tips at a smaller tilt rolls away (a tube on its side: 180/N for an N-gon; the real
+# spacer, rotor, link and fandisk as drawn: 0.6 to 4.5); the built-in screw on its thread end (8.5) stands.
+MIN_TIPPING_DEGREES = 6.0
 LIFT = 0.20  # m
 # Phase name and duration (s); 15 s in all, 300 steps at 20 Hz.
 PHASES = tuple(zip(PHASE_NAMES, (3.0, 1.5, 1.2, 2.0, 3.0, 2.0, 0.7, 1.6)))
@@ -165,7 +167,7 @@ def plan_pick_and_place(start: np.ndarray, goal: np.ndarray, grasp: np.ndarray, 
     ways = {"approach": (home_tcp, at_start @ back), "descend": (at_start @ back, at_start),
             "close": (at_start, at_start), "lift": (at_start, up @ at_start), "carry": (up @ at_start, up @ at_goal),
             "lower": (up @ at_goal, at_goal), "release": (at_goal, at_goal), "retreat": (at_goal, at_goal @ back)}
-    open_half = min(MAX_OPENING, width + OPENING_MARGIN) / 2
+    open_half = opening_for(width) / 2
     closed_half = width / 2 - GRIP_SQUEEZE
     poses, fingers, phase, ends = [], [], [], {}
     for k, (name, seconds) in enumerate(PHASES):

@@ -49,6 +49,11 @@ class Grasp:
     score: float
 
 
+def opening_for(width: float) -> float:
+    """How far the fingers open around an object `width` wide before they close on it (and after they let go)."""
+    return min(MAX_OPENING, width + OPENING_MARGIN)
+
+
 def hand_boxes(opening, sweep: float = 0.0) -> np.ndarray:
     """(..., 3, 3, 2) boxes (hand, +y finger, -y finger) in the TCP frame: [box][axis] = (lo, hi).
 
@@ -161,7 +166,7 @@ def clear_of_table(pose: np.ndarray, width: float, table_height: float) -> np.nd
     """The grasp `pose` moved back along its approach until the open hand (its lowest state: on a tilted
     hand closing lifts the lower finger) is TABLE_CLEARANCE above the table, the pads reaching down over
     low contacts; None when the contacts would end up more than PAD_HALF_LENGTH - 2 mm from the TCP."""
-    deficit = table_height + TABLE_CLEARANCE - lowest_hand_point(pose, min(MAX_OPENING, width + OPENING_MARGIN))
+    deficit = table_height + TABLE_CLEARANCE - lowest_hand_point(pose, opening_for(width))
     if deficit <= 0:
         return pose
     rise = -pose[2, 2]  # height gained per metre back along the approach
@@ -261,7 +266,7 @@ def _grasp(mesh, points, faces, normals, i, j, com, table_height, max_width, app
     pose = clear_of_table(_tcp_frame(centre, -closing), width, table_height)
     if pose is None:
         return None
-    opening = min(MAX_OPENING, width + OPENING_MARGIN)
+    opening = opening_for(width)
     if hand_collides(points[::COLLISION_STRIDE], pose, opening, sweep=approach) or pad_misses(points, pose, width):
         return None
     bary = trimesh.triangles.points_to_barycentric(mesh.triangles[[faces[i], faces[j]]], np.stack([p, q]))

@@ -54,8 +54,8 @@ def slippage_residual(mesh: Mesh, regions: list[Region], groups: dict, compiled:
     the bulged ones), beyond the region's own residual on the canonical mesh (what the deformation
     added: a region the detector accepted at 1 % on the canonical, a plate's conical side seen as
     small planes, is not counted against the variant; on perfect primitives the two are the same)."""
-    normals = face_normals(mesh.faces, v)  # area-weighted: they start each cylinder refit's axis
-    rest = face_normals(mesh.faces, mesh.vertices)
+    normals = face_area_vectors(mesh.faces, v)  # area-weighted: they start each cylinder refit's axis
+    rest = face_area_vectors(mesh.faces, mesh.vertices)
     bulged = {id(r) for e in compiled.edit_set.edits if isinstance(e, Bulge)
               for part in e.region.split("+") for r in groups.get(part, [])}
     worst = 0.0
@@ -71,7 +71,7 @@ def slippage_residual(mesh: Mesh, regions: list[Region], groups: dict, compiled:
 def preserved_error(mesh: Mesh, groups: dict, compiled: Compiled, v: torch.Tensor) -> float:
     """Largest relative change of a preserved attribute (0 when the edit set preserves nothing)."""
     p = mesh.vertices
-    normals = {"rest": face_normals(mesh.faces, p), "now": face_normals(mesh.faces, v)}
+    normals = {"rest": face_area_vectors(mesh.faces, p), "now": face_area_vectors(mesh.faces, v)}
     worst = 0.0
     for name, ids in compiled.preserved.items():
         for r in groups.get(name, []):
@@ -112,14 +112,15 @@ def shape_change(rest: torch.Tensor, cur: torch.Tensor) -> float:
     return rms / max(float(a.norm(dim=1).max()) * 2, 1e-12)
 
 
-def face_normals(faces: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+def face_area_vectors(faces: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Per face, its normal scaled by twice its area (not unit: `correspondence.face_normals` is)."""
     t = v[faces]
     return torch.linalg.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0], dim=1)
 
 
 def inverted_faces(mesh: Mesh, v: torch.Tensor) -> int:
     """Faces whose normal turned by more than 90 degrees, or that collapsed to zero area."""
-    n0, n1 = face_normals(mesh.faces, mesh.vertices), face_normals(mesh.faces, v)
+    n0, n1 = face_area_vectors(mesh.faces, mesh.vertices), face_area_vectors(mesh.faces, v)
     area0 = n0.norm(dim=1)
     return int(((n0 * n1).sum(1) <= 1e-12 * area0.pow(2)).sum())
 
@@ -129,7 +130,7 @@ def self_intersections(mesh: Mesh, v: torch.Tensor) -> int:
     that does not cross itself, and near 1 where the face has pushed into another part."""
     import igl
 
-    n = face_normals(mesh.faces, v)
+    n = face_area_vectors(mesh.faces, v)
     length = n.norm(dim=1, keepdim=True)
     centres = v[mesh.faces].mean(dim=1)
     scale = float((v.max(0).values - v.min(0).values).max())
@@ -143,7 +144,7 @@ def triangle_quality(faces: torch.Tensor, v: torch.Tensor) -> float:
     """Mean triangle quality 4 sqrt(3) area / sum of squared edges (1 for equilateral)."""
     t = v[faces]
     e = torch.stack([t[:, 1] - t[:, 0], t[:, 2] - t[:, 1], t[:, 0] - t[:, 2]], dim=1)
-    area = face_normals(faces, v).norm(dim=1) / 2
+    area = face_area_vectors(faces, v).norm(dim=1) / 2
     q = 4 * np.sqrt(3) * area / e.pow(2).sum(dim=(1, 2)).clamp_min(1e-30)
     return float(q.mean())
 

@@ -39,8 +39,8 @@ from .correspondence import face_normals, local_frames, map_points, surface_samp
 from .demo import APPROACH, PHASES, Demo, min_jerk
 from .devices import resolve_device
 from .errors import SlipdiffError
-from .grasp import (GRASP_SAMPLES, MAX_NORMAL_ANGLE, OPENING_MARGIN, antipodal_grasps, clear_of_table, half_turn, hand_boxes, hand_points, lowest_hand_point,
-                    hand_collides, pad_misses, points_in_boxes, points_in_fingers)
+from .grasp import (GRASP_SAMPLES, MAX_NORMAL_ANGLE, antipodal_grasps, clear_of_table, half_turn, hand_boxes, hand_points,
+                    hand_collides, lowest_hand_point, opening_for, pad_misses, points_in_boxes, points_in_fingers)
 from .ik import PathResult, solve_path
 from .mesh import Mesh
 from .robot import GRIP_SQUEEZE, MAX_OPENING, Panda, load_panda
@@ -248,7 +248,7 @@ def _grasp_collides(mesh, samples, pads, points, grasp, width) -> torch.Tensor:
     out = torch.zeros(points.shape[0], dtype=torch.bool)
     for b in range(points.shape[0]):
         G, w = grasp[b].detach().numpy(), float(width[b])
-        opening = min(MAX_OPENING, w + OPENING_MARGIN)
+        opening = opening_for(w)
         out[b] = hand_collides(surface[b], G, opening, sweep=APPROACH) or pad_misses(dense[b], G, w) \
             or lowest_hand_point(G, opening) < float(table[b]) + 0.001
     return out

@@ -9,6 +9,7 @@ from slipdiff import prepare
 from slipdiff.correspondence import map_points
 from slipdiff.demo import DEMO_CONTACT_MARGIN, Demo, object_points, record_demo, resting_turn, turned_to_rest
 from slipdiff.errors import SlipdiffError
+from slipdiff.objects import load_object
 from slipdiff.pipeline import Source, _load
 from slipdiff.grasp import MAX_NORMAL_ANGLE, TABLE_CLEARANCE, antipodal_grasps, clear_of_table, hand_collides, lowest_hand_point
 from slipdiff.sim.criteria import CONTACT_TOLERANCE, LIFT_HEIGHT, PLACEMENT_TOLERANCE
@@ -108,6 +109,19 @@ def test_a_mesh_that_would_tip_over_is_refused_and_turned_into_the_pose_it_rests
     assert sorted((extent / extent.max()).tolist()) == pytest.approx([0.5, 0.75, 1.0], abs=1e-6)  # flat on a face again
     assert "turned 30.0 degrees" in turned.repairs[-1]
     assert turned_to_rest(turned) == (turned, 0.0)
+
+
+def test_a_tube_on_its_side_rolls_and_is_stood_up_but_the_screw_on_its_end_stands():
+    tube = trimesh.creation.annulus(r_min=0.012, r_max=0.015, height=0.04, sections=48)
+    tube.apply_transform(trimesh.transformations.rotation_matrix(np.radians(90), [1, 0, 0]))
+    mesh = prepare(tube, name="tube", remesh=None)
+    mesh.units = "m"
+    turned, angle = turned_to_rest(mesh)
+    assert angle == pytest.approx(90.0, abs=0.5)  # it lay on a facet 3.75 degrees from rolling
+    extent = turned.vertices.max(0).values - turned.vertices.min(0).values
+    assert (extent / extent.max()).tolist() == pytest.approx([0.75, 0.75, 1.0], abs=1e-3)  # on its end
+    screw = load_object("hex_screw")  # on its thread end, 8.5 degrees from tipping: it stands
+    assert np.allclose(resting_turn(screw), np.eye(3))
 
 
 def test_the_real_anchor_is_turned_to_rest_on_the_table_before_its_demo(shared_meshes):

@@ -11,8 +11,7 @@ from slipdiff import se3
 from slipdiff.correspondence import face_normals
 from slipdiff.demo import object_points
 from slipdiff.errors import SlipdiffError
-from slipdiff.grasp import OPENING_MARGIN, TABLE_CLEARANCE, lowest_hand_point
-from slipdiff.robot import MAX_OPENING
+from slipdiff.grasp import TABLE_CLEARANCE, lowest_hand_point, opening_for
 from slipdiff.transfer import check_collisions, solve_joints, stage1, transfer
 
 
@@ -97,7 +96,7 @@ def test_a_grasp_too_low_for_the_table_is_raised_keeping_the_mapped_contacts(nut
     mesh, demo = nut_demo
     # The premise, whatever grasp the recording chose: a demo whose fingertips reach 1 mm above the
     # table, below its contacts (the hand and every TCP pose moved along the approach).
-    opening = min(MAX_OPENING, demo.width + OPENING_MARGIN)
+    opening = opening_for(demo.width)
     clearance = lowest_hand_point(demo.grasp, opening) - object_points(mesh)[:, 2].min()
     step = np.eye(4)
     step[2, 3] = (clearance - 0.001) / -demo.grasp[2, 2]
@@ -108,7 +107,7 @@ def test_a_grasp_too_low_for_the_table_is_raised_keeping_the_mapped_contacts(nut
     assert bool(out.raised[0]) and not bool(out.replaced[0]) and out.grasp_changes == ["raised"]
     assert torch.equal(out.contacts, mapped.contacts)
     table = float(torch.as_tensor(object_points(mesh, vertices[0]))[:, 2].min())
-    opening = min(MAX_OPENING, float(out.width[0]) + OPENING_MARGIN)
+    opening = opening_for(float(out.width[0]))
     assert lowest_hand_point(mapped.grasp[0].numpy(), opening) < table + 0.001
     assert lowest_hand_point(out.grasp[0].numpy(), opening) >= table + TABLE_CLEARANCE - 1e-9
     # moved straight back along the approach: the pads' plane and the closing axis are unchanged
