@@ -59,7 +59,8 @@ class Augmentation:
     groups: dict
     frame: object
     variants: list[Variant]
-    copies: list[dict] = field(default_factory=list)  # edit sets that changed nothing: {"edit_set", "reason"}
+    # edit sets that made no variant (changed nothing, or folded the surface): {"edit_set", "reason", "replaced_by"}
+    dropped: list[dict] = field(default_factory=list)
 
 
 def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str | None = None,
@@ -69,9 +70,10 @@ def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str
     """Make variants of `mesh` from `edit_sets` (default: the category's preset).
 
     variants: how many of the edit sets to make (a seeded sample when fewer than the preset has).
-    An edit set whose result moves no vertex by more than COPY_TOLERANCE of the object's size is no
-    variant: it is listed in `copies` with the edits that found nothing to move, and the next edit set
-    of the sample's order is made instead (while there are edit sets left).
+    An edit set whose result moves no vertex by more than COPY_TOLERANCE of the object's size, or (with
+    score) folds the surface over or makes it intersect itself (`Variant.problem`), is no variant: it
+    is listed in `dropped` with the reason (the edits that found nothing to move, or the faces), and
+    the next edit set of the sample's order is made instead (while there are edit sets left).
     mode: 'slippage' or 'arap'. Variants whose edit sets share handles and regions are solved together.
     compile: torch.compile the solver's local step (pays off from a few dozen variants).
     device: where the solver runs ("auto", "cpu", "cuda"; see `slipdiff.devices`); the variants come
@@ -90,21 +92,22 @@ def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str
         chosen = random.Random(seed).sample(list(edit_sets), variants)
         spare = random.Random(seed + 1).sample([e for e in edit_sets if e not in chosen], len(edit_sets) - variants)
         edit_sets = chosen
-    # one solver cache for the first sets and the ones drawn in place of copies
+    # one solver cache for the first sets and the ones drawn in place of dropped ones
     options = dict(iterations=iterations, tol=tol, mode=mode, score=score, compile=compile, device=device, progress=progress,
                    solvers={})
-    made, copies = [], []
+    made, dropped = [], []
     while edit_sets:
         found = 0
         for v in solve_edit_sets(mesh, regions, groups, frame, edit_sets, **options):
-            if v.copy is None:
+            reason = v.copy or v.problem
+            if reason is None:
                 made.append(v)
                 continue
-            copies.append({"edit_set": v.edit_set.name, "reason": v.copy,
+            dropped.append({"edit_set": v.edit_set.name, "reason": reason,
                            "replaced_by": spare[found].name if found < len(spare) else None})
             found += 1
         edit_sets, spare = spare[:found], spare[found:]
-    return Augmentation(mesh, regions, groups, frame, made, copies)
+    return Augmentation(mesh, regions, groups, frame, made, dropped)
 
 
 def solve_edit_sets(mesh: Mesh, regions: list[Region], groups: dict, frame, edit_sets: list[EditSet], *,

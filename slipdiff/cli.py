@@ -226,23 +226,17 @@ def _augment(args) -> int:
         return 2
     aug = augment(mesh, edit_sets, category=category, variants=None if args.edit else args.variants, seed=args.seed,
                   iterations=args.iterations, compile=args.compile, device=args.device, progress=True)
-    refused = [v for v in aug.variants if v.problem]
-    if args.edit and refused:
-        raise SlipdiffError(refused[0].problem)
-    if args.edit and aug.copies:
-        raise SlipdiffError(f"{aug.copies[0]['reason']}; nothing written")
-    for c in aug.copies:
+    if args.edit and aug.dropped:
+        raise SlipdiffError(f"{aug.dropped[0]['reason']}; nothing written")
+    for c in aug.dropped:
         print(f"no variant: {c['reason']}; " + (f"made {c['replaced_by']!r} instead" if c["replaced_by"] else
                                                 "no edit set left to draw"), file=sys.stderr)
-    aug.variants = [v for v in aug.variants if not v.problem]
     written = write_variants(aug, args.out)
     figures = [v.figures for v in aug.variants]
     print(f"wrote {written['variants']} variants of {mesh.name} to {args.out}/ (variants.json, variants.png)")
     if figures:
         print(f"converged {sum(v.converged for v in aug.variants)}/{len(figures)}; largest slippage residual "
               f"{max(f['slippage_residual'] for f in figures):.2%}, preserved error {max(f['preserved_error'] for f in figures):.2%}")
-    for v in refused:
-        print(f"refused: {v.problem}", file=sys.stderr)
     slow = [v.edit_set.name for v in aug.variants if not v.converged]
     if slow:
         print(f"{len(slow)} variants did not converge within --iterations (see variants.json): {', '.join(slow[:5])}")
@@ -304,7 +298,7 @@ def _generate(args) -> int:
             causes = ", ".join(f"{k} {v}" for k, v in o["failures"].items())
             print(f"{name:<14} {o['successes']:>3}/{o['variants']:<3} {100 * o['success_rate']:5.1f} % "
                   f"(strict {100 * o['strict_success_rate']:5.1f} %)  {causes}" + (f"  ({o['note']})" if o.get("note") else "")
-                  + (f"  ({len(o['copies'])} edit sets changed nothing: see the report)" if o.get("copies") else ""))
+                  + (f"  ({len(o['dropped'])} edit sets made no variant: see the report)" if o.get("dropped") else ""))
     rates = ", ".join(f"{c} {100 * r:.1f} %" for c, r in summary["categories"].items())
     print(f"{summary['episodes']} validated episodes ({summary['episodes_per_hour']:.0f}/hour){'; ' + rates if rates else ''}")
     if summary["dataset"]:

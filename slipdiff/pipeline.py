@@ -160,7 +160,7 @@ class ObjectResult:
     records: list = field(default_factory=list)  # per variant: see `_record`
     error: str | None = None
     note: str | None = None
-    copies: list = field(default_factory=list)  # edit sets that changed nothing (`Augmentation.copies`)
+    dropped: list = field(default_factory=list)  # edit sets that made no variant (`Augmentation.dropped`)
 
     @property
     def variants(self) -> int:
@@ -275,7 +275,7 @@ def prepare_object(source: Source, out: Path, config: Config, device: str = "cpu
     except SlipdiffError as exc:
         prepared.result.error = str(exc)
         return prepared
-    prepared.augmentation, prepared.result.copies = aug, aug.copies
+    prepared.augmentation, prepared.result.dropped = aug, aug.dropped
     seconds["deform"] += time.perf_counter() - t
     vertices = torch.cat([mesh.vertices[None], torch.stack([v.vertices for v in aug.variants])])
     frames = torch.cat([torch.eye(3, dtype=torch.float64).expand(1, mesh.num_vertices, 3, 3),

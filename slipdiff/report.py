@@ -47,7 +47,7 @@ def success_table(results: list) -> dict:
     """Per object and per category: variants, successes, the rates, grasp changes, failure causes."""
     objects, by_category = {}, {}
     for r in results:
-        extra = ({"note": r.note} if r.note else {}) | ({"copies": r.copies} if r.copies else {})
+        extra = ({"note": r.note} if r.note else {}) | ({"dropped": r.dropped} if r.dropped else {})
         if r.error:
             objects[r.name] = {"category": r.category, "error": r.error} | extra
             continue
@@ -193,7 +193,7 @@ def _page(summary: dict, pictures: dict, records: dict, config: dict) -> str:
                  f"{'; ' + e(o['note']) if o.get('note') else ''}</p>",
                  *[f"<p class=err>no variant: {e(c['reason'])}; "
                    f"{'made ' + repr(c['replaced_by']) + ' instead' if c['replaced_by'] else 'no edit set left to draw'}</p>"
-                   for c in o.get("copies", [])],
+                   for c in o.get("dropped", [])],
                  f"<img src='objects/{e(name)}.png' alt='slippable regions of {e(name)}'>",
                  f"<img src='variants/{e(name)}/variants.png' alt='variants of {e(name)}'>"]
         if pictures.get(name):

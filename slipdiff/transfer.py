@@ -16,8 +16,8 @@ Stage 2 comes in two kinds (`stage2=`): "paper" is the paper's literal one, g'_i
 hand keeps its pose relative to the object and the fingers their commands; C is the identity);
 "slipdiff" (the default) is the one above, which does more than the paper: it re-centres and turns
 the grasp on the mapped contacts and widens or narrows the fingers, and, where the mapped grasp
-collides, raises it along its approach (a grasp whose fingertips only meet the table; the mapped
-contacts stay on the pads) or else replaces it by a nearby antipodal grasp on the variant (new
+collides, raises it along its approach (a grasp whose fingertips only meet the table, or a wider
+part of the variant below the contacts; the mapped contacts stay on the pads) or else replaces it by a nearby antipodal grasp on the variant (new
 contacts, not the mapped ones). `Transfer.grasp_changes` says per variant which of these happened:
 kept, adjusted, raised or replaced. Before any simulation both kinds check contact normals that
 leave the friction cone after the deformation (a curvature change) and hand-object collisions.
@@ -43,11 +43,12 @@ from .grasp import (GRASP_SAMPLES, MAX_NORMAL_ANGLE, antipodal_grasps, clear_of_
                     hand_collides, lowest_hand_point, opening_for, pad_misses, points_in_boxes, points_in_fingers)
 from .ik import PathResult, solve_path
 from .mesh import Mesh
-from .robot import GRIP_SQUEEZE, MAX_OPENING, Panda, load_panda
+from .robot import GRIP_SQUEEZE, MAX_OPENING, PAD_HALF_LENGTH, Panda, load_panda
 from .sim.criteria import rotation_angle
 
 SAMPLES = 1500  # canonical surface points carried to each variant for collision checks
 ADJUST_RADIUS = 0.02  # m: how far a replacement grasp may be from the mapped one
+RAISE_STEP = 0.001  # m: a colliding grasp is tried this much further back along its approach at a time
 OPEN_PHASES = {"approach", "descend", "retreat"}
 CONTACT_GAP = 0.002  # m: surface this close to a pad counts as touching it
 STAGE2 = ("slipdiff", "paper")
@@ -172,9 +173,8 @@ def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Te
         pads = surface_samples(mesh, GRASP_SAMPLES, seed=1)
         collides = _grasp_collides(mesh, samples, pads, points, grasp, width)
         for b in torch.nonzero(collides & ~curvature)[:, 0].tolist():
-            higher = clear_of_table(grasp[b].detach().numpy(), float(width[b]), float(points[b, :, 2].amin()))
-            higher = None if higher is None else torch.as_tensor(higher, dtype=grasp.dtype)
-            if higher is not None and not _grasp_collides(mesh, samples, pads, points[b:b + 1], higher[None], width[b:b + 1])[0]:
+            higher = _raised(mesh, samples, pads, points[b:b + 1], grasp[b], width[b:b + 1], contacts[b])
+            if higher is not None:
                 grasp[b], collides[b], raised[b] = higher, False, True
         for b in torch.nonzero(curvature | collides)[:, 0].tolist():
             found = _nearby_grasp(points[b].detach(), faces, grasp[b].detach())
@@ -252,6 +252,25 @@ def _grasp_collides(mesh, samples, pads, points, grasp, width) -> torch.Tensor:
         out[b] = hand_collides(surface[b], G, opening, sweep=APPROACH) or pad_misses(dense[b], G, w) \
             or lowest_hand_point(G, opening) < float(table[b]) + 0.001
     return out
+
+
+def _raised(mesh, samples, pads, points, grasp, width, contacts) -> torch.Tensor | None:
+    """The colliding `grasp` of one variant moved back along its approach, past the table's clearance
+    and then RAISE_STEP at a time, until the open hand meets neither the variant nor the table (a
+    narrower variant's fingertips that would land on a wider part below the contacts, or on the
+    table); None where clearing the table alone moves it too far (`clear_of_table`) or the steps past it
+    would take the mapped contacts further than PAD_HALF_LENGTH - 2 mm from the TCP."""
+    pose = clear_of_table(grasp.detach().numpy(), float(width[0]), float(points[0, :, 2].amin()))
+    if pose is None:
+        return None
+    approach = pose[:3, 2]
+    depth = float(((contacts.detach().numpy() - pose[:3, 3]) @ approach).max())  # of the lower contact, below the TCP
+    for back in np.arange(0.0, max(PAD_HALF_LENGTH - 0.002 - depth, 0.0) + 1e-9, RAISE_STEP):
+        higher = torch.as_tensor(pose, dtype=grasp.dtype).clone()
+        higher[:3, 3] -= torch.as_tensor(approach * back, dtype=grasp.dtype)
+        if not _grasp_collides(mesh, samples, pads, points, higher[None], width)[0]:
+            return higher
+    return None
 
 
 def _nearby_grasp(points: torch.Tensor, faces: torch.Tensor, mapped: torch.Tensor):

@@ -197,12 +197,10 @@ def test_a_widened_plate_keeps_its_side_and_stretches_its_well():
 
 
 def test_slippage_residual_counts_what_the_deformation_added(mug):
-    from slipdiff.augment import compile_all
     from slipdiff.quality import slippage_residual
 
-    mesh, regions, groups, _ = mug
-    aug = augment(mesh, [EditSet("wider", (Radial("wall", 1.1),))], regions=regions)
-    compiled = compile_all(aug)[0]
+    mesh, regions, groups, frame = mug
+    compiled = compile_edits(mesh, regions, groups, frame, EditSet("wider", (Radial("wall", 1.1),)))
     assert abs(slippage_residual(mesh, regions, groups, compiled, mesh.vertices)) < 1e-12
     bent = mesh.vertices.clone()
     wall = groups["wall"][0]
@@ -431,11 +429,27 @@ def test_an_edit_set_that_changes_nothing_is_no_variant_and_the_next_set_is_made
     seed = next(s for s in range(50) if noop in random.Random(s).sample(sets, 2))
     aug = augment(mesh, sets, variants=2, seed=seed, regions=regions, score=False)
     assert sorted(v.edit_set.name for v in aug.variants) == ["bore x0.9", "bore x1.1"]  # the spare one drawn instead
-    (copy,) = aug.copies
+    (copy,) = aug.dropped
     assert copy["edit_set"] == "bore as it is" and copy["replaced_by"] in ("bore x0.9", "bore x1.1")
     assert "a copy of the canonical shape" in copy["reason"] and "radial on 'bore'" in copy["reason"]
     every = augment(mesh, sets, regions=regions, score=False)  # nothing left to draw: two variants, one copy
-    assert len(every.variants) == 2 and [c["replaced_by"] for c in every.copies] == [None]
+    assert len(every.variants) == 2 and [c["replaced_by"] for c in every.dropped] == [None]
+
+
+def test_an_edit_set_that_folds_the_surface_is_no_variant_and_the_next_set_is_made():
+    """The main job takes its variants from `augment`: a shape that runs into itself is not simulated."""
+    import random
+
+    mesh, regions, groups, _ = edit_context("mug")
+    folds = EditSet("wall x0.5", (Radial("wall", 0.5),))  # the outer wall pushed in through the inner one
+    mild = preset("container", set(groups))[:2]
+    seed = next(s for s in range(50) if folds in random.Random(s).sample([folds, *mild], 2))
+    aug = augment(mesh, [folds, *mild], variants=2, seed=seed, regions=regions)
+    assert sorted(v.edit_set.name for v in aug.variants) == sorted(e.name for e in mild)
+    (dropped,) = aug.dropped
+    assert dropped["edit_set"] == "wall x0.5" and dropped["replaced_by"] in [e.name for e in mild]
+    assert "folds the surface over or makes it intersect itself" in dropped["reason"]
+    assert all(v.figures["inverted_faces"] == 0 and v.figures["self_intersections"] == 0 for v in aug.variants)
 
 
 def test_cli_refuses_an_edit_that_changes_nothing(tmp_path, capsys):

@@ -12,6 +12,7 @@ from slipdiff.correspondence import face_normals
 from slipdiff.demo import object_points
 from slipdiff.errors import SlipdiffError
 from slipdiff.grasp import TABLE_CLEARANCE, lowest_hand_point, opening_for
+from slipdiff.robot import PAD_HALF_LENGTH
 from slipdiff.transfer import check_collisions, solve_joints, stage1, transfer
 
 
@@ -164,6 +165,28 @@ def test_the_demo_grasp_of_a_large_real_part_is_kept_on_its_own_shape():
     demo = cached_demo(mesh)
     out = transfer(demo, mesh, *scaled(mesh, 1, 1, 1))
     assert out.grasp_changes == ["kept"] and not out.replaced.any()
+
+
+def test_fingertips_that_would_land_on_a_wider_part_below_the_contacts_are_raised_keeping_them():
+    """The spider gear widens below its grasp; 30 % flatter, the mapped grasp's fingertips would come
+    down on the teeth under the contacts, well above the table. Moved back along the approach until
+    they clear, the mapped contacts still on the pads, it collides nowhere on the way."""
+    from slipdiff.demo import cached_demo
+    from slipdiff.pipeline import _load
+    from slipdiff.realmeshes import real_sources
+
+    mesh, _ = _load(next(s for s in real_sources(None) if s.name == "gear_spider_gear"))
+    demo = cached_demo(mesh)
+    vertices, frames = scaled(mesh, 1, 1, 0.7)
+    mapped = transfer(demo, mesh, vertices, frames, adjust=False)
+    assert check_collisions(demo, mesh, vertices, mapped).any()  # the premise
+    out = transfer(demo, mesh, vertices, frames)
+    assert out.grasp_changes == ["raised"] and torch.equal(out.contacts, mapped.contacts)
+    assert not check_collisions(demo, mesh, vertices, out).any()
+    back = (mapped.grasp[0, :3, 3] - out.grasp[0, :3, 3]).numpy()
+    assert np.allclose(out.grasp[0, :3, :3], mapped.grasp[0, :3, :3])
+    assert back @ out.grasp[0, :3, 2].numpy() == pytest.approx(np.linalg.norm(back))  # straight back along the approach
+    assert 0.0 < np.linalg.norm(back) <= PAD_HALF_LENGTH
 
 
 def test_the_hand_opens_wider_by_what_the_object_slid_in_it_before_it_lets_go(nut_demo):
