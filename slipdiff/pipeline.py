@@ -272,6 +272,9 @@ def prepare_object(source: Source, out: Path, config: Config, device: str = "cpu
         seconds["demo"] += time.perf_counter() - t
         t = time.perf_counter()
         aug = augment(mesh, category=mesh.category, variants=config.variants, seed=config.seed, device=device)
+        if not aug.variants:
+            raise SlipdiffError(f"{mesh.name}: no edit set of the {mesh.category} preset makes a valid variant of this mesh "
+                                f"({len(aug.dropped)} tried; the first: {aug.dropped[0]['reason']})")
     except SlipdiffError as exc:
         prepared.result.error = str(exc)
         return prepared

@@ -126,8 +126,14 @@ def inverted_faces(mesh: Mesh, v: torch.Tensor) -> int:
 
 
 def self_intersections(mesh: Mesh, v: torch.Tensor) -> int:
-    """Faces that lie inside the solid: the winding number just outside a face is about 0 for a surface
-    that does not cross itself, and near 1 where the face has pushed into another part."""
+    """Faces the deformation pushed inside the solid: the winding number just outside a face is about 0
+    for a surface that does not cross itself, and near 1 where the face has pushed into another part.
+    Faces already inside on the canonical mesh (a CAD export's overlapping shells) are not counted."""
+    return int((_inside(mesh, v) & ~_inside(mesh, mesh.vertices)).sum())
+
+
+def _inside(mesh: Mesh, v: torch.Tensor) -> np.ndarray:
+    """(F,) bool: the point just outside each face is inside the surface `v` (winding number over 0.5)."""
     import igl
 
     n = face_area_vectors(mesh.faces, v)
@@ -137,7 +143,7 @@ def self_intersections(mesh: Mesh, v: torch.Tensor) -> int:
     probes = centres + 1e-4 * scale * n / length.clamp_min(1e-30)
     w = igl.fast_winding_number(np.ascontiguousarray(v.numpy()), np.ascontiguousarray(mesh.faces.numpy()),
                                 np.ascontiguousarray(probes.numpy()))
-    return int((np.abs(w) > 0.5).sum())
+    return np.abs(w) > 0.5
 
 
 def triangle_quality(faces: torch.Tensor, v: torch.Tensor) -> float:

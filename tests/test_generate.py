@@ -199,3 +199,17 @@ def test_push_goes_through_lerobot_up_to_the_network(tmp_path, monkeypatch, caps
     assert main(["push", str(run), "--repo-id", "not-a-repo-id"]) == 2
     assert main(["push", str(run), "--repo-id", "me/mugs"]) == 0
     assert calls == [("me/mugs", 1, {"private": False, "tags": ["slipdiff", "franka_panda", "augmentation"]})]
+
+
+def test_an_object_whose_edit_sets_all_fold_it_is_named_in_the_run_not_a_crash(tmp_path, monkeypatch):
+    """The differential's arm folded under 20 of its 24 bracket edit sets: a mesh under all of them
+    gets no variants, and the main job says so for that object (the job itself goes on)."""
+    from slipdiff import pipeline
+    from slipdiff.augment import Augmentation
+
+    folded = {"edit_set": "bore x1.1", "reason": "edit set 'bore x1.1' folds the surface over", "replaced_by": None}
+    monkeypatch.setattr(pipeline, "augment", lambda mesh, **_: Augmentation(mesh, [], {}, None, [], [folded]))
+    prepared = pipeline.prepare_object(pipeline.Source("hex_nut"), tmp_path, pipeline.Config(objects=["hex_nut"]))
+    assert prepared.result.error == ("hex_nut: no edit set of the fastener preset makes a valid variant of this mesh "
+                                     "(1 tried; the first: edit set 'bore x1.1' folds the surface over)")
+    assert prepared.todo == []

@@ -41,6 +41,21 @@ def test_a_bevel_gear_gets_one_piece_per_tooth_although_its_root_is_a_cone(name)
     assert not bool(torch.isin(groups["teeth"][0].vertices, groups["body"][0].vertices).any())
 
 
+def test_faces_already_inside_a_cad_export_are_not_counted_against_its_variants():
+    """The differential's arm has 32 faces just inside another part as drawn: its own shape, and an edit
+    set that pushes nothing into the solid, count none; a fold is still found."""
+    from slipdiff.quality import _inside, self_intersections
+
+    mesh, _ = _load(next(s for s in real_sources(None) if s.name == "bracket_arm"))
+    assert int(_inside(mesh, mesh.vertices).sum()) == 32 and self_intersections(mesh, mesh.vertices) == 0
+    mild = next(e for e in preset("bracket", set(name_regions(mesh, detect_regions(mesh), "bracket")))
+                if e.name == "base wider x1.1, holes kept")
+    assert augment(mesh, [mild]).variants[0].figures["self_intersections"] == 0
+    squashed = mesh.vertices.clone()
+    squashed[:, 0] = squashed[:, 0].abs()  # one half folded onto the other
+    assert self_intersections(mesh, squashed) > 100
+
+
 def test_a_bolt_without_a_thread_gets_head_and_shank_edits(tmp_path):
     head = mf.Manifold.cylinder(6.0, 10.0, 10.0, 6)  # a hex head
     shank = mf.Manifold.cylinder(40.0, 4.0, 4.0, 48).translate((0, 0, -40))
