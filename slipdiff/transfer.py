@@ -18,9 +18,10 @@ hand keeps its pose relative to the object and the fingers their commands; C is 
 the grasp on the mapped contacts and widens or narrows the fingers, and, where the mapped grasp
 collides, raises it along its approach (a grasp whose fingertips only meet the table, or a wider
 part of the variant below the contacts; the mapped contacts stay on the pads) or else replaces it
-by a nearby antipodal grasp on the variant (new contacts, not the mapped ones). `Transfer.grasp_changes` says per variant which of these happened:
-kept, adjusted, raised or replaced. Before any simulation both kinds check contact normals that
-leave the friction cone after the deformation (a curvature change) and hand-object collisions.
+by a nearby antipodal grasp on the variant (new contacts, not the mapped ones).
+`Transfer.grasp_changes` says per variant which of these happened: kept, adjusted, raised or
+replaced. Before any simulation both kinds check contact normals that leave the friction cone after
+the deformation (a curvature change) and hand-object collisions.
 Stages 1 and 2 are torch ops, differentiable in the variant's vertices (and so in edit parameters).
 """
 
