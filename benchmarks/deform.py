@@ -1,11 +1,15 @@
 """Deformation speed and quality. Last line: one JSON object.
 
-Speed: the built-in mug (about 10k vertices), 24 radial variants sharing one handle set, a fixed
-number of iterations: our solver in ARAP mode against libigl's ARAP (same handles, targets,
-iterations, plain local/global iterations in both), measured in the same run; also the full slippage
-solver, plain and with its Anderson acceleration (the library's default). `ours` is the solver with
-torch.compile (float64; its one-off compile is reported as setup); eager and float32 runs beside it. Time against vertex count on
-the mug at about 1k, 10k and 100k vertices. Quality: every preset of every built-in object and of
+Speed: the built-in mug (about 10k vertices), 24 radial variants sharing one handle set, all in one
+run against libigl's ARAP with the same handles and targets, with the energy slipdiff runs (spokes)
+and with libigl's default for triangle meshes (spokes and rims):
+- the default path, the solver `augment` and the main job run (slippage mode, Anderson acceleration,
+  float64, eager, their iteration cap and tolerance), eager and with `compile=True` (its one-off
+  compile reported as setup), against libigl at the iteration count the default path took
+  (`speedup_default`);
+- plain local/global iterations at a fixed count (ITERATIONS) in both: ARAP mode (the same algorithm
+  and energy as libigl's spokes) eager, compiled, float32, and the slippage solver.
+Time against vertex count on the mug at about 1k, 10k and 100k vertices. Quality: every preset of every built-in object and of
 the real meshes, with uniform scaling, axis-aligned scaling and libigl ARAP on the same edits.
 
 Run: python benchmarks/deform.py [--quick]   (--quick: speed only)
@@ -13,6 +17,7 @@ Run: python benchmarks/deform.py [--quick]   (--quick: speed only)
 
 from __future__ import annotations
 
+import inspect
 import json
 import resource
 import sys
@@ -24,7 +29,7 @@ import numpy as np
 import torch
 
 from slipdiff import BUILTINS, detect_regions, load_builtin, prepare
-from slipdiff.augment import augment, compile_all
+from slipdiff.augment import augment, compile_all, solve_edit_sets
 from slipdiff.deform import SlippageSolver
 from slipdiff.edits import EditSet, Radial, compile_edits, name_regions, object_frame
 from slipdiff.quality import arap_precompute, arap_solve, axis_scaling, quality, uniform_scaling
@@ -46,9 +51,13 @@ def radial_batch(mesh, variants=24):
     return [compile_edits(mesh, regions, groups, frame, es) for es in sets]
 
 
-def time_ours(mesh, compiled, mode, dtype=torch.float64, compile=False, accelerate=False):
-    """(setup seconds, solve seconds) for all variants at once; a compiled solver is warmed up first.
-    accelerate off: plain local/global iterations, the same algorithm libigl runs."""
+DEFAULTS = inspect.signature(solve_edit_sets).parameters  # what augment() and the main job run
+
+
+def time_ours(mesh, compiled, mode, dtype=torch.float64, compile=False, accelerate=False, iterations=ITERATIONS, tol=0.0):
+    """(setup seconds, solve seconds, iterations of the slowest variant) for all variants at once; a
+    compiled solver is warmed up first. accelerate off: plain local/global iterations, the same
+    algorithm libigl runs."""
     t = time.perf_counter()
     solver = SlippageSolver(mesh.vertices, mesh.faces, compiled[0].constraints, mode=mode, dtype=dtype, compile=compile)
     targets = torch.stack([c.targets for c in compiled])
@@ -56,13 +65,14 @@ def time_ours(mesh, compiled, mode, dtype=torch.float64, compile=False, accelera
         solver.solve(targets, iterations=2, tol=0, accelerate=accelerate)  # the one-off compile
     setup = time.perf_counter() - t
     t = time.perf_counter()
-    solver.solve(targets, iterations=ITERATIONS, tol=0, accelerate=accelerate)
-    return setup, time.perf_counter() - t
+    result = solver.solve(targets, iterations=iterations, tol=tol, accelerate=accelerate)
+    return setup, time.perf_counter() - t, int(result.iterations.max())
 
 
-def time_libigl(mesh, compiled):
+def time_libigl(mesh, compiled, iterations, energy):
+    """(setup seconds, solve seconds) of libigl's ARAP, one variant after the other."""
     t = time.perf_counter()
-    data = arap_precompute(mesh, compiled[0], ITERATIONS)
+    data = arap_precompute(mesh, compiled[0], iterations, energy)
     setup = time.perf_counter() - t
     t = time.perf_counter()
     for c in compiled:
@@ -76,30 +86,43 @@ def speed():
     time_ours(mug, compiled[:2], "arap")  # warm-up
     n = len(compiled)
     runs = {}
-    for label, mode, dtype, comp, acc in (("arap_eager_f64", "arap", torch.float64, False, False),
-                                          ("arap_compiled_f64", "arap", torch.float64, True, False),
-                                          ("arap_compiled_f32", "arap", torch.float32, True, False),
-                                          ("slippage_eager_f64", "slippage", torch.float64, False, False),
-                                          ("slippage_compiled_f64", "slippage", torch.float64, True, False),
-                                          ("slippage_compiled_f64_accelerated", "slippage", torch.float64, True, True)):
-        setup, solve = time_ours(mug, compiled, mode, dtype, comp, acc)
-        runs[label] = {"s_per_variant": solve / n, "setup_s": setup}
-    igl_setup, igl = time_libigl(mug, compiled)
+    cap, tol = DEFAULTS["iterations"].default, DEFAULTS["tol"].default
+    for label, comp in (("default", False), ("default_compiled", True)):
+        setup, solve, used = time_ours(mug, compiled, DEFAULTS["mode"].default, DEFAULTS["dtype"].default, comp,
+                                       True, cap, tol)
+        runs[label] = {"s_per_variant": solve / n, "setup_s": setup, "iterations": used}
+    used = runs["default"]["iterations"]
+    for label, mode, dtype, comp in (("arap_eager_f64", "arap", torch.float64, False),
+                                     ("arap_compiled_f64", "arap", torch.float64, True),
+                                     ("arap_compiled_f32", "arap", torch.float32, True),
+                                     ("slippage_eager_f64", "slippage", torch.float64, False),
+                                     ("slippage_compiled_f64", "slippage", torch.float64, True)):
+        setup, solve, _ = time_ours(mug, compiled, mode, dtype, comp)
+        runs[label] = {"s_per_variant": solve / n, "setup_s": setup, "iterations": ITERATIONS}
+    libigl = {}
+    for energy in ("spokes", "default"):
+        for iterations in sorted({ITERATIONS, used}):
+            setup, solve = time_libigl(mug, compiled, iterations, energy)
+            libigl[f"{energy}_{iterations}"] = {"s_per_variant": solve / n, "setup_s": setup, "iterations": iterations}
+    matched = libigl[f"spokes_{used}"]["s_per_variant"]
     scaling = []
     tm = mug.to_trimesh()
     for options in ({"target_faces": 2_000}, {}, {"max_edge": 0.0095}):
         mesh = prepare(tm, remesh=None, **options)  # sizes as asked: no automatic remeshing or edge split
         c = radial_batch(mesh)
-        _, t = time_ours(mesh, c, "slippage", compile=True)
+        _, t, _ = time_ours(mesh, c, "slippage", compile=True)
         scaling.append({"vertices": mesh.num_vertices, "s_per_variant": t / n})
     slope = float(np.polyfit(np.log([s["vertices"] for s in scaling]), np.log([s["s_per_variant"] for s in scaling]), 1)[0])
-    ours = runs["arap_compiled_f64"]["s_per_variant"]
-    return {"vertices": mug.num_vertices, "variants": n, "iterations": ITERATIONS,
-            "ours_s_per_variant": ours, "libigl_arap_s_per_variant": igl / n, "speedup": igl / n / ours,
-            "slippage_s_per_variant": runs["slippage_compiled_f64"]["s_per_variant"],
-            "slippage_accelerated_s_per_variant": runs["slippage_compiled_f64_accelerated"]["s_per_variant"],
-            "speedup_eager_f64": igl / n / runs["arap_eager_f64"]["s_per_variant"],
-            "runs": runs, "libigl_setup_s": igl_setup, "scaling": scaling, "loglog_slope": slope}
+    spokes = libigl[f"spokes_{ITERATIONS}"]["s_per_variant"]
+    return {"vertices": mug.num_vertices, "variants": n, "iterations": ITERATIONS, "default_iterations": used,
+            "default_s_per_variant": runs["default"]["s_per_variant"],
+            "default_compiled_s_per_variant": runs["default_compiled"]["s_per_variant"],
+            "libigl_spokes_s_per_variant": matched,
+            "speedup_default": matched / runs["default"]["s_per_variant"],
+            "speedup_default_compiled": matched / runs["default_compiled"]["s_per_variant"],
+            "speedup_default_vs_libigl_default_energy": libigl[f"default_{used}"]["s_per_variant"] / runs["default"]["s_per_variant"],
+            "speedup_arap_mode": {k: spokes / runs[k]["s_per_variant"] for k in ("arap_eager_f64", "arap_compiled_f64", "arap_compiled_f32")},
+            "runs": runs, "libigl": libigl, "scaling": scaling, "loglog_slope": slope}
 
 
 def quality_table():

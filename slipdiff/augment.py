@@ -18,7 +18,7 @@ from .devices import resolve_device
 from .edits import Compiled, EditError, EditSet, compile_edits, name_regions, object_frame
 from .mesh import Mesh
 from .presets import preset
-from .quality import quality
+from .quality import inside_faces, quality
 from .regions import Region, detect_regions
 
 
@@ -125,6 +125,7 @@ def solve_edit_sets(mesh: Mesh, regions: list[Region], groups: dict, frame, edit
     for k, c in enumerate(compiled):
         batches.setdefault(c.constraints.key(), []).append(k)
     out: list[Variant | None] = [None] * len(compiled)
+    inside_before = inside_faces(mesh, mesh.vertices) if score else None
     bar = tqdm(total=len(compiled), desc=f"deform {mesh.name}", disable=not progress)
     for key, members in batches.items():
         if (key, mode, dtype, device) not in solvers:
@@ -138,7 +139,7 @@ def solve_edit_sets(mesh: Mesh, regions: list[Region], groups: dict, frame, edit
                         float(result.residual[b]), bool(result.converged[b]))
             v.copy = _copy_reason(mesh, compiled[k], v.vertices)
             if score:
-                v.figures = quality(mesh, regions, groups, compiled[k], v.vertices)
+                v.figures = quality(mesh, regions, groups, compiled[k], v.vertices, inside_before)
             out[k] = v
             bar.update(1)
     bar.close()

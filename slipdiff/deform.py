@@ -31,6 +31,7 @@ import scipy.sparse as sp
 import torch
 
 from .errors import SlipdiffError
+from .fit import tangent_basis
 
 MAX_RHS = 128  # cholespy solves at most this many right-hand sides at once
 ANDERSON_DEPTH = 5  # iterates the acceleration mixes
@@ -386,11 +387,7 @@ def _rest_frame(rest, region: SlipRegion, dtype, device) -> dict:
     if region.direction is not None:
         a = region.direction.to(device, dtype)
         out["direction"] = a
-        helper = torch.zeros_like(a)
-        helper[int(torch.argmin(a.abs()))] = 1.0
-        u = torch.linalg.cross(a, helper)
-        u = u / u.norm()
-        out["basis"] = torch.stack([u, torch.linalg.cross(a, u)], dim=1)
+        out["basis"] = tangent_basis(a)
     return out
 
 

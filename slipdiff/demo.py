@@ -24,7 +24,7 @@ import trimesh
 from . import se3
 from .atomic import write_npz
 from .errors import SlipdiffError
-from .grasp import Grasp, antipodal_grasps, half_turn, opening_for
+from .grasp import REJECTIONS, Grasp, antipodal_grasps, half_turn, opening_for
 from .ik import solve_path
 from .mesh import Mesh
 from .robot import GRIP_SQUEEZE, MAX_OPENING, load_panda
@@ -280,10 +280,13 @@ def record_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), atte
     start = rest_pose(points, layout.start_xy, 0.0)
     goal = rest_pose(points, layout.goal_xy, layout.goal_yaw)
     centre = (points.min(0) + points.max(0)) / 2
-    grasps = antipodal_grasps(surface, table_height=points[:, 2].min(), seed=seed)
+    rejected = Counter()
+    grasps = antipodal_grasps(surface, table_height=points[:, 2].min(), seed=seed, rejected=rejected)
     if not grasps:
+        why = ", ".join(f"{REJECTIONS[k]}: {n}" for k, n in rejected.most_common())
         raise SlipdiffError(f"{mesh.name}: no collision-free antipodal grasp fits the Franka hand "
-                            f"(opening <= {MAX_OPENING * 100:.0f} cm, fingertips above the table)")
+                            f"(opening <= {MAX_OPENING * 100:.0f} cm, fingertips above the table); "
+                            f"of the contacts tried: {why or 'no surface faces sideways'}")
     obj = ObjectModel(convex_parts(points, faces))
     panda = load_panda()
     home_tcp = panda.fk(panda.home).numpy()
@@ -321,8 +324,8 @@ def record_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), atte
                         f"({', '.join(f'{k}: {v}' for k, v in causes.items())})")
 
 
-# Bump when recording changes, so cached demos are recorded again (7: action[t] is the next target).
-DEMO_FORMAT = 7
+# Bump when recording changes, so cached demos are recorded again (8: each contact within its own cone).
+DEMO_FORMAT = 8
 
 
 def cached_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), seed: int = 0) -> Demo:

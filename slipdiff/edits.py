@@ -22,7 +22,7 @@ import torch
 
 from .deform import Constraints, SlipRegion
 from .errors import SlipdiffError
-from .fit import CylinderFit, PlaneFit
+from .fit import CylinderFit, PlaneFit, tangent_basis
 from .mesh import Mesh
 from .regions import Region
 
@@ -687,9 +687,7 @@ def _teeth_by_slices(bore: Region, z: torch.Tensor, radial: torch.Tensor, r: tor
     `phases` bins, so that no bin is empty), and the teeth are what lies TEETH_FROM of the slice's
     tooth height above its root. Returns the teeth and the least root, or None where no slice has
     teeth as high as MIN_TOOTH_HEIGHT."""
-    from .fit import _tangent_basis
-
-    basis = _tangent_basis(bore.fit.axis)
+    basis = tangent_basis(bore.fit.axis)
     theta = torch.atan2(radial @ basis[:, 1], radial @ basis[:, 0])
     outer = theta[r > 0.9 * r.max()].to(torch.complex128)
     counts = torch.arange(MIN_TEETH, 121)

@@ -162,7 +162,7 @@ def _newton_cylinder(points, axis0, c_m, lam, lam_h, tol, max_iter):
     centre0, radius0, height0 = _circle_start(points, axis0)
 
     def make(a0):
-        basis = _tangent_basis(a0)
+        basis = tangent_basis(a0)
 
         def energy(x):
             c, a = x[:3], a0 + basis @ x[3:5]
@@ -204,7 +204,7 @@ def _newton_cylinder(points, axis0, c_m, lam, lam_h, tol, max_iter):
 
 def _circle_start(points, axis):
     """Centre, radius and height of an algebraic circle fit in the plane perpendicular to `axis`."""
-    u = _tangent_basis(axis)
+    u = tangent_basis(axis)
     xy = points @ u
     A = torch.cat([2 * xy, torch.ones_like(xy[:, :1])], dim=1)
     sol = torch.linalg.lstsq(A, xy.pow(2).sum(dim=1, keepdim=True)).solution.squeeze(1)
@@ -214,7 +214,7 @@ def _circle_start(points, axis):
     return centre, r, z.max() - z.min()
 
 
-def _tangent_basis(a: torch.Tensor) -> torch.Tensor:
+def tangent_basis(a: torch.Tensor) -> torch.Tensor:
     """A (3, 2) orthonormal basis of the plane perpendicular to the unit vector a."""
     helper = torch.zeros_like(a)
     helper[int(torch.argmin(a.abs()))] = 1.0

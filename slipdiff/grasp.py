@@ -10,6 +10,7 @@ a box (the object's surface points are tested, which needs no signed distance).
 from __future__ import annotations
 
 import functools
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,9 +32,19 @@ HAND_BOX = ((-0.032, 0.032), (-0.104, 0.104), (-0.131, HAND_BOTTOM))
 OPENING_MARGIN = 0.01  # extra opening before closing, m
 TABLE_CLEARANCE = 0.004  # fingertips stay this far above the table, m
 MAX_NORMAL_ANGLE = np.radians(15)  # between a contact normal and the closing axis
+CLOSING_TURN = np.radians(10)  # closing directions turned from straight in, for faces that are not parallel
 GRASP_SAMPLES = 6000  # surface points a grasp is searched and its pads checked on (`pad_misses` needs them this dense)
 COLLISION_STRIDE = 3  # every third surface sample is enough to find the hand inside the object
 MAX_TILT = np.radians(40)  # of the closing axis from horizontal (a plate's sloped rim)
+# why a contact or a pair of contacts tried by the grasp search is no grasp
+REJECTIONS = {
+    "no_opposite": "no surface opposite the contact, or material in front of its pad",
+    "too_wide": "wider than the hand opens",
+    "outside_cone": f"a normal over {np.degrees(MAX_NORMAL_ANGLE):.0f} degrees from the closing axis",
+    "too_low": "too low for the fingertips to clear the table",
+    "hand_collides": "the hand runs into the object on its way down",
+    "pad_off_surface": "a pad on an edge or a tip",
+}
 
 
 @dataclass
@@ -207,15 +218,18 @@ def surface_samples(mesh: trimesh.Trimesh, count: int, seed: int = 0):
 
 def antipodal_grasps(mesh: trimesh.Trimesh, *, table_height: float = 0.0, samples: int = GRASP_SAMPLES,
                      candidates: int = 600, seed: int = 0, max_width: float = MAX_OPENING - OPENING_MARGIN,
-                     approach: float = 0.1, near: tuple[np.ndarray, float] | None = None) -> list[Grasp]:
+                     approach: float = 0.1, near: tuple[np.ndarray, float] | None = None,
+                     rejected: Counter | None = None) -> list[Grasp]:
     """Collision-free antipodal grasps on `mesh` (object frame, metres, resting on z = table_height), best first.
 
     Each candidate contact p (normal n, near horizontal) is paired with the first surface point q
-    behind it along -n; the pair is kept when q's normal faces back within the friction-cone angle, the
-    width fits the hand, the fingertips clear the table, and neither the grasp nor the descent along
+    behind it along -n, and along -n turned CLOSING_TURN about the vertical either way; the pair is
+    kept when both normals lie within MAX_NORMAL_ANGLE of the closing axis p -> q, the width fits the
+    hand, the fingertips clear the table, and neither the grasp nor the descent along
     `approach` metres puts the hand into the object. Score: normal misalignment plus the horizontal
     distance of the grasp centre from the object's centre of mass and the tilt (lower is better).
     near: (point, radius) to look only for contacts within radius of a point (a grasp to replace).
+    rejected: a Counter that gets why each contact or pair tried was not a grasp (REJECTIONS).
     """
     points, faces, normals = surface_samples(mesh, samples, seed)
     com = mesh.center_mass if mesh.is_volume else points.mean(0)
@@ -224,27 +238,40 @@ def antipodal_grasps(mesh: trimesh.Trimesh, *, table_height: float = 0.0, sample
     if near is not None:
         horizontal &= np.linalg.norm(points - near[0], axis=1) < near[1]
     starts = rng.permutation(np.flatnonzero(horizontal))[:candidates]
-    grasps = []
+    grasps, rejected = [], Counter() if rejected is None else rejected
     for i in starts:
-        for j in _opposite_contacts(points, normals, i):
+        pairs = set().union(*(_opposite_contacts(points, closing, i) for closing in _closing_directions(normals[i])))
+        if not pairs:
+            rejected["no_opposite"] += 1
+        for j in pairs:
             grasp = _grasp(mesh, points, faces, normals, i, j, com, table_height, max_width, approach)
-            if grasp is not None:
+            if isinstance(grasp, Grasp):
                 grasps.append(grasp)
+            else:
+                rejected[grasp] += 1
     grasps.sort(key=lambda g: g.score)
     return grasps
 
 
-def _opposite_contacts(points: np.ndarray, normals: np.ndarray, i: int) -> set[int]:
-    """Where the other finger meets the object when closing from p = points[i] along -normal.
+def _closing_directions(normal: np.ndarray) -> list[np.ndarray]:
+    """Directions to close along from a contact: straight in (-normal), and turned about the vertical
+    by CLOSING_TURN either way, so that two faces up to twice that from parallel (a tapered part) are
+    each met within its cone."""
+    turns = [trimesh.transformations.rotation_matrix(a, [0, 0, 1])[:3, :3] for a in (CLOSING_TURN, -CLOSING_TURN)]
+    return [-normal] + [-(turn @ normal) for turn in turns]
+
+
+def _opposite_contacts(points: np.ndarray, closing: np.ndarray, i: int) -> set[int]:
+    """Where the other finger meets the object when closing from p = points[i] along `closing`.
 
     Two answers: the first surface behind p (a wall held from both sides, one finger in a cavity) and
     the outermost point on the line (the whole object between the fingers); p itself must be the
     outermost material in front of the pad.
     """
-    p, n = points[i], normals[i]
+    p, n = points[i], -closing
     rel = points - p
-    t = rel @ -n  # depth behind p along -n
-    off_line = np.linalg.norm(rel + t[:, None] * n, axis=1)
+    t = rel @ closing  # depth behind p along the closing direction
+    off_line = np.linalg.norm(rel - t[:, None] * closing, axis=1)
     if np.any((t < -1e-3) & (off_line < PAD_HALF_WIDTH)):
         return set()  # material in front of p: the pad would touch that first
     ahead = np.flatnonzero((t > 1e-3) & (off_line < 1.5e-3))
@@ -253,22 +280,26 @@ def _opposite_contacts(points: np.ndarray, normals: np.ndarray, i: int) -> set[i
     return {int(ahead[np.argmin(t[ahead])]), int(ahead[np.argmax(t[ahead])])}
 
 
-def _grasp(mesh, points, faces, normals, i, j, com, table_height, max_width, approach) -> Grasp | None:
-    """The grasp with contacts i (+y finger) and j (-y finger), or None where it does not hold."""
+def _grasp(mesh, points, faces, normals, i, j, com, table_height, max_width, approach) -> Grasp | str:
+    """The grasp with contacts i (+y finger) and j (-y finger), or why there is none (a REJECTIONS key)."""
     p, q, n = points[i], points[j], normals[i]
     closing = q - p
     width = float(np.linalg.norm(closing))
-    if width > max_width or normals[j] @ n > -np.cos(MAX_NORMAL_ANGLE):
-        return None
+    if width > max_width:
+        return "too_wide"
     axis = closing / width
     angle = max(np.arccos(np.clip(-n @ axis, -1, 1)), np.arccos(np.clip(normals[j] @ axis, -1, 1)))
+    if angle > MAX_NORMAL_ANGLE:  # each contact's own cone, not the two normals' angle (a tapered part)
+        return "outside_cone"
     centre = (p + q) / 2
     pose = clear_of_table(_tcp_frame(centre, -closing), width, table_height)
     if pose is None:
-        return None
+        return "too_low"
     opening = opening_for(width)
-    if hand_collides(points[::COLLISION_STRIDE], pose, opening, sweep=approach) or pad_misses(points, pose, width):
-        return None
+    if hand_collides(points[::COLLISION_STRIDE], pose, opening, sweep=approach):
+        return "hand_collides"
+    if pad_misses(points, pose, width):
+        return "pad_off_surface"
     bary = trimesh.triangles.points_to_barycentric(mesh.triangles[[faces[i], faces[j]]], np.stack([p, q]))
     tilt = np.degrees(np.arcsin(min(1.0, abs(axis[2]))))
     score = np.degrees(angle) + 0.2 * tilt + 100 * np.linalg.norm((centre - com)[:2])

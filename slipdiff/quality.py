@@ -22,8 +22,10 @@ from .mesh import Mesh
 from .regions import Region
 
 
-def quality(mesh: Mesh, regions: list[Region], groups: dict, compiled: Compiled, vertices: torch.Tensor) -> dict:
-    """All figures for one variant (vertices (N, 3), unit frame)."""
+def quality(mesh: Mesh, regions: list[Region], groups: dict, compiled: Compiled, vertices: torch.Tensor,
+            inside_before: np.ndarray | None = None) -> dict:
+    """All figures for one variant (vertices (N, 3), unit frame); inside_before: `inside_faces` of the
+    canonical mesh, computed once for all its variants (else here)."""
     v = vertices.detach().to(torch.float64).cpu()
     p = mesh.vertices
     h = compiled.constraints.handles
@@ -32,7 +34,7 @@ def quality(mesh: Mesh, regions: list[Region], groups: dict, compiled: Compiled,
         "slippage_residual": slippage_residual(mesh, regions, groups, compiled, v),
         "preserved_error": preserved_error(mesh, groups, compiled, v),
         "inverted_faces": inverted_faces(mesh, v),
-        "self_intersections": self_intersections(mesh, v),
+        "self_intersections": self_intersections(mesh, v, inside_before),
         "watertight": bool(mesh.to_trimesh(v).is_watertight),
         "triangle_quality_ratio": triangle_quality(mesh.faces, v) / triangle_quality(mesh.faces, p),
     }
@@ -125,14 +127,16 @@ def inverted_faces(mesh: Mesh, v: torch.Tensor) -> int:
     return int(((n0 * n1).sum(1) <= 1e-12 * area0.pow(2)).sum())
 
 
-def self_intersections(mesh: Mesh, v: torch.Tensor) -> int:
+def self_intersections(mesh: Mesh, v: torch.Tensor, inside_before: np.ndarray | None = None) -> int:
     """Faces the deformation pushed inside the solid: the winding number just outside a face is about 0
     for a surface that does not cross itself, and near 1 where the face has pushed into another part.
-    Faces already inside on the canonical mesh (a CAD export's overlapping shells) are not counted."""
-    return int((_inside(mesh, v) & ~_inside(mesh, mesh.vertices)).sum())
+    Faces already inside on the canonical mesh (a CAD export's overlapping shells; `inside_before`
+    where known) are not counted."""
+    before = inside_faces(mesh, mesh.vertices) if inside_before is None else inside_before
+    return int((inside_faces(mesh, v) & ~before).sum())
 
 
-def _inside(mesh: Mesh, v: torch.Tensor) -> np.ndarray:
+def inside_faces(mesh: Mesh, v: torch.Tensor) -> np.ndarray:
     """(F,) bool: the point just outside each face is inside the surface `v` (winding number over 0.5)."""
     import igl
 
@@ -175,12 +179,14 @@ def axis_scaling(mesh: Mesh, compiled: Compiled, frame: ObjectFrame) -> torch.Te
     return frame.origin + s_axis * along + s_across * (d - along)
 
 
-def arap_precompute(mesh: Mesh, compiled: Compiled, iterations: int):
-    """Baseline: libigl's ARAP precomputation for the compiled edit set's handles."""
+def arap_precompute(mesh: Mesh, compiled: Compiled, iterations: int, energy: str = "default"):
+    """Baseline: libigl's ARAP precomputation for the compiled edit set's handles. energy: libigl's
+    'default' (spokes and rims on a triangle mesh) or 'spokes', the energy slipdiff's solver runs."""
     import igl
 
     data = igl.ARAPData()
     data.max_iter = iterations
+    data.energy = {"default": igl.ARAP_ENERGY_TYPE_DEFAULT, "spokes": igl.ARAP_ENERGY_TYPE_SPOKES}[energy]
     v = np.ascontiguousarray(mesh.vertices.numpy())
     igl.arap_precomputation(v, np.ascontiguousarray(mesh.faces.numpy()), 3,
                             np.ascontiguousarray(compiled.constraints.handles.numpy().astype(np.int32)), data)

@@ -1,5 +1,7 @@
 """Source demonstrations: the grasp planner, the scripted expert in MuJoCo, and the Demo file."""
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -28,12 +30,30 @@ def test_antipodal_grasps_on_a_box_pinch_opposite_faces():
     assert all(a.score <= b.score for a, b in zip(grasps, grasps[1:]))
 
 
+def test_a_tapered_block_is_pinched_across_faces_that_are_not_parallel():
+    # plan view: a trapezoid whose sides are 10 degrees from the y axis either way (20 degrees from
+    # parallel), 9 cm long so its ends are too far apart for the hand: only the sides can be pinched,
+    # each within its cone of a closing axis between them, though no side is within 15 degrees of
+    # facing the other straight on
+    taper = np.tan(np.radians(10))
+    outline = [(-0.02 + 0.045 * taper, -0.045), (0.02 - 0.045 * taper, -0.045),
+               (0.02 + 0.045 * taper, 0.045), (-0.02 - 0.045 * taper, 0.045)]
+    block = trimesh.convex.convex_hull([(x, y, z) for x, y in outline for z in (0.0, 0.03)])
+    grasps = antipodal_grasps(block, table_height=0.0)
+    assert grasps
+    for g in grasps[:10]:
+        assert g.normal_angle <= MAX_NORMAL_ANGLE
+        assert abs(g.pose[:3, 1][0]) > np.cos(MAX_NORMAL_ANGLE)  # closing across the sides
+
+
 def test_object_too_wide_for_the_hand_is_refused_with_a_reason():
     cube = trimesh.creation.box([0.12, 0.12, 0.12])
     mesh = prepare(cube, name="big_cube")
     mesh.units = "m"
-    with pytest.raises(SlipdiffError, match="big_cube: no collision-free antipodal grasp fits the Franka hand"):
+    with pytest.raises(SlipdiffError, match="big_cube: no collision-free antipodal grasp fits the Franka hand") as refused:
         record_demo(mesh)
+    # why the contacts tried were no grasps, most common first: here, the cube is wider than the hand
+    assert re.search(r"of the contacts tried: wider than the hand opens: \d+, ", str(refused.value))
 
 
 def test_scripted_demo_of_the_nut_lifts_and_places(nut_demo):

@@ -44,10 +44,10 @@ def test_a_bevel_gear_gets_one_piece_per_tooth_although_its_root_is_a_cone(name)
 def test_faces_already_inside_a_cad_export_are_not_counted_against_its_variants():
     """The differential's arm has 32 faces just inside another part as drawn: its own shape, and an edit
     set that pushes nothing into the solid, count none; a fold is still found."""
-    from slipdiff.quality import _inside, self_intersections
+    from slipdiff.quality import inside_faces, self_intersections
 
     mesh, _ = _load(next(s for s in real_sources(None) if s.name == "bracket_arm"))
-    assert int(_inside(mesh, mesh.vertices).sum()) == 32 and self_intersections(mesh, mesh.vertices) == 0
+    assert int(inside_faces(mesh, mesh.vertices).sum()) == 32 and self_intersections(mesh, mesh.vertices) == 0
     mild = next(e for e in preset("bracket", set(name_regions(mesh, detect_regions(mesh), "bracket")))
                 if e.name == "base wider x1.1, holes kept")
     assert augment(mesh, [mild]).variants[0].figures["self_intersections"] == 0
