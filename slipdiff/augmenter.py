@@ -48,8 +48,9 @@ class Augmenter:
 
     source: a built-in name, a mesh file (at real size: its units inferred from its size and
     category unless given) or a prepared `Mesh`; category: the preset's (a built-in's own by default);
-    demo: the source demonstration (default: the scripted expert's, cached); ranges: narrower value
-    ranges than the preset's, {"family.value" or "value": (lo, hi)}; points: object surface points per
+    demo: the source demonstration (default: the scripted expert's, cached); reach: how many times
+    the span of the preset's own points each range is (`Preset.widened`; 1, the default: the span);
+    ranges: narrower value ranges than that, {"family.value" or "value": (lo, hi)}; points: object surface points per
     frame; stage2: "slipdiff" or "paper"; compile: torch.compile the solver's local step (a one-off
     compile of seconds per process, then about twice as fast); dtype: the solver's (float32 by default:
     training data, not gradients: on the mug the shapes differ from float64's by at most 3e-4 of the
@@ -57,7 +58,8 @@ class Augmenter:
     "cpu", "cuda"; see `slipdiff.devices`; the episodes come back on the CPU).
     """
 
-    def __init__(self, source, category: str | None = None, demo: Demo | None = None, *, ranges: dict | None = None,
+    def __init__(self, source, category: str | None = None, demo: Demo | None = None, *, reach: float = 1.0,
+                 ranges: dict | None = None,
                  points: int = POINTS, iterations: int = ITERATIONS, stage2: str = "slipdiff", compile: bool = False,
                  dtype: torch.dtype = torch.float32, units=None, size=None, device="cpu"):
         self.mesh = _load(source, category, units, size)
@@ -68,7 +70,7 @@ class Augmenter:
         self.regions = detect_regions(self.mesh)
         self.groups = name_regions(self.mesh, self.regions, self.category)
         self.frame = object_frame(self.mesh, self.groups, self.regions)
-        self.space = category_preset(self.category, set(self.groups)).restricted(ranges or {})
+        self.space = category_preset(self.category, set(self.groups)).widened(reach).restricted(ranges or {})
         self.demo = demo if demo is not None else cached_demo(self.mesh)
         self.iterations, self.stage2, self.compile, self.dtype = iterations, stage2, compile, dtype
         self.device = resolve_device(device)

@@ -45,7 +45,7 @@ class Preset:
     def __reduce__(self):
         # the families' builders are lambdas: a copy (a DataLoader worker's) is built again from the
         # category, the region names and the ranges
-        ranges = {f"{n}.{v}": r for n, f in self.families.items() for v, r in f.ranges.items()}
+        ranges = {n: dict(f.ranges) for n, f in self.families.items()}
         return _restore, (self.category, set(self.names), ranges)
 
     def edit_set(self, point: dict) -> EditSet:
@@ -89,6 +89,19 @@ class Preset:
                             f"its values: {', '.join(sorted(f'{n}.{v}' for n, f in self.families.items() for v in f.ranges))}")
         return Preset(self.category, self.names, families, self.points)
 
+    def widened(self, reach: float) -> Preset:
+        """The same preset with every range `reach` times as wide about its centre (1: the span of the
+        preset's own points, known to give sound shapes; wider draws more shapes that fail the
+        pre-simulation checks, and reaches shapes farther from the canonical one)."""
+        if not reach >= 1:
+            raise EditError(f"reach = {reach:g}: the space can only be widened (reach >= 1)")
+        families = {}
+        for name, family in self.families.items():
+            new = {v: ((lo + hi) / 2 - reach * (hi - lo) / 2, (lo + hi) / 2 + reach * (hi - lo) / 2)
+                   for v, (lo, hi) in family.ranges.items()}
+            families[name] = Family(name, family.build, new)
+        return Preset(self.category, self.names, families, self.points)
+
     def draw(self, generator: torch.Generator, count: int = 1) -> list[dict]:
         """`count` new points: a family with the share of the preset's points it has, each of its values
         uniform in its range."""
@@ -107,7 +120,9 @@ class Preset:
 
 
 def _restore(category: str, names: set, ranges: dict) -> Preset:
-    return category_preset(category, names).restricted(ranges)
+    preset = category_preset(category, names)
+    families = {n: Family(n, f.build, ranges[n]) for n, f in preset.families.items()}
+    return Preset(preset.category, preset.names, families, preset.points)
 
 
 def _spans(points: list[dict]) -> dict[str, dict[str, tuple[float, float]]]:

@@ -63,7 +63,7 @@ class SlippageAugment:
     """New transferred episodes on newly drawn shapes of one object (see the module's notes).
 
     source: a source-demo dataset folder, an `Augmenter`, a built-in name or a mesh file (with
-    category); options go to `Augmenter` (ranges, points, iterations, stage2, device, ...). With
+    category); options go to `Augmenter` (reach, ranges, points, iterations, stage2, device, ...). With
     device="cuda" inside DataLoader workers, give the loader multiprocessing_context="spawn" (CUDA does
     not start in forked processes).
     """

@@ -51,6 +51,21 @@ def test_ranges_outside_what_the_preset_allows_are_refused():
     assert all(0.95 <= p["height"] <= 1.05 for p in narrow.draw(torch.Generator().manual_seed(1), 50) if "height" in p)
 
 
+def test_a_widened_space_reaches_past_the_presets_span_and_survives_pickling():
+    space = category_preset("container", {"wall", "inner_wall"})
+    wide = space.widened(1.5)
+    assert wide.families["height"].ranges["height"] == pytest.approx((0.7, 1.3))  # (0.8, 1.2) half as wide again
+    assert wide.families["bulge"].ranges["amplitude"] == pytest.approx((-0.0875, 0.1375))
+    assert pickle.loads(pickle.dumps(wide)).families["height"].ranges == wide.families["height"].ranges
+    heights = [p["height"] for p in wide.draw(torch.Generator().manual_seed(2), 200) if p["family"] == "height"]
+    assert min(heights) < 0.8 and max(heights) > 1.2  # beyond every fixed point
+    wide.edit_set({"family": "height", "height": 1.29})
+    with pytest.raises(EditError, match="outside what the preset allows"):
+        space.edit_set({"family": "height", "height": 1.29})
+    with pytest.raises(EditError, match="reach = 0.5: the space can only be widened"):
+        space.widened(0.5)
+
+
 def test_an_augmenter_applies_the_same_params_the_same_way_and_survives_pickling(nut):
     params = nut.get_params(torch.Generator().manual_seed(0), 3)
     first = nut.episodes(params)

@@ -5,16 +5,17 @@ For each object (default: the mug and the nut) and each of --seeds training seed
 `slipdiff.policy.PointCloudPolicy` is trained for the same number of gradient steps on
   (a) source_only: the single source demonstration (`slipdiff demo --out`),
   (b) generated:   the validated dataset of `slipdiff generate` (24 variants of the preset),
-  (c) on_the_fly:  `SlippageAugment` in the DataLoader (new shapes all the time),
+  (c) on_the_fly:  `SlippageAugment` in the DataLoader (new shapes all the time, from the preset's
+                   space widened by --reach),
   (d) pose_only:   the peers' way (MimicGen, DemoGen): the canonical shape at new start and goal
                    places on the table, the demo carried over object-relatively, as many validated
                    episodes as (b),
 and judged by the main job's judge (slipdiff.sim.criteria) on held-out shapes: variants drawn from
-the preset's space with a seed never used in training, and the real meshes of the object's category
+the same widened space with a seed never used in training, and the real meshes of the object's category
 in ../shared/meshes (prepared as the main job prepares them; they have no mapped contacts, so there
 the judge does not check the pads against them). Writes DIR/results.json, DIR/table.md, DIR/plot.png.
 
-Run: python training/experiment.py --out DIR [--quick] [--eval-mesh PATH --eval-category C ...]
+Run: python training/experiment.py --out DIR [--quick] [--reach 1.5] [--eval-mesh PATH --eval-category C ...]
 """
 
 from __future__ import annotations
@@ -51,6 +52,11 @@ from slipdiff.transforms import AugmentedWindows, SlippageAugment
 SETS = ("source_only", "generated", "on_the_fly", "pose_only")
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "meshes"
 EVAL_SEED = 987_654  # held-out shapes: never a training seed
+# Held-out shapes and (c)'s come from the preset's space half as wide again as the span of its 24
+# points: within that span a policy trained on the source demo alone already carries over (it
+# succeeded on all 30 held-out variants of the mug and of the nut at reach 1), so the experiment
+# would not tell the training sets apart; (b) still trains on the 24 points themselves.
+REACH = 1.5
 HORIZON, BATCH = 10, 64
 
 
@@ -105,9 +111,10 @@ def pose_only_dataset(aug: Augmenter, count: int, root: Path, seed: int) -> int:
     return len(episodes)
 
 
-def training_data(name: str, out: Path, variants: int, workers: int) -> dict:
-    """The datasets of (a), (b) and (d) for one object, made once (kept in OUT/data)."""
-    aug = Augmenter(name)
+def training_data(name: str, out: Path, variants: int, workers: int, reach: float) -> dict:
+    """The datasets of (a), (b) and (d) for one object, made once (kept in OUT/data), and the
+    augmenter of (c) and of the held-out shapes, drawing from the preset's space widened by `reach`."""
+    aug = Augmenter(name, reach=reach)
     data = out / "data" / name
     source = data / "source"
     if not source.exists():
@@ -154,6 +161,9 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, help="training seeds per set (default 3; --quick 1)")
     p.add_argument("--steps", type=int, help="gradient steps per policy (default 1500; --quick 20)")
     p.add_argument("--held-out", type=int, help="held-out variants per object (default 10; --quick 1)")
+    p.add_argument("--reach", type=float, default=REACH,
+                   help=f"the space (c) trains on and the held-out shapes come from: the span of the preset's 24 "
+                        f"points widened this many times about its centre (default {REACH:g}; 1: the span)")
     p.add_argument("--eval-mesh", action="append", default=[], help="another held-out real mesh (repeatable)")
     p.add_argument("--eval-category", action="append", default=[], help="its category (one per --eval-mesh)")
     p.add_argument("--evaluate-only", action="store_true",
@@ -175,8 +185,8 @@ def main(argv=None) -> int:
     extra = [Source(Path(m).stem, m, c) for m, c in zip(args.eval_mesh, args.eval_category)]
     rows, per_mesh = [], {}
     for name in objects:
-        data = None if args.evaluate_only else training_data(name, out, 2 if quick else 24, args.workers)
-        aug = Augmenter(name) if data is None else data["augmenter"]
+        data = None if args.evaluate_only else training_data(name, out, 2 if quick else 24, args.workers, args.reach)
+        aug = Augmenter(name, reach=args.reach) if data is None else data["augmenter"]
         reals = [s for s in real_sources(SHARED, fetched=False) if s.category == aug.category][: 1 if quick else None]
         jobs = evaluation_jobs(aug, held_out, reals + [s for s in extra if s.category == aug.category])
         made = f"{data['episodes']} episodes for (b) and (d)" if data else "the policies trained before"
@@ -202,7 +212,7 @@ def main(argv=None) -> int:
                 print(f"  {kind:<11} seed {seed}: {sum(done)}/{len(done)} held-out shapes, train {time.perf_counter() - t:.0f} s, "
                       f"loss {np.mean(losses[-20:]):.4f}", flush=True)
     results = summarise(rows, per_mesh, seeds)
-    results.update(objects=objects, steps=steps, minutes=round((time.perf_counter() - started) / 60, 1), quick=quick,
+    results.update(objects=objects, steps=steps, reach=args.reach, minutes=round((time.perf_counter() - started) / 60, 1), quick=quick,
                    evaluate_only=args.evaluate_only)
     write_json(out / "results.json", results)
     write_json(out / "rollouts.json", rows)
