@@ -36,6 +36,7 @@ CLOSING_TURN = np.radians(10)  # closing directions turned from straight in, for
 GRASP_SAMPLES = 6000  # surface points a grasp is searched and its pads checked on (`pad_misses` needs them this dense)
 COLLISION_STRIDE = 3  # every third surface sample is enough to find the hand inside the object
 MAX_TILT = np.radians(40)  # of the closing axis from horizontal (a plate's sloped rim)
+_CLOSING_TURNS = [trimesh.transformations.rotation_matrix(a, [0, 0, 1])[:3, :3] for a in (CLOSING_TURN, -CLOSING_TURN)]
 # why a contact or a pair of contacts tried by the grasp search is no grasp
 REJECTIONS = {
     "no_opposite": "no surface opposite the contact, or material in front of its pad",
@@ -257,8 +258,7 @@ def _closing_directions(normal: np.ndarray) -> list[np.ndarray]:
     """Directions to close along from a contact: straight in (-normal), and turned about the vertical
     by CLOSING_TURN either way, so that two faces up to twice that from parallel (a tapered part) are
     each met within its cone."""
-    turns = [trimesh.transformations.rotation_matrix(a, [0, 0, 1])[:3, :3] for a in (CLOSING_TURN, -CLOSING_TURN)]
-    return [-normal] + [-(turn @ normal) for turn in turns]
+    return [-normal] + [-(turn @ normal) for turn in _CLOSING_TURNS]
 
 
 def _opposite_contacts(points: np.ndarray, closing: np.ndarray, i: int) -> set[int]:
@@ -268,7 +268,7 @@ def _opposite_contacts(points: np.ndarray, closing: np.ndarray, i: int) -> set[i
     the outermost point on the line (the whole object between the fingers); p itself must be the
     outermost material in front of the pad.
     """
-    p, n = points[i], -closing
+    p = points[i]
     rel = points - p
     t = rel @ closing  # depth behind p along the closing direction
     off_line = np.linalg.norm(rel - t[:, None] * closing, axis=1)

@@ -69,7 +69,7 @@ class Preset:
     def restricted(self, ranges: dict[str, tuple[float, float]]) -> Preset:
         """The same preset with narrower ranges: {"family.value": (lo, hi)} or {"value": (lo, hi)} for
         every family that has it; a range wider than the preset allows is refused."""
-        families = dict(self.families)
+        families = {}
         used = set()
         for name, family in self.families.items():
             new = dict(family.ranges)
@@ -82,12 +82,12 @@ class Preset:
                                         f"for {name!r} ({allowed[0]:g} to {allowed[1]:g})")
                     new[value] = (float(lo), float(hi))
                     used.add(key)
-            families[name] = Family(name, family.build, new)
+            families[name] = new
         unknown = set(ranges) - used
         if unknown:
             raise EditError(f"no family of the {self.category} preset has {', '.join(sorted(unknown))}; "
                             f"its values: {', '.join(sorted(f'{n}.{v}' for n, f in self.families.items() for v in f.ranges))}")
-        return Preset(self.category, self.names, families, self.points)
+        return self.with_ranges(families)
 
     def widened(self, reach: float) -> Preset:
         """The same preset with every range `reach` times as wide about its centre (1: the span of the
@@ -95,11 +95,13 @@ class Preset:
         pre-simulation checks, and reaches shapes farther from the canonical one)."""
         if not reach >= 1:
             raise EditError(f"reach = {reach:g}: the space can only be widened (reach >= 1)")
-        families = {}
-        for name, family in self.families.items():
-            new = {v: ((lo + hi) / 2 - reach * (hi - lo) / 2, (lo + hi) / 2 + reach * (hi - lo) / 2)
-                   for v, (lo, hi) in family.ranges.items()}
-            families[name] = Family(name, family.build, new)
+        return self.with_ranges({name: {v: ((lo + hi) / 2 - reach * (hi - lo) / 2, (lo + hi) / 2 + reach * (hi - lo) / 2)
+                                        for v, (lo, hi) in family.ranges.items()}
+                                 for name, family in self.families.items()})
+
+    def with_ranges(self, ranges: dict[str, dict[str, tuple[float, float]]]) -> Preset:
+        """The same families and points with the given ranges, {family: {value: (lo, hi)}}, unchecked."""
+        families = {n: Family(n, f.build, ranges[n]) for n, f in self.families.items()}
         return Preset(self.category, self.names, families, self.points)
 
     def draw(self, generator: torch.Generator, count: int = 1) -> list[dict]:
@@ -120,9 +122,7 @@ class Preset:
 
 
 def _restore(category: str, names: set, ranges: dict) -> Preset:
-    preset = category_preset(category, names)
-    families = {n: Family(n, f.build, ranges[n]) for n, f in preset.families.items()}
-    return Preset(preset.category, preset.names, families, preset.points)
+    return category_preset(category, names).with_ranges(ranges)
 
 
 def _spans(points: list[dict]) -> dict[str, dict[str, tuple[float, float]]]:
