@@ -9,10 +9,11 @@ and with libigl's default for triangle meshes (spokes and rims):
   (`speedup_default`);
 - plain local/global iterations at a fixed count (ITERATIONS) in both: ARAP mode (the same algorithm
   and energy as libigl's spokes) eager, compiled, float32, and the slippage solver.
-Time against vertex count on the mug at about 1k, 10k and 100k vertices. Quality: every preset of every built-in object and of
+Time against vertex count on the mug at about 1k, 10k and 100k vertices. Convergence: how far the
+default path ends from the shape 400 iterations reach, over every built-in's preset. Quality: every preset of every built-in object and of
 the real meshes, with uniform scaling, axis-aligned scaling and libigl ARAP on the same edits.
 
-Run: python benchmarks/deform.py [--quick]   (--quick: speed only)
+Run: python benchmarks/deform.py [--quick]   (--quick: speed and convergence only)
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from slipdiff import BUILTINS, detect_regions, load_builtin, prepare
 from slipdiff.augment import augment, compile_all, solve_edit_sets
 from slipdiff.deform import SlippageSolver
 from slipdiff.edits import EditSet, Radial, compile_edits, name_regions, object_frame
+from slipdiff.presets import preset
 from slipdiff.quality import arap_precompute, arap_solve, axis_scaling, quality, uniform_scaling
 
 warnings.filterwarnings("ignore")
@@ -125,6 +127,35 @@ def speed():
             "runs": runs, "libigl": libigl, "scaling": scaling, "loglog_slope": slope}
 
 
+def convergence(reference_iterations=400):
+    """How far the default path ends from the converged shape: every built-in's preset solved with the
+    default cap and tolerance and again with `reference_iterations` (tolerance 0), the distance as a
+    fraction of the variant's largest move from rest; and the iterations the default took."""
+    out = {}
+    for name in BUILTINS:
+        mesh = load_builtin(name)
+        regions = detect_regions(mesh)
+        groups = name_regions(mesh, regions, mesh.category)
+        frame = object_frame(mesh, groups, regions)
+        batches = {}
+        for c in (compile_edits(mesh, regions, groups, frame, es) for es in preset(mesh.category, set(groups))):
+            batches.setdefault(c.constraints.key(), []).append(c)
+        errors, iterations, converged = [], [], 0
+        for members in batches.values():
+            solver = SlippageSolver(mesh.vertices, mesh.faces, members[0].constraints)
+            targets = torch.stack([c.targets for c in members])
+            reference = solver.solve(targets, iterations=reference_iterations, tol=0).vertices
+            result = solver.solve(targets, iterations=DEFAULTS["iterations"].default, tol=DEFAULTS["tol"].default)
+            move = (reference - mesh.vertices).norm(dim=-1).amax(dim=1).clamp_min(1e-12)
+            errors += ((result.vertices - reference).norm(dim=-1).amax(dim=1) / move).tolist()
+            iterations += result.iterations.tolist()
+            converged += int(result.converged.sum())
+        out[name] = {"variants": len(errors), "converged": converged, "error_median": float(np.median(errors)),
+                     "error_max": max(errors), "iterations_mean": float(np.mean(iterations))}
+        print(name, json.dumps(out[name]), flush=True)
+    return out
+
+
 def quality_table():
     cases = [(name, load_builtin(name), BUILTINS[name].category) for name in BUILTINS]
     for file, category in (("container_cup.stl", "container"), ("container_can.stl", "container"),
@@ -167,6 +198,7 @@ def quality_row(name, mesh, category):
 if __name__ == "__main__":
     result = speed()
     print("speed:", json.dumps(result, indent=1), flush=True)
+    result["convergence"] = convergence()
     if "--quick" not in sys.argv:
         result["quality"] = quality_table()
     result["peak_memory_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

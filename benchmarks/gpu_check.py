@@ -44,11 +44,11 @@ def solver_gradcheck(device: torch.device) -> dict:
     base = (rest[handles] + 0.05 * torch.randn(len(handles), 3, dtype=torch.float64, generator=gen)).to(device)
     weights = torch.randn(len(rest), 3, dtype=torch.float64, generator=gen).to(device)
     out = {}
-    for accelerate, iterations in ((False, 3), (True, 6)):
-        def f(t):
-            return (solver.solve(t, iterations=iterations, tol=0, accelerate=accelerate).vertices[0] * weights).sum()
+    for accelerate in (False, True):
+        def f(t):  # the implicit gradient of the converged shape
+            return (solver.solve(t, iterations=1000, tol=0, accelerate=accelerate).vertices[0] * weights).sum()
         out["accelerated" if accelerate else "plain"] = bool(
-            torch.autograd.gradcheck(f, (base.clone().requires_grad_(),), eps=1e-6, atol=1e-5))
+            torch.autograd.gradcheck(f, (base.clone().requires_grad_(),), eps=1e-6, atol=1e-5, fast_mode=True))
     return out
 
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import torch
 from tqdm import tqdm
 
-from .deform import SlippageSolver
+from .deform import ITERATIONS, TOL, SlippageSolver
 from .devices import resolve_device
 from .edits import Compiled, EditError, EditSet, compile_edits, name_regions, object_frame
 from .mesh import Mesh
@@ -64,7 +64,7 @@ class Augmentation:
 
 
 def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str | None = None,
-            variants: int | None = None, seed: int = 0, iterations: int = 60, tol: float = 1e-3,
+            variants: int | None = None, seed: int = 0, iterations: int = ITERATIONS, tol: float = TOL,
             mode: str = "slippage", regions: list[Region] | None = None, score: bool = True,
             compile: bool = False, device="cpu", progress: bool = False) -> Augmentation:
     """Make variants of `mesh` from `edit_sets` (default: the category's preset).
@@ -111,7 +111,7 @@ def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str
 
 
 def solve_edit_sets(mesh: Mesh, regions: list[Region], groups: dict, frame, edit_sets: list[EditSet], *,
-                    iterations: int = 60, tol: float = 1e-3, mode: str = "slippage", score: bool = True,
+                    iterations: int = ITERATIONS, tol: float = TOL, mode: str = "slippage", score: bool = True,
                     compile: bool = False, progress: bool = False, solvers: dict | None = None,
                     dtype: torch.dtype = torch.float64, device="cpu") -> list[Variant]:
     """Compile and solve edit sets; those that share handles and regions are solved together, by one

@@ -37,8 +37,8 @@ from .sim.validate import gripping_frames, variant_job
 from .transfer import check_collisions, solve_joints, transfer
 
 POINTS = 256  # surface points of the object per frame in `observation.object_points`
-# solver iterations: most variants converge in 11-25; a bulge that creeps does not within 60 either,
-# and the batch waits for its slowest member
+# solver iterations on the fly: fewer than `slipdiff.deform.ITERATIONS` (the batch waits for its slowest
+# member, and a training step for the batch); most preset variants end within 4-38 there
 ITERATIONS = 30
 CANONICAL = "canonical"  # the family name of the canonical shape itself
 

@@ -8,6 +8,7 @@ import os
 import sys
 from pathlib import Path
 
+from .deform import ITERATIONS
 from .errors import SlipdiffError
 
 
@@ -101,7 +102,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="one edit, e.g. radial:wall:1.2 or bulge:region=wall,amplitude=0.05; "
                         "all --edit options form one variant (instead of the preset)")
     a.add_argument("--seed", type=int, default=0, help="seed for choosing edit sets (default 0)")
-    a.add_argument("--iterations", type=_count(1), default=60, help="solver iterations at most (default 60)")
+    a.add_argument("--iterations", type=_count(1), default=ITERATIONS, help=f"solver iterations at most (default {ITERATIONS})")
     a.add_argument("--max-edge", type=float, help="split edges longer than this (unit box) before deforming")
     a.add_argument("--remesh", type=_remesh, default="auto", metavar="EDGE|auto|off", help=REMESH_HELP)
     a.add_argument("--compile", action="store_true", help="torch.compile the solver (a one-off compile; faster from a few dozen variants)")

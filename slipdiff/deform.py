@@ -15,9 +15,9 @@ fit), a sphere, or the rigidly moved rest shape for preserved features. Global s
 system whose matrix depends only on the canonical mesh, the handle set and the regions, so it is
 factorised once (sparse Cholesky, cholespy) and reused for every iteration and every variant.
 
-Everything between the handle targets and the output is torch: gradients flow to the targets (and so
-to the edit parameters) through the iterations, the linear solves using a custom backward that reuses
-the factorisation.
+Everything between the handle targets and the output is torch. Gradients to the targets (and so to
+the edit parameters) are those of the converged shape, by implicit differentiation of the fixed point
+(`_FixedPoint`), the linear solves using a custom backward that reuses the factorisation.
 """
 
 from __future__ import annotations
@@ -35,6 +35,12 @@ from .fit import tangent_basis
 
 MAX_RHS = 128  # cholespy solves at most this many right-hand sides at once
 ANDERSON_DEPTH = 5  # iterates the acceleration mixes
+# the default iteration cap and tolerance: with them the built-ins' presets end within 2e-5 (median) and
+# 1.2 % (worst) of the object's largest move from where 400 iterations end, in 4-38 iterations on average
+ITERATIONS, TOL = 100, 1e-4
+DIVERGING = 10.0  # a mixed iterate whose residual grows this many times over restarts the acceleration
+ADJOINT_TOL = 1e-6  # the adjoint iteration stops when no entry moves more than this (relative to the largest)
+ROTATION_STEPS = 4  # warm-started rotation steps per iteration: enough for them to settle (see `_step`)
 # a preserved feature holds its shape harder than a slippable region holds its kind (weights relative
 # to `region_weight`): holes in a stretched bracket plate stay round within 1 %
 KIND_WEIGHT = {"rigid": 10.0}
@@ -204,16 +210,22 @@ class SlippageSolver:
         eye = torch.eye(3, dtype=self.dtype, device=self.device)[None]
         return (pts - _PROJECT[region.kind](pts, eye, rest))[0]
 
-    def solve(self, targets: torch.Tensor, *, iterations: int = 50, tol: float = 1e-3,
+    def solve(self, targets: torch.Tensor, *, iterations: int = ITERATIONS, tol: float = TOL,
               accelerate: bool = True) -> DeformResult:
         """Deform to handle targets (B, H, 3) (unit frame); returns positions and local frames.
 
         A variant has converged when an iteration moves no vertex by more than `tol` times the
-        largest displacement of any vertex from rest (and 1e-7 absolute). accelerate: Anderson
+        largest displacement of any vertex from rest (or by less than 1e-13). accelerate: Anderson
         acceleration of the local/global iteration (Peng et al. 2018): the next iterate mixes the
-        last ANDERSON_DEPTH ones so that their fixed-point residuals cancel, which removes the slow
-        creep of parts held by few handles; a step that makes the residual grow restarts it.
-        Off, every iteration is one plain local/global step (what libigl's ARAP does).
+        last ANDERSON_DEPTH states (positions and rotations) so that their fixed-point residuals
+        cancel, which removes the slow creep of parts held by few handles. Off, every iteration is one plain local/global step (what
+        libigl's ARAP does).
+
+        Gradients (when the targets require them) are those of the fixed point, not of the
+        iterations: the loop runs without a graph, and the backward solves the adjoint equation
+        v = g + J^T v (J the Jacobian of one iteration at the solution), by the same accelerated
+        iteration (implicit differentiation, as deep equilibrium models do). They are smooth in the
+        targets and do not depend on how many iterations the forward took.
         """
         targets = targets.to(self.device, self.dtype)
         if targets.ndim == 2:
@@ -221,44 +233,66 @@ class SlippageSolver:
         B, n = targets.shape[0], len(self.rest)
         # inside, vertex-major (N, B, 3): every sparse product then reads and writes without copies
         t = targets.transpose(0, 1).contiguous()
-        x = self.rest[:, None].expand(n, B, 3).clone()
-        x[self.handles] = t
         if self.factor is None:
+            x = self.rest[:, None].expand(n, B, 3).clone()
+            x[self.handles] = t
             eye = torch.eye(3, dtype=self.dtype, device=self.device).expand(B, n, 3, 3)
             return DeformResult(x.transpose(0, 1), eye, torch.zeros(B, dtype=torch.long), torch.zeros(B, dtype=self.dtype),
                                 torch.ones(B, dtype=torch.bool))
+        with torch.no_grad():
+            x, state, done_at, residual = self._iterate(t.detach(), iterations, tol, accelerate)
+        if torch.is_grad_enabled() and t.requires_grad:
+            x = _FixedPoint.apply(t, x, self, state, iterations, accelerate)
+        # the local frames of the solution, warm-started from the last iteration's
+        q, _, _ = self._local(self._covariance(x), state[0], self.spread[:, None], self.spoke, ROTATION_STEPS,
+                              self.mode == "slippage")
+        R = _quat_to_matrix(q.permute(1, 2, 0))
+        return DeformResult(x.transpose(0, 1), R.transpose(0, 1), done_at.cpu(), residual.cpu(), (done_at < iterations).cpu())
+
+    def _iterate(self, t: torch.Tensor, iterations: int, tol: float, accelerate: bool):
+        """The local/global iteration from rest to handle targets t (H, B, 3): the last iterate, the
+        rotations it was reached with (warm starts), the iteration each variant converged at and its
+        last move."""
+        n, B = len(self.rest), t.shape[1]
+        x = self.rest[:, None].expand(n, B, 3).clone()
+        x[self.handles] = t
         # per-vertex rotations as quaternion components first, (4, N, B), like the covariances (3, 3, N, B):
         # each entry contiguous, so the compiled local step runs vectorised (six times faster than (N, B, 4))
         q = torch.zeros(4, n, B, dtype=self.dtype, device=self.device)
         q[0] = 1.0
+        state = (q, None)
         # convergence is tracked on the device: one flag per iteration crosses to the host (the early stop)
         done_at = torch.full((B,), iterations, dtype=torch.long, device=self.device)
         residual = torch.zeros(B, dtype=self.dtype, device=self.device)
-        turns = None
-        spread = self.spread[:, None]
         mixer = _Anderson(ANDERSON_DEPTH) if accelerate else None
         for it in range(iterations):
-            # warm-started: one rotation step per iteration after the first
-            q, columns, b0 = self._local(self._covariance(x), q, spread, self.spoke, 1 if it else 3,
-                                         self.mode == "slippage")
-            b = self._arap_rhs(columns, b0)
-            if self.regions:
-                # predictor without region terms, then project its positions: projecting the old x
-                # would hold every region back from sliding along itself
-                pred = self._global(b, None, t, *self.plain)
-                proj, turns = self._projections(pred, q, turns)
-                x_new = self._global(b, proj, t, self.factor, self.coupling)
+            x_new, new_state = self._step(x, t, state)
+            step, reach = self._moves(x_new, x, self.rest)
+            if mixer is None or it == 0:  # the first step fills in the region turns; mixing starts after it
+                x, state = x_new, new_state
             else:
-                x_new = self._global(b, None, t, self.factor, self.coupling)
-            step, reach = self._moves(x_new.detach(), x.detach(), self.rest)
-            x = mixer.next(x, x_new) if mixer is not None else x_new
-            newly = (step < tol * reach + 1e-7) & (done_at == iterations)
+                x, state = _mix(mixer, (x, *state), (x_new, *new_state))
+            newly = (step < tol * reach + 1e-13) & (done_at == iterations)
             done_at = torch.where(newly, it + 1, done_at)
             residual = step
             if bool((done_at < iterations).all()):
                 break
-        R = _quat_to_matrix(q.permute(1, 2, 0))  # the last local step's rotations, as the loop used them
-        return DeformResult(x.transpose(0, 1), R.transpose(0, 1), done_at.cpu(), residual.cpu(), (done_at < iterations).cpu())
+        return x, state, done_at, residual
+
+    def _step(self, x: torch.Tensor, t: torch.Tensor, state: tuple) -> tuple[torch.Tensor, tuple]:
+        """One local/global iteration x -> G(x) for handle targets t; state: the rotations (vertex
+        quaternions, region turns) it starts from and returns, warm-started (ROTATION_STEPS each)."""
+        q, turns = state
+        q, columns, b0 = self._local(self._covariance(x), q, self.spread[:, None], self.spoke, ROTATION_STEPS,
+                                     self.mode == "slippage")
+        b = self._arap_rhs(columns, b0)
+        if not self.regions:
+            return self._global(b, None, t, self.factor, self.coupling), (q, turns)
+        # predictor without region terms, then project its positions: projecting the old x would hold
+        # every region back from sliding along itself
+        pred = self._global(b, None, t, *self.plain)
+        proj, turns = self._projections(pred, q, turns)
+        return self._global(b, proj, t, self.factor, self.coupling), (q, turns)
 
     def _covariance(self, x: torch.Tensor) -> torch.Tensor:
         """M_i = sum_j w_ij (x_i - x_j)(p_i - p_j)^T for x (N, B, 3); entries first: shape (3, 3, N, B)."""
@@ -298,7 +332,7 @@ class SlippageSolver:
         if turns is None:
             guess = torch.zeros_like(cov).index_add(0, k, _quat_to_matrix(q.permute(1, 2, 0)[ids]))
             turns = _matrix_to_quat_guess(guess / size[..., None])
-        turns = _rotation_part(cov, turns, steps=6)
+        turns = _rotation_part(cov, turns, steps=ROTATION_STEPS + 2)
         turn_m = _quat_to_matrix(turns)  # (K, B, 3, 3)
         total = torch.zeros_like(x)
         for j, (region, rest) in enumerate(zip(self.regions, self._rest_fits)):
@@ -310,15 +344,96 @@ class SlippageSolver:
         return total, turns
 
 
+class _FixedPoint(torch.autograd.Function):
+    """The solution x* = G(x*, t) of the local/global iteration, differentiated implicitly.
+
+    The iteration's state z = (positions, vertex rotations, region turns) is a fixed point of one
+    iteration z = G(z, t); so dL/dt = (dG/dt)^T v with v = g + (dG/dz)^T v (g = dL/dx*, zero for the
+    rotations). v is found by the same Anderson-accelerated iteration as the forward, one
+    vector-Jacobian product of G per step; the rotations are part of z, so a few warm-started
+    rotation steps per iteration give the exact Jacobian.
+    """
+
+    @staticmethod
+    def forward(ctx, t, x, solver, state, iterations, accelerate):
+        ctx.solver, ctx.iterations, ctx.accelerate = solver, iterations, accelerate
+        ctx.z = (x.detach(), *(s.detach() for s in state if s is not None))
+        ctx.save_for_backward(t)
+        return x.clone()
+
+    @staticmethod
+    def backward(ctx, g):
+        (t,) = ctx.saved_tensors
+        solver = ctx.solver
+        with torch.enable_grad():
+            z = [part.clone().requires_grad_() for part in ctx.z]
+            t = t.detach().requires_grad_()
+            x1, state = solver._step(z[0], t, (z[1], z[2] if len(z) > 2 else None))
+            out = [x1, *(s for s in state if s is not None)]
+            v = [g, *(torch.zeros_like(part) for part in z[1:])]
+            mixer = _Anderson(ANDERSON_DEPTH) if ctx.accelerate else None
+            for _ in range(ctx.iterations):
+                jv = torch.autograd.grad(out, z, v, retain_graph=True)
+                new = [jv[0] + g, *jv[1:]]
+                flat, flat_new = _batch_major(v), _batch_major(new)
+                moved = (flat_new - flat).abs().amax(dim=(0, 2))
+                flat = mixer.next(flat, flat_new) if mixer is not None else flat_new
+                v = _unflatten(flat, v)
+                if bool((moved <= ADJOINT_TOL * flat.abs().amax(dim=(0, 2))).all()):
+                    break
+            (gt,) = torch.autograd.grad(out, t, v)
+        return gt, None, None, None, None, None
+
+
+def _mix(mixer: _Anderson, z: tuple, z_new: tuple) -> tuple[torch.Tensor, tuple]:
+    """One Anderson step on the whole state (positions, vertex rotations, region turns): the rotations
+    are mixed with the positions they belong to (mixing positions alone leaves the rotations a hidden
+    state that stalls the acceleration), then put back on the unit sphere."""
+    parts = [p for p in z if p is not None]
+    mixed = _unflatten(mixer.next(_batch_major(parts), _batch_major([p for p in z_new if p is not None])), parts)
+    x, q = mixed[0], mixed[1] / mixed[1].norm(dim=0, keepdim=True)
+    turns = mixed[2] / mixed[2].norm(dim=-1, keepdim=True) if len(mixed) > 2 else None
+    return x, (q, turns)
+
+
+def _batch_major(parts: list[torch.Tensor]) -> torch.Tensor:
+    """State tensors (x (N, B, 3), rotations (4, N, B), turns (K, B, 4)) as one (M, B, 1), for `_Anderson`."""
+    B = parts[0].shape[1]
+    x, rest = parts[0], parts[1:]
+    cols = [x.permute(0, 2, 1).reshape(-1, B)]
+    if rest:
+        cols.append(rest[0].reshape(-1, B))
+    if len(rest) > 1:
+        cols.append(rest[1].permute(0, 2, 1).reshape(-1, B))
+    return torch.cat(cols)[..., None]
+
+
+def _unflatten(flat: torch.Tensor, like: list[torch.Tensor]) -> list[torch.Tensor]:
+    """The inverse of `_batch_major`, shapes taken from `like`."""
+    flat = flat[..., 0]
+    out, at = [], 0
+    for k, part in enumerate(like):
+        size = part.numel() // flat.shape[1]
+        piece = flat[at:at + size]
+        at += size
+        if k == 1:
+            out.append(piece.reshape(part.shape))
+        else:
+            n, B, d = part.shape
+            out.append(piece.reshape(n, d, B).permute(0, 2, 1))
+    return out
+
+
 class _Anderson:
     """Anderson acceleration (type II) of a fixed-point iteration x <- G(x), per variant.
 
     With the residuals f = G(x) - x of the last `depth` iterates, the next iterate is G(x_k) - dG gamma,
     gamma minimising |f_k - dF gamma| (dF, dG: differences of successive f and G). Safeguarded: where a
-    mixed iterate's residual is larger than the last one's, that variant drops its history and goes
-    back to the plain step from the last iterate, which is taken without a check. The normal equations
+    mixed iterate's residual is DIVERGING times the last one's, that variant drops its history and goes
+    back to the plain step from the last iterate, which is taken without a check (a tighter guard, a
+    restart whenever the residual grows, restarts so often that the acceleration stalls). The normal equations
     (dF^T dF, dF^T f) are updated by one new row each iteration, so each pass reads the history once.
-    Torch throughout, without in-place writes, so gradients flow through the mixing.
+    Tensors (M, B, k): B variants, each summed over the other two dimensions.
     """
 
     def __init__(self, depth: int):
@@ -335,7 +450,7 @@ class _Anderson:
         if self.f is None:
             self.f, self.g, self.norm, self.plain = f, g, norm, torch.zeros_like(norm, dtype=torch.bool)
             return g
-        worse = (norm > self.norm) & ~self.plain
+        worse = (norm > DIVERGING * self.norm) & ~self.plain
         df, dg = f - self.f, g - self.g
         row = [(df * old).sum(dim=(0, 2)) for old in self.dF]  # dF_i . df
         new = (df * df).sum(dim=(0, 2))

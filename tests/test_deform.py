@@ -6,7 +6,7 @@ import trimesh
 from conftest import edit_context
 
 from slipdiff.deform import Constraints, SlipRegion, SlippageSolver
-from slipdiff.edits import EditSet, Preserve, Radial, compile_edits
+from slipdiff.edits import Bulge, EditSet, Height, Preserve, Radial, compile_edits
 from slipdiff.fit import fit_cylinder
 
 
@@ -67,9 +67,10 @@ def test_float32_matches_float64(nut):
     assert torch.allclose(r32.vertices.double(), r64.vertices, atol=1e-4)
 
 
-@pytest.mark.parametrize("accelerate, iterations", [(False, 3), (True, 6)])
-def test_gradcheck_on_a_small_mesh(accelerate, iterations):
-    """Through plain iterations, and through the Anderson mixing (which starts at the second)."""
+@pytest.mark.parametrize("accelerate", [True, False])
+def test_gradcheck_of_the_converged_solution_on_a_small_mesh(accelerate):
+    """The implicit gradient against finite differences of the solution, with plain and accelerated
+    iterations (both run to convergence)."""
     ball = trimesh.creation.icosphere(subdivisions=1, radius=0.5)
     rest = torch.tensor(ball.vertices, dtype=torch.float64)
     faces = torch.tensor(ball.faces, dtype=torch.int64)
@@ -82,9 +83,9 @@ def test_gradcheck_on_a_small_mesh(accelerate, iterations):
     weights = torch.randn(len(rest), 3, dtype=torch.float64, generator=gen)
 
     def f(t):
-        return (solver.solve(t, iterations=iterations, tol=0, accelerate=accelerate).vertices[0] * weights).sum()
+        return (solver.solve(t, iterations=1000, tol=0, accelerate=accelerate).vertices[0] * weights).sum()
 
-    assert torch.autograd.gradcheck(f, (base.clone().requires_grad_(),), eps=1e-6, atol=1e-5)
+    assert torch.autograd.gradcheck(f, (base.clone().requires_grad_(),), eps=1e-6, atol=1e-5, fast_mode=True)
 
 
 def test_gradient_of_an_edit_parameter_matches_finite_differences(nut):
@@ -94,7 +95,7 @@ def test_gradient_of_an_edit_parameter_matches_finite_differences(nut):
     def loss(scale):
         c = _compile(nut, Radial("bore", scale), Preserve("flats", "fixed"))
         solver = SlippageSolver(mesh.vertices, mesh.faces, c.constraints)
-        return solver.solve(c.targets, iterations=8, tol=0).vertices[0, probe].norm(dim=1).sum()
+        return solver.solve(c.targets, iterations=300, tol=0).vertices[0, probe].norm(dim=1).sum()
 
     s = torch.tensor(1.1, dtype=torch.float64, requires_grad=True)
     (grad,) = torch.autograd.grad(loss(s), s)
@@ -102,6 +103,46 @@ def test_gradient_of_an_edit_parameter_matches_finite_differences(nut):
     fd = (loss(torch.tensor(1.1 + h, dtype=torch.float64)) - loss(torch.tensor(1.1 - h, dtype=torch.float64))) / (2 * h)
     assert float(grad) == pytest.approx(float(fd), rel=1e-4)
     assert abs(float(grad)) > 1e-3
+
+
+MUG_EDITS = {"radius": (1.1, lambda s: (Radial("wall", s), Radial("inner_wall", s, shift_of="wall"))),
+             "height": (1.15, lambda s: (Height("wall+inner_wall", s),)),
+             "bulge": (0.05, lambda s: (Bulge("wall", s), Bulge("inner_wall", s, reference="wall")))}
+
+
+@pytest.fixture(scope="module")
+def mug():
+    return edit_context("mug")
+
+
+@pytest.mark.parametrize("edit", sorted(MUG_EDITS))
+def test_gradients_of_the_mug_are_those_of_the_converged_shape(mug, edit):
+    """d(mean distance of the handle from the axis) / d(edit parameter): the gradient with 50 and with
+    300 iterations allowed equals central differences of the converged shape for h = 1e-3 and 1e-5
+    within 1 %: the implicit gradient does not depend on how far the forward iterated."""
+    mesh, regions, groups, frame = mug
+    at, make = MUG_EDITS[edit]
+    handle = torch.cat([r.vertices for r in groups["handle"]])
+
+    def targets(s):
+        return compile_edits(mesh, regions, groups, frame, EditSet(edit, make(s))).targets
+
+    solver = SlippageSolver(mesh.vertices, mesh.faces, _compile(mug, *make(at)).constraints)
+
+    def reach(vertices):
+        return vertices[..., handle, :].norm(dim=-1).mean(dim=-1)
+
+    s = [at + d for d in (-1e-3, -1e-5, 1e-5, 1e-3)]
+    converged = solver.solve(torch.stack([targets(torch.tensor(v, dtype=torch.float64)) for v in s]), iterations=300, tol=1e-10)
+    assert bool(converged.converged.all())
+    r = reach(converged.vertices)
+    differences = [float(r[3] - r[0]) / 2e-3, float(r[2] - r[1]) / 2e-5]
+    for iterations in (50, 300):
+        scale = torch.tensor(at, dtype=torch.float64, requires_grad=True)
+        (grad,) = torch.autograd.grad(reach(solver.solve(targets(scale), iterations=iterations).vertices[0]), scale)
+        for fd in differences:
+            assert float(grad) == pytest.approx(fd, rel=0.01), (iterations, differences)
+    assert abs(differences[1]) > 0.05
 
 
 def test_anderson_acceleration_reaches_the_same_fixed_point_sooner(nut):
