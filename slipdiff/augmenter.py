@@ -38,7 +38,7 @@ from .transfer import check_collisions, solve_joints, transfer
 
 POINTS = 256  # surface points of the object per frame in `observation.object_points`
 # solver iterations on the fly: fewer than `slipdiff.deform.ITERATIONS` (the batch waits for its slowest
-# member, and a training step for the batch); most preset variants end within 4-38 there
+# member, and a training step for the batch)
 ITERATIONS = 30
 CANONICAL = "canonical"  # the family name of the canonical shape itself
 

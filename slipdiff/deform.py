@@ -35,9 +35,10 @@ from .fit import tangent_basis
 
 MAX_RHS = 128  # cholespy solves at most this many right-hand sides at once
 ANDERSON_DEPTH = 5  # iterates the acceleration mixes
-# the default iteration cap and tolerance: with them the built-ins' presets end within 2e-5 (median) and
-# 1.2 % (worst) of the object's largest move from where 400 iterations end, in 4-38 iterations on average
-ITERATIONS, TOL = 100, 1e-4
+# the default iteration cap and tolerance (how far they end from the converged shape: `python
+# benchmarks/deform.py --quick`, docs/benchmarks.md; tol=1e-4, iterations=100 end about 100x closer on
+# the mug for about twice the time)
+ITERATIONS, TOL = 60, 1e-3
 DIVERGING = 10.0  # a mixed iterate whose residual grows this many times over restarts the acceleration
 ADJOINT_TOL = 1e-6  # the adjoint iteration stops when no entry moves more than this (relative to the largest)
 ROTATION_STEPS = 4  # warm-started rotation steps per iteration: enough for them to settle (see `_step`)

@@ -105,6 +105,7 @@ def test_gradient_of_an_edit_parameter_matches_finite_differences(nut):
     assert abs(float(grad)) > 1e-3
 
 
+GRADIENT_TOL = 1e-4  # a tolerance that means converged, for gradients of the converged shape
 MUG_EDITS = {"radius": (1.1, lambda s: (Radial("wall", s), Radial("inner_wall", s, shift_of="wall"))),
              "height": (1.15, lambda s: (Height("wall+inner_wall", s),)),
              "bulge": (0.05, lambda s: (Bulge("wall", s), Bulge("inner_wall", s, reference="wall")))}
@@ -119,7 +120,8 @@ def mug():
 def test_gradients_of_the_mug_are_those_of_the_converged_shape(mug, edit):
     """d(mean distance of the handle from the axis) / d(edit parameter): the gradient with 50 and with
     300 iterations allowed equals central differences of the converged shape for h = 1e-3 and 1e-5
-    within 1 %: the implicit gradient does not depend on how far the forward iterated."""
+    within 1 %: the implicit gradient does not depend on how many iterations the forward took, once
+    it has converged (the default tolerance, 1e-3, stops the height edit short by 1-2 %)."""
     mesh, regions, groups, frame = mug
     at, make = MUG_EDITS[edit]
     handle = torch.cat([r.vertices for r in groups["handle"]])
@@ -139,7 +141,8 @@ def test_gradients_of_the_mug_are_those_of_the_converged_shape(mug, edit):
     differences = [float(r[3] - r[0]) / 2e-3, float(r[2] - r[1]) / 2e-5]
     for iterations in (50, 300):
         scale = torch.tensor(at, dtype=torch.float64, requires_grad=True)
-        (grad,) = torch.autograd.grad(reach(solver.solve(targets(scale), iterations=iterations).vertices[0]), scale)
+        solved = solver.solve(targets(scale), iterations=iterations, tol=GRADIENT_TOL)
+        (grad,) = torch.autograd.grad(reach(solved.vertices[0]), scale)
         for fd in differences:
             assert float(grad) == pytest.approx(fd, rel=0.01), (iterations, differences)
     assert abs(differences[1]) > 0.05
