@@ -41,7 +41,7 @@ ANDERSON_DEPTH = 5  # iterates the acceleration mixes
 ITERATIONS, TOL = 60, 1e-3
 DIVERGING = 10.0  # a mixed iterate whose residual grows this many times over restarts the acceleration
 ADJOINT_TOL = 1e-6  # the adjoint iteration stops when no entry moves more than this (relative to the largest)
-ROTATION_STEPS = 4  # warm-started rotation steps per iteration: enough for them to settle (see `_step`)
+ROTATION_STEPS = 1  # warm-started rotation steps per iteration: the fixed point does not depend on it (see `solve`)
 # a preserved feature holds its shape harder than a slippable region holds its kind (weights relative
 # to `region_weight`): holes in a stretched bracket plate stay round within 1 %
 KIND_WEIGHT = {"rigid": 10.0}
@@ -212,7 +212,7 @@ class SlippageSolver:
         return (pts - _PROJECT[region.kind](pts, eye, rest))[0]
 
     def solve(self, targets: torch.Tensor, *, iterations: int = ITERATIONS, tol: float = TOL,
-              accelerate: bool = True) -> DeformResult:
+              accelerate: bool = True, rotation_steps: int = ROTATION_STEPS) -> DeformResult:
         """Deform to handle targets (B, H, 3) (unit frame); returns positions and local frames.
 
         A variant has converged when an iteration moves no vertex by more than `tol` times the
@@ -220,7 +220,9 @@ class SlippageSolver:
         acceleration of the local/global iteration (Peng et al. 2018): the next iterate mixes the
         last ANDERSON_DEPTH states (positions and rotations) so that their fixed-point residuals
         cancel, which removes the slow creep of parts held by few handles. Off, every iteration is one plain local/global step (what
-        libigl's ARAP does).
+        libigl's ARAP does). rotation_steps: warm-started rotation steps per iteration; the
+        solution does not depend on it, but residuals below about 1e-9 come sooner with 4 (each
+        step costs about a third of an iteration).
 
         Gradients (when the targets require them) are those of the fixed point, not of the
         iterations: the loop runs without a graph, and the backward solves the adjoint equation
@@ -241,16 +243,16 @@ class SlippageSolver:
             return DeformResult(x.transpose(0, 1), eye, torch.zeros(B, dtype=torch.long), torch.zeros(B, dtype=self.dtype),
                                 torch.ones(B, dtype=torch.bool))
         with torch.no_grad():
-            x, state, done_at, residual = self._iterate(t.detach(), iterations, tol, accelerate)
+            x, state, done_at, residual = self._iterate(t.detach(), iterations, tol, accelerate, rotation_steps)
         if torch.is_grad_enabled() and t.requires_grad:
-            x = _FixedPoint.apply(t, x, self, state, iterations, accelerate)
+            x = _FixedPoint.apply(t, x, self, state, iterations, accelerate, rotation_steps)
         # the local frames of the solution, warm-started from the last iteration's
-        q, _, _ = self._local(self._covariance(x), state[0], self.spread[:, None], self.spoke, ROTATION_STEPS,
+        q, _, _ = self._local(self._covariance(x), state[0], self.spread[:, None], self.spoke, rotation_steps,
                               self.mode == "slippage")
         R = _quat_to_matrix(q.permute(1, 2, 0))
         return DeformResult(x.transpose(0, 1), R.transpose(0, 1), done_at.cpu(), residual.cpu(), (done_at < iterations).cpu())
 
-    def _iterate(self, t: torch.Tensor, iterations: int, tol: float, accelerate: bool):
+    def _iterate(self, t: torch.Tensor, iterations: int, tol: float, accelerate: bool, steps: int):
         """The local/global iteration from rest to handle targets t (H, B, 3): the last iterate, the
         rotations it was reached with (warm starts), the iteration each variant converged at and its
         last move."""
@@ -267,7 +269,7 @@ class SlippageSolver:
         residual = torch.zeros(B, dtype=self.dtype, device=self.device)
         mixer = _Anderson(ANDERSON_DEPTH) if accelerate else None
         for it in range(iterations):
-            x_new, new_state = self._step(x, t, state)
+            x_new, new_state = self._step(x, t, state, steps)
             step, reach = self._moves(x_new, x, self.rest)
             if mixer is None or it == 0:  # the first step fills in the region turns; mixing starts after it
                 x, state = x_new, new_state
@@ -280,11 +282,11 @@ class SlippageSolver:
                 break
         return x, state, done_at, residual
 
-    def _step(self, x: torch.Tensor, t: torch.Tensor, state: tuple) -> tuple[torch.Tensor, tuple]:
+    def _step(self, x: torch.Tensor, t: torch.Tensor, state: tuple, steps: int) -> tuple[torch.Tensor, tuple]:
         """One local/global iteration x -> G(x) for handle targets t; state: the rotations (vertex
-        quaternions, region turns) it starts from and returns, warm-started (ROTATION_STEPS each)."""
+        quaternions, region turns) it starts from and returns, warm-started (`steps` each)."""
         q, turns = state
-        q, columns, b0 = self._local(self._covariance(x), q, self.spread[:, None], self.spoke, ROTATION_STEPS,
+        q, columns, b0 = self._local(self._covariance(x), q, self.spread[:, None], self.spoke, steps,
                                      self.mode == "slippage")
         b = self._arap_rhs(columns, b0)
         if not self.regions:
@@ -292,7 +294,7 @@ class SlippageSolver:
         # predictor without region terms, then project its positions: projecting the old x would hold
         # every region back from sliding along itself
         pred = self._global(b, None, t, *self.plain)
-        proj, turns = self._projections(pred, q, turns)
+        proj, turns = self._projections(pred, q, turns, steps)
         return self._global(b, proj, t, self.factor, self.coupling), (q, turns)
 
     def _covariance(self, x: torch.Tensor) -> torch.Tensor:
@@ -319,7 +321,7 @@ class SlippageSolver:
         x.index_copy_(0, self.free, sol)  # in place into a fresh tensor: autograd records both
         return x.index_copy_(0, self.handles, t)
 
-    def _projections(self, x: torch.Tensor, q: torch.Tensor, turns: torch.Tensor | None):
+    def _projections(self, x: torch.Tensor, q: torch.Tensor, turns: torch.Tensor | None, steps: int):
         """Per-vertex sum over regions of closest-primitive positions (N, B, 3), and the region rotations
         (started, on the first call, from the mean of the vertex rotations q (4, N, B))."""
         B = x.shape[1]
@@ -333,7 +335,7 @@ class SlippageSolver:
         if turns is None:
             guess = torch.zeros_like(cov).index_add(0, k, _quat_to_matrix(q.permute(1, 2, 0)[ids]))
             turns = _matrix_to_quat_guess(guess / size[..., None])
-        turns = _rotation_part(cov, turns, steps=ROTATION_STEPS + 2)
+        turns = _rotation_part(cov, turns, steps=steps + 2)
         turn_m = _quat_to_matrix(turns)  # (K, B, 3, 3)
         total = torch.zeros_like(x)
         for j, (region, rest) in enumerate(zip(self.regions, self._rest_fits)):
@@ -351,13 +353,13 @@ class _FixedPoint(torch.autograd.Function):
     The iteration's state z = (positions, vertex rotations, region turns) is a fixed point of one
     iteration z = G(z, t); so dL/dt = (dG/dt)^T v with v = g + (dG/dz)^T v (g = dL/dx*, zero for the
     rotations). v is found by the same Anderson-accelerated iteration as the forward, one
-    vector-Jacobian product of G per step; the rotations are part of z, so a few warm-started
-    rotation steps per iteration give the exact Jacobian.
+    vector-Jacobian product of G per step; the rotations are part of z, so the result is exact however
+    few rotation steps an iteration takes.
     """
 
     @staticmethod
-    def forward(ctx, t, x, solver, state, iterations, accelerate):
-        ctx.solver, ctx.iterations, ctx.accelerate = solver, iterations, accelerate
+    def forward(ctx, t, x, solver, state, iterations, accelerate, steps):
+        ctx.solver, ctx.iterations, ctx.accelerate, ctx.steps = solver, iterations, accelerate, steps
         ctx.z = (x.detach(), *(s.detach() for s in state if s is not None))
         ctx.save_for_backward(t)
         return x.clone()
@@ -369,21 +371,21 @@ class _FixedPoint(torch.autograd.Function):
         with torch.enable_grad():
             z = [part.clone().requires_grad_() for part in ctx.z]
             t = t.detach().requires_grad_()
-            x1, state = solver._step(z[0], t, (z[1], z[2] if len(z) > 2 else None))
+            x1, state = solver._step(z[0], t, (z[1], z[2] if len(z) > 2 else None), ctx.steps)
             out = [x1, *(s for s in state if s is not None)]
             v = [g, *(torch.zeros_like(part) for part in z[1:])]
             mixer = _Anderson(ANDERSON_DEPTH) if ctx.accelerate else None
             for _ in range(ctx.iterations):
                 jv = torch.autograd.grad(out, z, v, retain_graph=True)
                 new = [jv[0] + g, *jv[1:]]
-                flat, flat_new = _batch_major(v), _batch_major(new)
-                moved = (flat_new - flat).abs().amax(dim=(0, 2))
+                flat, flat_new = _flatten(v), _flatten(new)
+                moved = (flat_new - flat).abs().amax(dim=1)
                 flat = mixer.next(flat, flat_new) if mixer is not None else flat_new
                 v = _unflatten(flat, v)
-                if bool((moved <= ADJOINT_TOL * flat.abs().amax(dim=(0, 2))).all()):
+                if bool((moved <= ADJOINT_TOL * flat.abs().amax(dim=1)).all()):
                     break
             (gt,) = torch.autograd.grad(out, t, v)
-        return gt, None, None, None, None, None
+        return gt, None, None, None, None, None, None
 
 
 def _mix(mixer: _Anderson, z: tuple, z_new: tuple) -> tuple[torch.Tensor, tuple]:
@@ -391,37 +393,31 @@ def _mix(mixer: _Anderson, z: tuple, z_new: tuple) -> tuple[torch.Tensor, tuple]
     are mixed with the positions they belong to (mixing positions alone leaves the rotations a hidden
     state that stalls the acceleration), then put back on the unit sphere."""
     parts = [p for p in z if p is not None]
-    mixed = _unflatten(mixer.next(_batch_major(parts), _batch_major([p for p in z_new if p is not None])), parts)
-    x, q = mixed[0], mixed[1] / mixed[1].norm(dim=0, keepdim=True)
+    mixed = _unflatten(mixer.next(_flatten(parts), _flatten([p for p in z_new if p is not None])), parts)
+    x, q = mixed[0], mixed[1] / mixed[1].pow(2).sum(dim=0, keepdim=True).sqrt()  # (a norm over dim 0 is 30x slower)
     turns = mixed[2] / mixed[2].norm(dim=-1, keepdim=True) if len(mixed) > 2 else None
     return x, (q, turns)
 
 
-def _batch_major(parts: list[torch.Tensor]) -> torch.Tensor:
-    """State tensors (x (N, B, 3), rotations (4, N, B), turns (K, B, 4)) as one (M, B, 1), for `_Anderson`."""
+def _flatten(parts: list[torch.Tensor]) -> torch.Tensor:
+    """State tensors (x (N, B, 3), rotations (4, N, B), turns (K, B, 4)) as one (B, M), for `_Anderson`."""
     B = parts[0].shape[1]
-    x, rest = parts[0], parts[1:]
-    cols = [x.permute(0, 2, 1).reshape(-1, B)]
-    if rest:
-        cols.append(rest[0].reshape(-1, B))
-    if len(rest) > 1:
-        cols.append(rest[1].permute(0, 2, 1).reshape(-1, B))
-    return torch.cat(cols)[..., None]
+    return torch.cat([_variant_major(k, p).reshape(B, -1) for k, p in enumerate(parts)], dim=1)
+
+
+def _variant_major(k: int, part: torch.Tensor) -> torch.Tensor:
+    """The k-th state tensor with its variant dimension first."""
+    return part.permute(2, 0, 1) if k == 1 else part.transpose(0, 1)
 
 
 def _unflatten(flat: torch.Tensor, like: list[torch.Tensor]) -> list[torch.Tensor]:
-    """The inverse of `_batch_major`, shapes taken from `like`."""
-    flat = flat[..., 0]
+    """The inverse of `_flatten`, shapes taken from `like`; each part contiguous."""
     out, at = [], 0
     for k, part in enumerate(like):
-        size = part.numel() // flat.shape[1]
-        piece = flat[at:at + size]
-        at += size
-        if k == 1:
-            out.append(piece.reshape(part.shape))
-        else:
-            n, B, d = part.shape
-            out.append(piece.reshape(n, d, B).permute(0, 2, 1))
+        shape = _variant_major(k, part).shape
+        piece = flat[:, at:at + part.numel() // flat.shape[0]].reshape(shape)
+        at += piece.shape[1] * piece.shape[2]
+        out.append((piece.permute(1, 2, 0) if k == 1 else piece.transpose(0, 1)).contiguous())
     return out
 
 
@@ -432,57 +428,48 @@ class _Anderson:
     gamma minimising |f_k - dF gamma| (dF, dG: differences of successive f and G). Safeguarded: where a
     mixed iterate's residual is DIVERGING times the last one's, that variant drops its history and goes
     back to the plain step from the last iterate, which is taken without a check (a tighter guard, a
-    restart whenever the residual grows, restarts so often that the acceleration stalls). The normal equations
-    (dF^T dF, dF^T f) are updated by one new row each iteration, so each pass reads the history once.
-    Tensors (M, B, k): B variants, each summed over the other two dimensions.
+    restart whenever the residual grows, restarts so often that the acceleration stalls). The
+    differences live in ring buffers (B, depth, M) and dF^T dF is updated by one row and column an
+    iteration, so each iteration is two batched matrix products. Tensors (B, M): B variants, M state
+    entries each.
     """
 
     def __init__(self, depth: int):
-        self.depth = depth
-        self.dF: list[torch.Tensor] = []
-        self.dG: list[torch.Tensor] = []
-        self.live: torch.Tensor | None = None  # (B, m) history pairs still in use
-        self.gram = self.rhs = None  # (B, m, m) dF^T dF and (B, m) dF^T f
+        self.depth, self.count = depth, 0
+        self.dF = self.dG = self.gram = self.live = None  # (B, depth, M); (B, depth, depth); (B, depth)
         self.f = self.g = self.norm = self.plain = None
 
     def next(self, x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-        f = g - x  # (N, B, 3)
-        norm = f.detach().pow(2).sum(dim=(0, 2))
+        f = g - x
+        norm = torch.linalg.vecdot(f, f)
         if self.f is None:
+            (B, M), m = f.shape, self.depth
+            self.dF, self.dG, self.gram = f.new_zeros(B, m, M), f.new_zeros(B, m, M), f.new_zeros(B, m, m)
+            self.live = torch.zeros(B, m, dtype=torch.bool, device=f.device)
             self.f, self.g, self.norm, self.plain = f, g, norm, torch.zeros_like(norm, dtype=torch.bool)
             return g
         worse = (norm > DIVERGING * self.norm) & ~self.plain
-        df, dg = f - self.f, g - self.g
-        row = [(df * old).sum(dim=(0, 2)) for old in self.dF]  # dF_i . df
-        new = (df * df).sum(dim=(0, 2))
-        if self.dF:  # f = f_last + df, so dF_i . f = (dF_i . f_last) + dF_i . df
-            row_t = torch.stack(row, dim=-1)
-            self.gram = torch.cat([torch.cat([self.gram, row_t[:, :, None]], dim=2),
-                                   torch.cat([row_t, new[:, None]], dim=1)[:, None, :]], dim=1)
-            self.rhs = torch.cat([self.rhs + row_t, (df * f).sum(dim=(0, 2))[:, None]], dim=1)
-            self.live = torch.cat([self.live, torch.ones_like(worse)[:, None]], dim=1) & ~worse[:, None]
-        else:
-            self.gram, self.rhs = new[:, None, None], (df * f).sum(dim=(0, 2))[:, None]
-            self.live = ~worse[:, None]
-        self.dF.append(df)
-        self.dG.append(dg)
-        if len(self.dF) > self.depth:
-            self.dF, self.dG = self.dF[1:], self.dG[1:]
-            self.gram, self.rhs, self.live = self.gram[:, 1:, 1:], self.rhs[:, 1:], self.live[:, 1:]
+        slot = self.count % self.depth
+        self.count += 1
+        df = torch.sub(f, self.f, out=self.dF[:, slot])
+        torch.sub(g, self.g, out=self.dG[:, slot])
+        # dF_i . df, the new row and column of dF^T dF (as row vector times matrix: BLAS's fast layout)
+        row = torch.bmm(df[:, None], self.dF.transpose(1, 2))[:, 0]  # (B, depth)
+        self.gram[:, slot], self.gram[:, :, slot] = row, row
+        self.live[:, slot] = True
+        self.live &= ~worse[:, None]
         live = self.live.to(f.dtype)
         scale = self.gram.diagonal(dim1=1, dim2=2).amax(dim=-1).clamp_min(1e-300)[:, None]
-        mask = live[:, :, None] * live[:, None, :]
-        system = self.gram * mask + torch.diag_embed(1e-8 * scale + (1 - live) * scale)
-        gamma = torch.linalg.solve(system, self.rhs * live)  # (B, m); 0 for pairs out of use
-        mixed = g
-        for k, old in enumerate(self.dG):
-            mixed = mixed - gamma[:, k][None, :, None] * old
+        system = self.gram * (live[:, :, None] * live[:, None, :]) + torch.diag_embed(1e-8 * scale + (1 - live) * scale)
+        rhs = torch.bmm(f[:, None], self.dF.transpose(1, 2))[:, 0] * live  # dF_i . f
+        gamma = torch.linalg.solve(system, rhs)  # (B, depth); 0 for pairs out of use
+        mixed = torch.baddbmm(g[:, None], gamma[:, None], self.dG, alpha=-1)[:, 0]
         self.plain = worse
-        keep = ~worse  # branch-free, so nothing waits on the device
-        self.f = torch.where(keep[None, :, None], f, self.f)
-        self.g = torch.where(keep[None, :, None], g, self.g)
-        self.norm = torch.where(keep, norm, self.norm)
-        return torch.where(worse[None, :, None], self.g, mixed)
+        if bool(worse.any()):  # rare: those variants take the plain step from their last accepted iterate
+            f, g, norm = f.clone(), g.clone(), norm.clone()
+            mixed[worse], f[worse], g[worse], norm[worse] = self.g[worse], self.f[worse], self.g[worse], self.norm[worse]
+        self.f, self.g, self.norm = f, g, norm
+        return mixed
 
 
 def _sparse(m: sp.spmatrix, dtype, device) -> torch.Tensor:
@@ -587,7 +574,8 @@ def _local_step(M: torch.Tensor, q: torch.Tensor, spread: torch.Tensor, spoke: t
 
 def _moves(x_new: torch.Tensor, x: torch.Tensor, rest: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Per variant, the largest coordinate move of an iteration and the largest from rest."""
-    return (x_new - x).abs().amax(dim=(0, 2)), (x_new - rest[:, None]).abs().amax(dim=(0, 2))
+    n, B, _ = x.shape
+    return tuple((a - b).abs().reshape(n, 3 * B).amax(dim=0).reshape(B, 3).amax(dim=1) for a, b in ((x_new, x), (x_new, rest[:, None])))
 
 
 def _assemble_covariance(x: torch.Tensor, spoke: torch.Tensor, k0, k1, k2) -> torch.Tensor:

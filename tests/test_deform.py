@@ -135,7 +135,8 @@ def test_gradients_of_the_mug_are_those_of_the_converged_shape(mug, edit):
         return vertices[..., handle, :].norm(dim=-1).mean(dim=-1)
 
     s = [at + d for d in (-1e-3, -1e-5, 1e-5, 1e-3)]
-    converged = solver.solve(torch.stack([targets(torch.tensor(v, dtype=torch.float64)) for v in s]), iterations=300, tol=1e-10)
+    converged = solver.solve(torch.stack([targets(torch.tensor(v, dtype=torch.float64)) for v in s]), iterations=300, tol=1e-10,
+                             rotation_steps=4)  # 4: the tail below 1e-9 converges faster
     assert bool(converged.converged.all())
     r = reach(converged.vertices)
     differences = [float(r[3] - r[0]) / 2e-3, float(r[2] - r[1]) / 2e-5]
