@@ -57,8 +57,8 @@ DEFAULTS = inspect.signature(solve_edit_sets).parameters  # what augment() and t
 
 
 def time_ours(mesh, compiled, mode, dtype=torch.float64, compile=False, accelerate=False, iterations=ITERATIONS, tol=0.0):
-    """(setup seconds, solve seconds, iterations of the slowest variant) for all variants at once; a
-    compiled solver is warmed up first. accelerate off: plain local/global iterations, the same
+    """(setup seconds, solve seconds, mean iterations per variant) for all variants at once (eager,
+    a variant leaves the batch when it converges); a compiled solver is warmed up first. accelerate off: plain local/global iterations, the same
     algorithm libigl runs."""
     t = time.perf_counter()
     solver = SlippageSolver(mesh.vertices, mesh.faces, compiled[0].constraints, mode=mode, dtype=dtype, compile=compile)
@@ -68,7 +68,7 @@ def time_ours(mesh, compiled, mode, dtype=torch.float64, compile=False, accelera
     setup = time.perf_counter() - t
     t = time.perf_counter()
     result = solver.solve(targets, iterations=iterations, tol=tol, accelerate=accelerate)
-    return setup, time.perf_counter() - t, int(result.iterations.max())
+    return setup, time.perf_counter() - t, float(result.iterations.double().mean())
 
 
 def time_libigl(mesh, compiled, iterations, energy):
@@ -93,7 +93,7 @@ def speed():
         setup, solve, used = time_ours(mug, compiled, DEFAULTS["mode"].default, DEFAULTS["dtype"].default, comp,
                                        True, cap, tol)
         runs[label] = {"s_per_variant": solve / n, "setup_s": setup, "iterations": used}
-    used = runs["default"]["iterations"]
+    used = round(runs["default"]["iterations"])  # libigl runs each variant as many iterations as ours took on average
     for label, mode, dtype, comp in (("arap_eager_f64", "arap", torch.float64, False),
                                      ("arap_compiled_f64", "arap", torch.float64, True),
                                      ("arap_compiled_f32", "arap", torch.float32, True),

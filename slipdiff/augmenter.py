@@ -37,8 +37,9 @@ from .sim.validate import gripping_frames, variant_job
 from .transfer import check_collisions, solve_joints, transfer
 
 POINTS = 256  # surface points of the object per frame in `observation.object_points`
-# solver iterations on the fly: fewer than `slipdiff.deform.ITERATIONS` (the batch waits for its slowest
-# member, and a training step for the batch)
+# solver iterations on the fly: fewer than `slipdiff.deform.ITERATIONS` (a training step waits for the
+# solve; on the mug's preset 30 end a median 2.6 %, at worst 26 %, of a variant's largest move away
+# from the converged shape: ad-hoc measurement, 2026-12-17)
 ITERATIONS = 30
 CANONICAL = "canonical"  # the family name of the canonical shape itself
 

@@ -35,13 +35,13 @@ from .fit import tangent_basis
 
 MAX_RHS = 128  # cholespy solves at most this many right-hand sides at once
 ANDERSON_DEPTH = 5  # iterates the acceleration mixes
-# the default iteration cap and tolerance (how far they end from the converged shape: `python
-# benchmarks/deform.py --quick`, docs/benchmarks.md; tol=1e-4, iterations=100 end about 100x closer on
-# the mug for about twice the time)
-ITERATIONS, TOL = 60, 1e-3
+# the default iteration cap and tolerance: the residual is a move of an iteration, and the slow modes
+# contract by about 0.99 an iteration, so a tolerance of 1e-5 ends within about 0.1 % of the converged
+# shape (1e-3 ended up to 19 % away on the mug); `python benchmarks/deform.py --quick`, docs/benchmarks.md
+ITERATIONS, TOL = 150, 1e-5
 DIVERGING = 10.0  # a mixed iterate whose residual grows this many times over restarts the acceleration
 ADJOINT_TOL = 1e-6  # the adjoint iteration stops when no entry moves more than this (relative to the largest)
-ROTATION_STEPS = 1  # warm-started rotation steps per iteration: the fixed point does not depend on it (see `solve`)
+ROTATION_STEPS = 2  # warm-started rotation steps per iteration: the fixed point does not depend on it (see `solve`)
 # a preserved feature holds its shape harder than a slippable region holds its kind (weights relative
 # to `region_weight`): holes in a stretched bracket plate stay round within 1 %
 KIND_WEIGHT = {"rigid": 10.0}
@@ -156,6 +156,7 @@ class SlippageSolver:
         self._local = torch.compile(_local_step, dynamic=False) if compile else _local_step
         self._assemble = torch.compile(_assemble_covariance, dynamic=False) if compile else _assemble_covariance
         self._moves = torch.compile(_moves, dynamic=False) if compile else _moves
+        self._compact = not compile
         p = rest.detach().cpu().numpy().astype(np.float64)
         n = len(p)
         w = cotangent_weights(p, faces.cpu().numpy())
@@ -253,9 +254,13 @@ class SlippageSolver:
         return DeformResult(x.transpose(0, 1), R.transpose(0, 1), done_at.cpu(), residual.cpu(), (done_at < iterations).cpu())
 
     def _iterate(self, t: torch.Tensor, iterations: int, tol: float, accelerate: bool, steps: int):
-        """The local/global iteration from rest to handle targets t (H, B, 3): the last iterate, the
-        rotations it was reached with (warm starts), the iteration each variant converged at and its
-        last move."""
+        """The local/global iteration from rest to handle targets t (H, B, 3): each variant's iterate
+        when it converged (or at the cap), the rotations it was reached with (warm starts), the
+        iteration it converged at and its last move.
+
+        Converged variants leave the batch (eager mode; a compiled step would recompile for each
+        batch size), so a batch costs the sum of its variants' iterations, not its slowest one's
+        times the batch, and each variant's result is the one it would have alone."""
         n, B = len(self.rest), t.shape[1]
         x = self.rest[:, None].expand(n, B, 3).clone()
         x[self.handles] = t
@@ -268,6 +273,8 @@ class SlippageSolver:
         done_at = torch.full((B,), iterations, dtype=torch.long, device=self.device)
         residual = torch.zeros(B, dtype=self.dtype, device=self.device)
         mixer = _Anderson(ANDERSON_DEPTH) if accelerate else None
+        active = torch.arange(B, device=self.device)  # the variants still iterating, by their place in the batch
+        final = [x.clone(), q.clone(), None]  # what each variant ends with
         for it in range(iterations):
             x_new, new_state = self._step(x, t, state, steps)
             step, reach = self._moves(x_new, x, self.rest)
@@ -275,12 +282,22 @@ class SlippageSolver:
                 x, state = x_new, new_state
             else:
                 x, state = _mix(mixer, (x, *state), (x_new, *new_state))
-            newly = (step < tol * reach + 1e-13) & (done_at == iterations)
-            done_at = torch.where(newly, it + 1, done_at)
-            residual = step
-            if bool((done_at < iterations).all()):
-                break
-        return x, state, done_at, residual
+            until = done_at[active]
+            until = torch.where((step < tol * reach + 1e-13) & (until == iterations), it + 1, until)
+            done_at[active], residual[active] = until, step
+            done = until < iterations
+            finished = bool(done.all()) or it == iterations - 1
+            if finished or (self._compact and bool(done.any())):
+                leaving = torch.ones_like(done) if finished else done
+                final = _store(final, leaving, active, (x, *state))
+                if finished:
+                    break
+                stay = ~done
+                active, x, t = active[stay], x[:, stay], t[:, stay]
+                state = (state[0][:, :, stay], None if state[1] is None else state[1][:, stay])
+                if mixer is not None:
+                    mixer.select(stay)
+        return final[0], (final[1], final[2]), done_at, residual
 
     def _step(self, x: torch.Tensor, t: torch.Tensor, state: tuple, steps: int) -> tuple[torch.Tensor, tuple]:
         """One local/global iteration x -> G(x) for handle targets t; state: the rotations (vertex
@@ -399,6 +416,19 @@ def _mix(mixer: _Anderson, z: tuple, z_new: tuple) -> tuple[torch.Tensor, tuple]
     return x, (q, turns)
 
 
+def _store(final: list, leaving: torch.Tensor, active: torch.Tensor, state: tuple) -> list:
+    """Write the leaving variants' positions (N, b, 3), rotations (4, N, b) and region turns (K, b, 4)
+    into the batch's results at their places `active[leaving]`."""
+    at = active[leaving]
+    x, q, turns = state
+    final[0][:, at], final[1][:, :, at] = x[:, leaving], q[:, :, leaving]
+    if turns is not None:
+        if final[2] is None:
+            final[2] = turns.new_zeros(turns.shape[0], final[0].shape[1], 4)
+        final[2][:, at] = turns[:, leaving]
+    return final
+
+
 def _flatten(parts: list[torch.Tensor]) -> torch.Tensor:
     """State tensors (x (N, B, 3), rotations (4, N, B), turns (K, B, 4)) as one (B, M), for `_Anderson`."""
     B = parts[0].shape[1]
@@ -438,6 +468,13 @@ class _Anderson:
         self.depth, self.count = depth, 0
         self.dF = self.dG = self.gram = self.live = None  # (B, depth, M); (B, depth, depth); (B, depth)
         self.f = self.g = self.norm = self.plain = None
+
+    def select(self, keep: torch.Tensor):
+        """Keep the history of the variants `keep` (B,) only: the others have left the batch."""
+        for name in ("dF", "dG", "gram", "live", "f", "g", "norm", "plain"):
+            value = getattr(self, name)
+            if value is not None:
+                setattr(self, name, value[keep])
 
     def next(self, x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
         f = g - x
