@@ -13,7 +13,7 @@ Time against vertex count on the mug at about 1k, 10k and 100k vertices. Converg
 default path ends from the shape 400 iterations reach, over every built-in's preset. Quality: every preset of every built-in object and of
 the real meshes, with uniform scaling, axis-aligned scaling and libigl ARAP on the same edits.
 
-Run: python benchmarks/deform.py [--quick]   (--quick: speed and convergence only)
+Run: python benchmarks/deform.py [--quick | --quality]   (--quick: speed and convergence only; --quality: the quality table only)
 """
 
 from __future__ import annotations
@@ -196,9 +196,11 @@ def quality_row(name, mesh, category):
 
 
 if __name__ == "__main__":
-    result = speed()
-    print("speed:", json.dumps(result, indent=1), flush=True)
-    result["convergence"] = convergence()
+    result = {}
+    if "--quality" not in sys.argv:
+        result = speed()
+        print("speed:", json.dumps(result, indent=1), flush=True)
+        result["convergence"] = convergence()
     if "--quick" not in sys.argv:
         result["quality"] = quality_table()
     result["peak_memory_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
