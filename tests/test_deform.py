@@ -49,6 +49,15 @@ def test_batch_equals_one_by_one(nut):
     both = solver.solve(torch.stack([a.targets, b.targets]), iterations=10, tol=0)
     one = solver.solve(b.targets, iterations=10, tol=0)
     assert torch.allclose(both.vertices[1], one.vertices[0], atol=1e-12)
+    # at the default tolerance a variant leaves the batch when it converges: still its own result
+    still = _compile(nut, Radial("bore", 1.0), Preserve("flats", "fixed"))  # at rest: done at once
+    assert still.constraints.key() == b.constraints.key()
+    both = solver.solve(torch.stack([still.targets, b.targets]))
+    assert int(both.iterations[0]) < int(both.iterations[1])  # so one left before the other
+    for k, c in enumerate((still, b)):
+        alone = solver.solve(c.targets)
+        assert bool(alone.converged.all()) and int(alone.iterations[0]) == int(both.iterations[k])
+        assert torch.allclose(both.vertices[k], alone.vertices[0], atol=1e-12)
 
 
 def test_too_few_iterations_are_reported_not_converged(nut):
