@@ -223,7 +223,7 @@ class SlippageSolver:
         cancel, which removes the slow creep of parts held by few handles. Off, every iteration is one plain local/global step (what
         libigl's ARAP does). rotation_steps: warm-started rotation steps per iteration; the
         solution does not depend on it, but residuals below about 1e-9 come sooner with 4 (each
-        step costs about a third of an iteration).
+        step costs about a sixth of an iteration on the mug).
 
         Gradients (when the targets require them) are those of the fixed point, not of the
         iterations: the loop runs without a graph, and the backward solves the adjoint equation
