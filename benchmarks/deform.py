@@ -32,7 +32,8 @@ import torch
 from slipdiff import BUILTINS, detect_regions, load_builtin, prepare
 from slipdiff.augment import augment, compile_all, solve_edit_sets
 from slipdiff.deform import SlippageSolver
-from slipdiff.edits import EditSet, Radial, compile_edits, name_regions, object_frame
+from slipdiff.edits import EditSet, Radial, compile_edits
+from slipdiff.roles import name_regions, object_frame
 from slipdiff.presets import preset
 from slipdiff.quality import arap_precompute, arap_solve, axis_scaling, quality, uniform_scaling
 

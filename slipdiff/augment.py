@@ -15,7 +15,8 @@ from tqdm import tqdm
 
 from .deform import ITERATIONS, TOL, SlippageSolver
 from .devices import resolve_device
-from .edits import Compiled, EditError, EditSet, compile_edits, name_regions, object_frame
+from .edits import Compiled, EditError, EditSet, compile_edits
+from .roles import name_regions, object_frame
 from .mesh import Mesh
 from .presets import preset
 from .quality import inside_faces, quality

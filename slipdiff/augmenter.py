@@ -23,7 +23,8 @@ from .augment import Variant, solve_edit_sets
 from .correspondence import map_points, surface_samples
 from .demo import Demo, cached_demo, object_points
 from .devices import resolve_device
-from .edits import EditSet, name_regions, object_frame
+from .edits import EditSet
+from .roles import name_regions, object_frame
 from .errors import SlipdiffError
 from .lerobot_io import pose_to_vector
 from .mesh import Mesh

@@ -74,6 +74,28 @@ class Mesh:
     def watertight(self) -> bool:
         return bool(self.to_trimesh().is_watertight)
 
+    def pieces(self, ids: torch.Tensor) -> list[torch.Tensor]:
+        """Connected components of the vertex set `ids` along mesh edges (each hole of a set of holes)."""
+        import scipy.sparse as sp
+        from scipy.sparse.csgraph import connected_components
+
+        inside = torch.zeros(self.num_vertices, dtype=torch.bool)
+        inside[ids] = True
+        e = self.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+        e = e[inside[e].all(dim=1)].numpy()
+        n = self.num_vertices
+        _, label = connected_components(sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)), directed=False)
+        label = torch.from_numpy(label)[ids]
+        return [ids[label == k] for k in torch.unique(label)]
+
+    def grown(self, mask: torch.Tensor, rings: int) -> torch.Tensor:
+        """The vertex mask plus its neighbours up to `rings` edges away."""
+        out = mask.clone()
+        for _ in range(rings):
+            touched = out[self.faces].any(dim=1)
+            out[self.faces[touched].reshape(-1)] = True
+        return out
+
 
 def prepare(
     source,

@@ -16,7 +16,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .edits import Bulge, Compiled, ObjectFrame, Radial, pieces
+from .edits import Compiled
+from .roles import ObjectFrame
 from .fit import CylinderFit, SphereFit, fit_cylinder, fit_plane, fit_sphere
 from .mesh import Mesh
 from .regions import Region
@@ -58,8 +59,7 @@ def slippage_residual(mesh: Mesh, regions: list[Region], groups: dict, compiled:
     small planes, is not counted against the variant; on perfect primitives the two are the same)."""
     normals = face_area_vectors(mesh.faces, v)  # area-weighted: they start each cylinder refit's axis
     rest = face_area_vectors(mesh.faces, mesh.vertices)
-    bulged = {id(r) for e in compiled.edit_set.edits if isinstance(e, Bulge)
-              for part in e.region.split("+") for r in groups.get(part, [])}
+    bulged = {id(r) for part in compiled.reshaped for r in groups.get(part, [])}
     worst = 0.0
     total = sum(r.area for r in regions)
     for r in regions:
@@ -81,12 +81,12 @@ def preserved_error(mesh: Mesh, groups: dict, compiled: Compiled, v: torch.Tenso
                 worst = max(worst, abs(_radius(r, v, normals["now"]) / r.fit.radius - 1))
             elif isinstance(r.fit, SphereFit) and len(r.vertices) >= 6:
                 worst = max(worst, abs(fit_sphere(v[r.vertices], max_iter=20).radius / r.fit.radius - 1))
-        for piece in pieces(mesh, ids):  # each hole of a set keeps its shape; they may move apart
+        for piece in mesh.pieces(ids):  # each hole of a set keeps its shape; they may move apart
             worst = max(worst, shape_change(compiled.reference[piece], v[piece]))
-    for edit in compiled.edit_set.edits:  # wall thickness kept by a shift edit
-        if isinstance(edit, Radial) and edit.shift_of and edit.shift_of in groups:
-            before = _thickness(groups[edit.shift_of], groups[edit.region], p, normals["rest"])
-            after = _thickness(groups[edit.shift_of], groups[edit.region], v, normals["now"])
+    for outer, inner in compiled.kept_widths:  # wall thickness kept by a shift edit
+        if outer in groups:
+            before = _thickness(groups[outer], groups[inner], p, normals["rest"])
+            after = _thickness(groups[outer], groups[inner], v, normals["now"])
             if before:
                 worst = max(worst, abs(after / before - 1))
     return worst

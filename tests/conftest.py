@@ -19,7 +19,7 @@ def shared_meshes() -> Path:
 def edit_context(name: str):
     """(mesh, regions, groups, frame) of a built-in object, what compile_edits takes."""
     from slipdiff import detect_regions, load_builtin
-    from slipdiff.edits import name_regions, object_frame
+    from slipdiff.roles import name_regions, object_frame
 
     mesh = load_builtin(name)
     regions = detect_regions(mesh)

@@ -1,6 +1,7 @@
 """Edits: plain data, errors before any solve, presets on built-ins and real meshes, the CLI."""
 
 import json
+from dataclasses import dataclass
 
 import pytest
 import torch
@@ -10,10 +11,11 @@ from conftest import edit_context
 from slipdiff import BUILTINS, detect_regions, load_builtin, prepare
 from slipdiff.augment import augment
 from slipdiff.cli import main
-from slipdiff.edits import (Bulge, EditError, EditSet, Height, Preserve, Radial, Stretch, compile_edits, name_regions,
-                            object_frame, parse_edit, pieces)
-from slipdiff.fit import fit_cylinder
+from slipdiff.edits import (EDIT_TYPES, Bulge, EditContext, EditError, EditSet, Height, MapEdit, Preserve, Radial, Stretch,
+                            compile_edits, parse_edit, register_edit)
+from slipdiff.fit import fit_cylinder, tangent_basis
 from slipdiff.presets import preset
+from slipdiff.roles import name_regions, object_frame
 
 
 @pytest.fixture(scope="module")
@@ -256,12 +258,10 @@ def test_the_support_plane_stays_on_the_table_while_the_rest_deforms(mug):
 
 def test_a_gear_without_labels_gets_one_piece_per_tooth(shared_meshes):
     """Teeth start above the root circle (the outer boundary of the face), as on the built-in gear."""
-    from slipdiff.edits import pieces
-
     for options in ({"max_edge": 0.05}, {"max_edge": 0.05, "remesh": 0.02}):
         mesh = prepare(shared_meshes / "gear_gearwheel.stl", **options)
         groups = name_regions(mesh, detect_regions(mesh), "gear")
-        assert len(pieces(mesh, groups["teeth"][0].vertices)) == 40
+        assert len(mesh.pieces(groups["teeth"][0].vertices)) == 40
         assert not bool(torch.isin(groups["teeth"][0].vertices, groups["body"][0].vertices).any())
 
 
@@ -318,11 +318,9 @@ def test_bracket_roles_take_whole_plates_and_the_boss_around_the_bore(joint):
 
 def test_a_stretch_runs_exactly_along_a_face_direction(joint):
     """The principal direction of an uneven group is a few degrees off; unsnapped it shears the part."""
-    from slipdiff.edits import _stretch_direction
-
     mesh, _, groups, frame = joint
     for which in ("long", "short"):
-        d = _stretch_direction(Stretch("base+flange", 1.2, which), groups["base"] + groups["flange"], frame, mesh.vertices)
+        d = Stretch("base+flange", 1.2, which).linear_direction(EditContext(mesh, groups, frame), groups["base"] + groups["flange"])
         assert float(d.abs().max()) == pytest.approx(1.0, abs=1e-4)
 
 
@@ -400,7 +398,7 @@ def test_a_boss_carried_by_a_stretch_moves_with_its_centre_and_blends_in(anchor)
     sets = [e for e in preset("bracket", set(groups)) if e.name in ("base wider x0.8, holes kept", "base wider x1.3, holes kept")]
     bosses = torch.unique(torch.cat([r.vertices for r in groups["bosses"]]))
     tilted = max(groups["bosses"], key=lambda r: r.area)
-    boss = next(piece for piece in pieces(mesh, bosses) if bool(torch.isin(tilted.vertices, piece).all()))
+    boss = next(piece for piece in mesh.pieces(bosses) if bool(torch.isin(tilted.vertices, piece).all()))
     assert len(sets) == 2
     for es in sets:
         c = compile_edits(*anchor, es)
@@ -456,3 +454,41 @@ def test_cli_refuses_an_edit_that_changes_nothing(tmp_path, capsys):
     code = main(["augment", "hex_nut", "--edit", "radial:bore:1.0", "--out", str(tmp_path / "v")])
     err = capsys.readouterr().err
     assert code == 2 and "moves no vertex" in err and "nothing written" in err and not (tmp_path / "v").exists()
+
+
+def test_a_new_edit_type_is_one_small_class(mug):
+    """A twist about the object's axis, added from outside the package: parsed from --edit, saved,
+    checked and solved like the built-in types; the mug's wall turns with height and stays round."""
+    @register_edit
+    @dataclass(frozen=True)
+    class Twist(MapEdit):
+        degrees: float
+
+        def check(self, ctx, group):
+            if not abs(self.degrees) < 90:
+                raise EditError(f"{self}: |degrees| must be below 90")
+
+        def apply(self, ctx, region, group, x):
+            a, o = ctx.frame.axis.to(x), ctx.frame.origin.to(x)
+            along = ((x - o) @ a)[:, None] * a
+            r = x - o - along
+            turn = torch.deg2rad(torch.as_tensor(self.degrees, dtype=x.dtype)) * along.norm(dim=1, keepdim=True) / ctx.frame.height
+            return o + along + r * torch.cos(turn) + torch.linalg.cross(a.expand_as(r), r) * torch.sin(turn)
+
+    try:
+        twist = EditSet("twist 30", (parse_edit("twist:wall+inner_wall:30"),))
+        assert EditSet.from_dict(json.loads(json.dumps(twist.to_dict()))) == twist
+        with pytest.raises(EditError, match="below 90"):
+            _compile(mug, Twist("wall", 120.0))
+        mesh, regions, groups, frame = mug
+        variant = augment(mesh, [twist], regions=regions).variants[0]
+        assert variant.converged and variant.problem is None
+        wall = torch.unique(torch.cat([r.vertices for r in groups["wall"]]))
+        top = wall[((mesh.vertices[wall] - frame.origin) @ frame.axis) > 0.95 * frame.height]
+        basis = tangent_basis(frame.axis)
+        angle = lambda v: torch.rad2deg(torch.atan2((v - frame.origin) @ basis[:, 1], (v - frame.origin) @ basis[:, 0]))
+        turn = (angle(variant.vertices[top]) - angle(mesh.vertices[top])) % 360
+        assert 28 < float(turn.min()) and float(turn.max()) < 31  # the rim turned by 30 degrees x its height
+        assert fit_cylinder(variant.vertices[wall]).radius == pytest.approx(groups["wall"][0].fit.radius, rel=0.01)
+    finally:
+        EDIT_TYPES.pop("twist")

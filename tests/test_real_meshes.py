@@ -10,7 +10,8 @@ import trimesh
 
 from slipdiff import detect_regions, prepare
 from slipdiff.augment import augment
-from slipdiff.edits import compile_edits, name_regions, object_frame, pieces
+from slipdiff.edits import compile_edits
+from slipdiff.roles import ROLES, name_regions, object_frame
 from slipdiff.pipeline import _load
 from slipdiff.presets import preset
 from slipdiff.realmeshes import CATALOGUE, real_sources
@@ -23,6 +24,7 @@ def test_a_fetched_real_mesh_is_prepared_and_its_preset_compiles(entry):
     mesh, _ = _load(source)
     regions = detect_regions(mesh)
     groups = name_regions(mesh, regions, entry.category)
+    assert set(groups) <= set(ROLES[entry.category]) and all(groups.values())  # the rules' contract
     sets = preset(entry.category, set(groups))
     frame = object_frame(mesh, groups, regions)
     assert len(sets) == 24
@@ -36,7 +38,7 @@ def test_a_bevel_gear_gets_one_piece_per_tooth_although_its_root_is_a_cone(name)
     source = next(s for s in real_sources(None) if s.name == f"gear_{name}")
     mesh, _ = _load(source)
     groups = name_regions(mesh, detect_regions(mesh), "gear")
-    teeth = [p for p in pieces(mesh, groups["teeth"][0].vertices) if len(p) > 10]
+    teeth = [p for p in mesh.pieces(groups["teeth"][0].vertices) if len(p) > 10]
     assert len(teeth) == 20
     assert not bool(torch.isin(groups["teeth"][0].vertices, groups["body"][0].vertices).any())
 
