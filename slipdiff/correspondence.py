@@ -15,6 +15,8 @@ import roma
 import torch
 import trimesh
 
+from .mesh import face_area_vectors
+
 
 def map_points(vertices: torch.Tensor, faces: torch.Tensor, face_ids: torch.Tensor, barycentric: torch.Tensor) -> torch.Tensor:
     """Surface points (B, P, 3) on meshes with `vertices` (B, N, 3) from (P,) face ids and (P, 3) weights."""
@@ -24,8 +26,7 @@ def map_points(vertices: torch.Tensor, faces: torch.Tensor, face_ids: torch.Tens
 
 def face_normals(vertices: torch.Tensor, faces: torch.Tensor, face_ids: torch.Tensor) -> torch.Tensor:
     """Unit outward normals (B, P, 3) of the faces `face_ids`."""
-    a, b, c = (vertices[:, faces[face_ids, k]] for k in range(3))
-    n = torch.linalg.cross(b - a, c - a, dim=-1)
+    n = face_area_vectors(faces[face_ids], vertices)
     return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-18)
 
 

@@ -31,7 +31,7 @@ import scipy.sparse as sp
 import torch
 
 from .errors import SlipdiffError
-from .fit import tangent_basis
+from .fit import algebraic_sphere, tangent_basis
 
 MAX_RHS = 128  # cholespy solves at most this many right-hand sides at once
 ANDERSON_DEPTH = 5  # iterates the acceleration mixes
@@ -551,22 +551,14 @@ def _project_cylinder(pts, turn, rest):
     d = pts - origin
     along = (d * a[:, None]).sum(-1, keepdim=True)
     xy = d @ basis
-    # algebraic circle fit in the plane perpendicular to a: |xy - c|^2 = r^2
-    A = torch.cat([2 * xy, torch.ones_like(along)], dim=-1)
-    sol = torch.linalg.solve(A.transpose(1, 2) @ A, A.transpose(1, 2) @ xy.pow(2).sum(-1, keepdim=True))
-    c = sol[:, :2, 0]
-    r = torch.sqrt(torch.clamp(sol[:, 2, 0] + c.pow(2).sum(-1), min=1e-18))
+    c, r = algebraic_sphere(xy)  # the circle in the plane perpendicular to a
     radial = xy - c[:, None]
     radial = radial / radial.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     return origin + ((c[:, None] + r[:, None, None] * radial) @ basis.transpose(1, 2)) + along * a[:, None]
 
 
 def _project_sphere(pts, turn, rest):
-    A = torch.cat([2 * pts, torch.ones_like(pts[..., :1])], dim=-1)
-    rhs = pts.pow(2).sum(-1, keepdim=True)
-    sol = torch.linalg.solve(A.transpose(1, 2) @ A, A.transpose(1, 2) @ rhs)
-    c = sol[:, :3, 0]
-    r = torch.sqrt(torch.clamp(sol[:, 3, 0] + c.pow(2).sum(-1), min=1e-18))
+    c, r = algebraic_sphere(pts)
     d = pts - c[:, None]
     return c[:, None] + r[:, None, None] * d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 

@@ -114,10 +114,7 @@ def fit_plane(points: torch.Tensor) -> PlaneFit:
 def fit_sphere(points: torch.Tensor, *, tol: float = 1e-5, max_iter: int = 50) -> SphereFit:
     """Sphere through points (N, 3): algebraic start, then Newton on the squared orthogonal distance."""
     _check(points, 4, "sphere")
-    A = torch.cat([2 * points, torch.ones_like(points[:, :1])], dim=1)
-    sol = torch.linalg.lstsq(A, points.pow(2).sum(dim=1, keepdim=True)).solution.squeeze(1)
-    c0 = sol[:3]
-    r0 = torch.sqrt(torch.clamp(sol[3] + c0.pow(2).sum(), min=1e-18))
+    c0, r0 = algebraic_sphere(points, robust=True)
 
     def energy(x):
         return ((points - x[:3]).norm(dim=1) - x[3]).pow(2).sum()
@@ -202,15 +199,29 @@ def _newton_cylinder(points, axis0, c_m, lam, lam_h, tol, max_iter):
     return fit, energy_value
 
 
+def algebraic_sphere(points: torch.Tensor, *, robust: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Centre (..., d) and radius (...) of the algebraic least-squares circle (d = 2) or sphere (d = 3)
+    through points (..., n, d): |p - c|^2 = r^2 as a linear system. robust: solved by an orthogonal
+    factorisation, which also answers (minimum norm) for points on a line, as a fit's first guess at
+    an axis may leave them; else by the normal equations, batched, fast and differentiable, for the
+    solver's projections onto regions that are cylinders and spheres."""
+    A = torch.cat([2 * points, torch.ones_like(points[..., :1])], dim=-1)
+    b = points.pow(2).sum(-1, keepdim=True)
+    if robust:
+        sol = torch.linalg.lstsq(A, b).solution[..., 0]
+    else:
+        At = A.transpose(-1, -2)
+        sol = torch.linalg.solve(At @ A, At @ b)[..., 0]
+    c = sol[..., :-1]
+    return c, torch.sqrt(torch.clamp(sol[..., -1] + c.pow(2).sum(-1), min=1e-18))
+
+
 def _circle_start(points, axis):
     """Centre, radius and height of an algebraic circle fit in the plane perpendicular to `axis`."""
     u = tangent_basis(axis)
-    xy = points @ u
-    A = torch.cat([2 * xy, torch.ones_like(xy[:, :1])], dim=1)
-    sol = torch.linalg.lstsq(A, xy.pow(2).sum(dim=1, keepdim=True)).solution.squeeze(1)
-    r = torch.sqrt(torch.clamp(sol[2] + sol[:2].pow(2).sum(), min=1e-18))
+    c, r = algebraic_sphere(points @ u, robust=True)
     z = points @ axis
-    centre = u @ sol[:2] + axis * (z.max() + z.min()) / 2
+    centre = u @ c + axis * (z.max() + z.min()) / 2
     return centre, r, z.max() - z.min()
 
 

@@ -97,6 +97,12 @@ class Mesh:
         return out
 
 
+def face_area_vectors(faces: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Per face (F, 3) of vertices v (..., N, 3): its outward normal times twice its area (..., F, 3)."""
+    a, b, c = (v[..., faces[:, k], :] for k in range(3))
+    return torch.linalg.cross(b - a, c - a, dim=-1)
+
+
 def prepare(
     source,
     *,

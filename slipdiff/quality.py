@@ -17,10 +17,10 @@ import numpy as np
 import torch
 
 from .edits import Compiled
-from .roles import ObjectFrame
 from .fit import CylinderFit, SphereFit, fit_cylinder, fit_plane, fit_sphere
-from .mesh import Mesh
+from .mesh import Mesh, face_area_vectors
 from .regions import Region
+from .roles import ObjectFrame
 
 
 def quality(mesh: Mesh, regions: list[Region], groups: dict, compiled: Compiled, vertices: torch.Tensor,
@@ -112,12 +112,6 @@ def shape_change(rest: torch.Tensor, cur: torch.Tensor) -> float:
     rot = u @ d @ vh
     rms = float((b - a @ rot.T).pow(2).sum(1).mean().sqrt())
     return rms / max(float(a.norm(dim=1).max()) * 2, 1e-12)
-
-
-def face_area_vectors(faces: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """Per face, its normal scaled by twice its area (not unit: `correspondence.face_normals` is)."""
-    t = v[faces]
-    return torch.linalg.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0], dim=1)
 
 
 def inverted_faces(mesh: Mesh, v: torch.Tensor) -> int:

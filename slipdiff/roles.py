@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from .fit import tangent_basis
-from .mesh import Mesh
+from .mesh import Mesh, face_area_vectors
 from .regions import Region
 
 TEETH_FROM = 0.15  # on a gear without labels, teeth start this share of the tooth height above the root circle
@@ -208,8 +208,7 @@ def _outer_boundary(mesh: Mesh, region: Region, r: torch.Tensor) -> torch.Tensor
 def _vertex_region(mesh: Mesh, inside: torch.Tensor) -> Region:
     """An `other` region made of the vertices in the mask `inside` (and the faces among them)."""
     faces = torch.nonzero(inside[mesh.faces].all(dim=1)).squeeze(1)
-    t = mesh.vertices[mesh.faces[faces]]
-    area = float(torch.linalg.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0], dim=1).norm(dim=1).sum() / 2)
+    area = float(face_area_vectors(mesh.faces[faces], mesh.vertices).norm(dim=1).sum() / 2)
     return Region("other", faces, torch.nonzero(inside).squeeze(1), None, 0.0, area)
 
 
