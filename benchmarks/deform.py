@@ -174,25 +174,39 @@ def quality_table():
     return rows
 
 
+def meets_targets(f) -> bool:
+    """The targets a variant must meet: slippage and preserved attributes within 1 %, no inverted face,
+    the edited regions within 1 % (unit frame) of the surface the edits ask for."""
+    return (f["slippage_residual"] <= 0.01 and f["preserved_error"] <= 0.01 and f["inverted_faces"] == 0
+            and f["edit_error"] <= 0.01)
+
+
 def quality_row(name, mesh, category):
-    """Figures over one object's preset for slipdiff and the three baselines."""
+    """Figures over one object's preset for slipdiff (both handle modes) and the three baselines (on the
+    default mode's handles)."""
     aug = augment(mesh, category=category, compile=True)
     compiled = compile_all(aug)
-    methods = {"slipdiff": [v.figures for v in aug.variants], "uniform": [], "axis": [], "arap": []}
+    sections = augment(mesh, category=category, compile=True, handles="sections")
+    methods = {"slipdiff": [v.figures for v in aug.variants], "sections": [v.figures for v in sections.variants],
+               "uniform": [], "axis": [], "arap": []}
     data = arap_precompute(mesh, compiled[0], 60)
     for c in compiled:
         methods["uniform"].append(quality(mesh, aug.regions, aug.groups, c, uniform_scaling(mesh, c, aug.frame)))
         methods["axis"].append(quality(mesh, aug.regions, aug.groups, c, axis_scaling(mesh, c, aug.frame)))
         d = arap_precompute(mesh, c, 60) if c.constraints.key() != compiled[0].constraints.key() else data
         methods["arap"].append(quality(mesh, aug.regions, aug.groups, c, torch.from_numpy(arap_solve(d, c.targets, mesh))))
-    row = {"object": name, "variants": len(compiled), "converged": sum(v.converged for v in aug.variants)}
+    share = {mode: float(np.median([len(c.constraints.handles) / mesh.num_vertices for c in compile_all(a)]))
+             for mode, a in (("dense", aug), ("sections", sections))}
+    row = {"object": name, "variants": len(compiled), "converged": sum(v.converged for v in aug.variants),
+           "variants_sections": len(sections.variants), "converged_sections": sum(v.converged for v in sections.variants),
+           "handle_share_median": share}
     for method, figs in methods.items():
         row[method] = {"handle_error_max": max(f["handle_error"] for f in figs),
                        "slippage_residual_max": max(f["slippage_residual"] for f in figs),
                        "preserved_error_max": max(f["preserved_error"] for f in figs),
                        "variants_with_inverted_faces": sum(f["inverted_faces"] > 0 for f in figs),
-                       "variants_meeting_1pct": sum(f["slippage_residual"] <= 0.01 and f["preserved_error"] <= 0.01
-                                                    and f["inverted_faces"] == 0 for f in figs)}
+                       "edit_error_max": max(f["edit_error"] for f in figs),
+                       "variants_meeting_1pct": sum(meets_targets(f) for f in figs)}
     return row
 
 
@@ -204,5 +218,9 @@ if __name__ == "__main__":
         result["convergence"] = convergence()
     if "--quick" not in sys.argv:
         result["quality"] = quality_table()
+        result["modes"] = {mode: {"ok": sum(r[key]["variants_meeting_1pct"] for r in result["quality"]),
+                                  "variants": sum(r[count] for r in result["quality"])}
+                           for mode, key, count in (("dense", "slipdiff", "variants"), ("sections", "sections", "variants_sections"))}
+        result["default_mode"] = inspect.signature(augment).parameters["handles"].default
     result["peak_memory_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps(result))

@@ -62,12 +62,13 @@ class Augmentation:
     variants: list[Variant]
     # edit sets that made no variant (changed nothing, or folded the surface): {"edit_set", "reason", "replaced_by"}
     dropped: list[dict] = field(default_factory=list)
+    handles: str = "dense"  # the handle mode the variants were compiled with (`edits.compile_edits`)
 
 
 def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str | None = None,
             variants: int | None = None, seed: int = 0, iterations: int = ITERATIONS, tol: float = TOL,
             mode: str = "slippage", regions: list[Region] | None = None, score: bool = True,
-            compile: bool = False, device="cpu", progress: bool = False) -> Augmentation:
+            compile: bool = False, device="cpu", progress: bool = False, handles: str = "dense") -> Augmentation:
     """Make variants of `mesh` from `edit_sets` (default: the category's preset).
 
     variants: how many of the edit sets to make (a seeded sample when fewer than the preset has).
@@ -78,7 +79,7 @@ def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str
     mode: 'slippage' or 'arap'. Variants whose edit sets share handles and regions are solved together.
     compile: torch.compile the solver's local step (pays off from a few dozen variants).
     device: where the solver runs ("auto", "cpu", "cuda"; see `slipdiff.devices`); the variants come
-    back on the CPU.
+    back on the CPU. handles: 'dense' or 'sections', which vertices the edits pin (`edits.compile_edits`).
     """
     regions = regions if regions is not None else detect_regions(mesh)
     groups = name_regions(mesh, regions, category or mesh.category)
@@ -95,7 +96,7 @@ def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str
         edit_sets = chosen
     # one solver cache for the first sets and the ones drawn in place of dropped ones
     options = dict(iterations=iterations, tol=tol, mode=mode, score=score, compile=compile, device=device, progress=progress,
-                   solvers={})
+                   handles=handles, solvers={})
     made, dropped = [], []
     while edit_sets:
         found = 0
@@ -108,20 +109,20 @@ def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str
                            "replaced_by": spare[found].name if found < len(spare) else None})
             found += 1
         edit_sets, spare = spare[:found], spare[found:]
-    return Augmentation(mesh, regions, groups, frame, made, dropped)
+    return Augmentation(mesh, regions, groups, frame, made, dropped, handles)
 
 
 def solve_edit_sets(mesh: Mesh, regions: list[Region], groups: dict, frame, edit_sets: list[EditSet], *,
                     iterations: int = ITERATIONS, tol: float = TOL, mode: str = "slippage", score: bool = True,
                     compile: bool = False, progress: bool = False, solvers: dict | None = None,
-                    dtype: torch.dtype = torch.float64, device="cpu") -> list[Variant]:
+                    dtype: torch.dtype = torch.float64, device="cpu", handles: str = "dense") -> list[Variant]:
     """Compile and solve edit sets; those that share handles and regions are solved together, by one
     factorisation. solvers: a cache {constraint key: SlippageSolver} kept between calls (an
     `Augmenter` keeps one), so a handle set is factorised once; dtype and device: the solver's (the
     vertices come back in float64, on the CPU)."""
     solvers = {} if solvers is None else solvers
     device = resolve_device(device)
-    compiled = [compile_edits(mesh, regions, groups, frame, es) for es in edit_sets]
+    compiled = [compile_edits(mesh, regions, groups, frame, es, handles=handles) for es in edit_sets]
     batches: dict[tuple, list[int]] = {}
     for k, c in enumerate(compiled):
         batches.setdefault(c.constraints.key(), []).append(k)
@@ -161,7 +162,7 @@ def _copy_reason(mesh: Mesh, compiled: Compiled, vertices: torch.Tensor) -> str 
 
 def compile_all(aug: Augmentation) -> list[Compiled]:
     """The compiled edit sets of an augmentation's variants (for baselines on the same edits)."""
-    return [compile_edits(aug.mesh, aug.regions, aug.groups, aug.frame, v.edit_set) for v in aug.variants]
+    return [compile_edits(aug.mesh, aug.regions, aug.groups, aug.frame, v.edit_set, handles=aug.handles) for v in aug.variants]
 
 
 def write_variants(aug: Augmentation, out) -> dict:

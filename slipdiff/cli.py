@@ -107,6 +107,9 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--remesh", type=_remesh, default="auto", metavar="EDGE|auto|off", help=REMESH_HELP)
     a.add_argument("--compile", action="store_true", help="torch.compile the solver (a one-off compile; faster from a few dozen variants)")
     a.add_argument("--device", default="auto", metavar="auto|cpu|cuda", help=DEVICE_HELP)
+    a.add_argument("--handles", choices=["dense", "sections"], default="dense",
+                   help="dense: every edited vertex pinned to its target (default); sections: only where each edited "
+                        "surface ends, the solver deforming the rest (the paper's handles; docs/method.md)")
     a.set_defaults(run=_augment)
 
     d = sub.add_parser("demo", help="record a source pick-and-place demonstration with the scripted expert")
@@ -226,7 +229,7 @@ def _augment(args) -> int:
         print("slipdiff: error: this mesh has no category; pass --preset CATEGORY or --edit SPEC", file=sys.stderr)
         return 2
     aug = augment(mesh, edit_sets, category=category, variants=None if args.edit else args.variants, seed=args.seed,
-                  iterations=args.iterations, compile=args.compile, device=args.device, progress=True)
+                  iterations=args.iterations, compile=args.compile, device=args.device, progress=True, handles=args.handles)
     if args.edit and aug.dropped:
         raise SlipdiffError(f"{aug.dropped[0]['reason']}; nothing written")
     for c in aug.dropped:

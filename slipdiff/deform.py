@@ -63,11 +63,15 @@ class Constraints:
 
     handles: torch.Tensor  # (H,) vertex ids, sorted, unique
     regions: list[SlipRegion] = field(default_factory=list)
+    # the local frames of plane, cylinder and sphere vertices stretch along their surface (a linear
+    # map of the tangent plane, the normal kept), as the reference method's do: a radius or a height
+    # then changes without straining the surface (`SlippageSolver._stretch`)
+    stretch: bool = False
 
     def key(self) -> tuple:
         """Variants with equal keys share one factorisation."""
         return (tuple(self.handles.tolist()),
-                tuple((r.kind, tuple(r.vertices.tolist())) for r in self.regions))
+                tuple((r.kind, tuple(r.vertices.tolist())) for r in self.regions), self.stretch)
 
 
 @dataclass
@@ -205,6 +209,7 @@ class SlippageSolver:
         self._member_region = torch.repeat_interleave(torch.arange(len(sizes)), torch.tensor(sizes, dtype=torch.long)).to(device)
         self._region_size = torch.tensor(sizes, dtype=dtype, device=device)
         self._member_rest = torch.cat([f["centred"] for f in self._rest_fits]) if self.regions else None
+        self._tangents = _tangent_frames(self.rest, self.regions, wc, edge) if constraints.stretch and self.regions else None
 
     def _offset(self, region: SlipRegion, rest: dict) -> torch.Tensor:
         """Rest deviation of each vertex from its region's primitive; carried along so rest is a fixed point."""
@@ -303,8 +308,10 @@ class SlippageSolver:
         """One local/global iteration x -> G(x) for handle targets t; state: the rotations (vertex
         quaternions, region turns) it starts from and returns, warm-started (`steps` each)."""
         q, turns = state
-        q, columns, b0 = self._local(self._covariance(x), q, self.spread[:, None], self.spoke, steps,
-                                     self.mode == "slippage")
+        M = self._covariance(x)
+        q, columns, b0 = self._local(M, q, self.spread[:, None], self.spoke, steps, self.mode == "slippage")
+        if self._tangents is not None:
+            columns, b0 = self._stretch(M, q, columns, b0)
         b = self._arap_rhs(columns, b0)
         if not self.regions:
             return self._global(b, None, t, self.factor, self.coupling), (q, turns)
@@ -313,6 +320,23 @@ class SlippageSolver:
         pred = self._global(b, None, t, *self.plain)
         proj, turns = self._projections(pred, q, turns, steps)
         return self._global(b, proj, t, self.factor, self.coupling), (q, turns)
+
+    def _stretch(self, M, q, columns, b0):
+        """The local transforms of the vertices on planes, cylinders and spheres as T = R (U A U^T + n n^T):
+        R the rotation of the local step, U (3, 2) the rest tangent plane, n its normal, and A the 2x2
+        linear map of the tangent plane that best carries the rest edges onto the current ones after R
+        (A = U^T R^T M U (U^T S U)^-1, S the rest edges' second moment)."""
+        ids, U, normal, G_inv = self._tangents
+        R = _quat_to_matrix(q[:, ids].permute(1, 2, 0))  # (n, B, 3, 3)
+        Mi = M[:, :, ids].permute(2, 3, 0, 1)
+        Ub = U[:, None]
+        A = Ub.transpose(-1, -2) @ R.transpose(-1, -2) @ Mi @ Ub @ G_inv[:, None]
+        T = R @ (Ub @ A @ Ub.transpose(-1, -2) + (normal[:, :, None] * normal[:, None, :])[:, None])
+        columns = columns.clone()
+        columns[:, ids] = T.permute(3, 0, 1, 2)
+        b0 = b0.clone()
+        b0[ids] = 0.5 * (T @ self.spoke[ids][:, None, :, None])[..., 0]
+        return columns, b0
 
     def _covariance(self, x: torch.Tensor) -> torch.Tensor:
         """M_i = sum_j w_ij (x_i - x_j)(p_i - p_j)^T for x (N, B, 3); entries first: shape (3, 3, N, B)."""
@@ -519,6 +543,43 @@ def _sparse(m: sp.spmatrix, dtype, device) -> torch.Tensor:
 def _csr(m, dtype, device) -> torch.Tensor:
     return torch.sparse_csr_tensor(torch.as_tensor(m.indptr, dtype=torch.int64), torch.as_tensor(m.indices, dtype=torch.int64),
                                    torch.as_tensor(m.data, dtype=dtype), size=m.shape, device=device)
+
+
+def _tangent_frames(rest: torch.Tensor, regions: list[SlipRegion], wc, edge: np.ndarray):
+    """For the vertices of plane, cylinder and sphere regions (the first region a vertex is in): their
+    ids, rest tangent bases U (n, 3, 2), normals (n, 3), and (U^T S U)^-1 (n, 2, 2), S_i = sum_j w_ij
+    e_ij e_ij^T the second moment of the rest edges (wc the edge weights, edge their vectors)."""
+    dtype, device = rest.dtype, rest.device
+    owner: dict[int, torch.Tensor] = {}
+    for r in regions:
+        if r.kind not in ("plane", "support", "cylinder", "sphere"):
+            continue
+        ids = r.vertices.to(device)
+        pts = rest[ids]
+        if r.kind == "sphere":
+            c, _ = algebraic_sphere(pts, robust=True)
+            normal = pts - c
+        elif r.kind == "cylinder":
+            a = r.direction.to(device, dtype)
+            basis = tangent_basis(a)
+            c, _ = algebraic_sphere((pts - pts.mean(0)) @ basis, robust=True)
+            normal = (pts - pts.mean(0)) @ basis - c
+            normal = normal @ basis.T
+        else:
+            normal = r.direction.to(device, dtype).expand_as(pts)
+        normal = normal / normal.norm(dim=1, keepdim=True).clamp_min(1e-30)
+        for i, n in zip(ids.tolist(), normal):
+            owner.setdefault(i, n)
+    if not owner:
+        return None
+    ids = torch.tensor(sorted(owner), device=device)
+    normal = torch.stack([owner[i] for i in ids.tolist()])
+    U = torch.stack([tangent_basis(n) for n in normal])
+    second = np.zeros((len(rest), 3, 3))
+    np.add.at(second, wc.row, wc.data[:, None, None] * edge[:, :, None] * edge[:, None, :])
+    S = torch.as_tensor(second, dtype=dtype, device=device)[ids]
+    G = U.transpose(1, 2) @ S @ U
+    return ids, U, normal, torch.linalg.inv(G + 1e-12 * torch.eye(2, dtype=dtype, device=device))
 
 
 def _rest_frame(rest, region: SlipRegion, dtype, device) -> dict:

@@ -35,6 +35,7 @@ from .roles import ObjectFrame
 MARGIN_RINGS = 3  # free vertices between a preserved feature and the handles of an edit around it
 BLEND_STRAIN = 0.2  # at most this strain in the margin where a carried feature and its surroundings disagree
 SNAP_DEGREES = 20  # a stretch's principal direction within this of one of its faces' directions takes that one
+HANDLE_MODES = ("dense", "sections")
 DISK_HOLE = 0.25  # a piece around the axis whose innermost vertex is nearer than this share of its outermost is a disc
 
 
@@ -51,6 +52,7 @@ class EditContext:
     groups: dict[str, list[Region]]
     frame: ObjectFrame
     rigid: list[Region] = field(default_factory=list)
+    handles: str = "dense"  # which vertices edits pin: see `compile_edits`
 
     @property
     def rest(self) -> torch.Tensor:
@@ -104,8 +106,14 @@ class MapEdit(Edit):
     reshapes: ClassVar[bool] = False  # its regions leave their kind (a bulged cylinder): the solver does not hold them to it
 
     def handles(self, ctx: EditContext, group: list[Region]) -> torch.Tensor:
-        """The vertex ids whose targets this edit sets (the solver pins them): the whole group."""
-        return torch.unique(torch.cat([r.vertices for r in group]))
+        """The vertex ids whose targets the solver pins: the whole group ('dense'), or, with
+        ctx.handles 'sections' and an edit that keeps its regions' kinds, each plane's, cylinder's
+        and sphere's boundary (a wall's end rings, where it meets its neighbours) and every vertex of
+        the rest; the solver then finds the inside, each region held to its kind and free to slide."""
+        if ctx.handles == "dense" or self.reshapes:
+            return torch.unique(torch.cat([r.vertices for r in group]))
+        return torch.unique(torch.cat([r.vertices if r.kind == "other" else ctx.mesh.boundary_edges(r.faces).reshape(-1)
+                                       for r in group]))
 
     def parts(self, ctx: EditContext, group: list[Region], ids: torch.Tensor) -> list[tuple[Region | None, torch.Tensor]]:
         """How the map walks the group's not yet mapped vertices `ids`: (region or None, vertex ids) pairs."""
@@ -391,14 +399,25 @@ class Compiled:
     moves: dict[str, tuple[int, float]] = field(default_factory=dict)
     reshaped: tuple[str, ...] = ()  # groups an edit takes out of their kind (not held to it, nor judged by it)
     kept_widths: tuple[tuple[str, str], ...] = ()  # (outer, inner) groups whose distance an edit keeps
+    # the vertices the edits map (preserved ones aside) and their closed-form targets: the shape the
+    # edits ask for, which 'sections' handles leave the solver to reach (`quality.edit_error`)
+    edited: torch.Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.long))
+    intended: torch.Tensor = field(default_factory=lambda: torch.zeros(0, 3))
 
 
 def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Region]], frame: ObjectFrame,
-                  edit_set: EditSet) -> Compiled:
-    """Handles, targets and slippable regions for one edit set; raises EditError before any solve."""
+                  edit_set: EditSet, *, handles: str = "dense") -> Compiled:
+    """Handles, targets and slippable regions for one edit set; raises EditError before any solve.
+
+    handles: 'dense', every vertex of an edited region is pinned to its closed-form target; or
+    'sections', the paper's handles: only the cross-sections where an edited plane, cylinder or
+    sphere ends (`MapEdit.handles`), the solver deforming the rest of it, with local frames that
+    stretch along the surfaces (`Constraints.stretch`)."""
+    if handles not in HANDLE_MODES:
+        raise EditError(f"handles must be one of {', '.join(HANDLE_MODES)}, not {handles!r}")
     p = mesh.vertices
     n = len(p)
-    ctx = EditContext(mesh, groups, frame)
+    ctx = EditContext(mesh, groups, frame, handles=handles)
     for edit in edit_set.edits:
         if not isinstance(edit, (MapEdit, Preserve)):
             raise EditError(f"{edit!r} is no edit: use a MapEdit type (Radial, Height, ...) or Preserve")
@@ -418,8 +437,10 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
     owned = torch.zeros(n, dtype=torch.bool)
     done: dict[type, torch.Tensor] = {}
     moves: dict[str, tuple[int, float]] = {}
+    edited = torch.zeros(n, dtype=torch.bool)
     for edit, group in maps:
-        ids = edit.handles(ctx, group)
+        ids = torch.unique(torch.cat([r.vertices for r in group]))
+        edited[ids] = True
         # each vertex once per type of edit: where two radial edits meet (teeth on a body) the first
         # wins; edits of different types compose (radial, then height)
         mapped = done.setdefault(type(edit), torch.zeros(n, dtype=torch.bool))
@@ -428,7 +449,7 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
             targets[vid] = edit.apply(ctx, region, group, targets[vid])
             mapped[vid] = True
         moves[f"{type(edit).__name__.lower()} on {edit.region!r}"] = (len(ids), float((targets[ids] - p[ids]).detach().norm(dim=1).max()))
-        owned[ids] = True
+        owned[edit.handles(ctx, group)] = True
     linear = [(e, g) for e, g in maps if e.linear_direction(ctx, g) is not None]
     preserved = dict(rigid)
     reference = p.clone()
@@ -484,8 +505,8 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
     both = [k for k, ids in rigid.items() if bool(fixed[ids].any())]
     if both:
         raise EditError(f"{edit_set.name}: region(s) {', '.join(both)} are preserved both rigid and fixed; choose one")
-    handles = torch.nonzero(handles_mask).squeeze(1)
-    if len(handles) == 0:
+    pinned = torch.nonzero(handles_mask).squeeze(1)
+    if len(pinned) == 0:
         raise EditError(f"{edit_set.name}: the edits leave no handle vertex; add an edit or a fixed region")
     reshaped = tuple(part for e, _ in maps if e.reshapes for part in e.region.split("+"))
     left_out = {id(r) for e, g in maps if e.reshapes for r in g}
@@ -499,7 +520,9 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
         slip.append(SlipRegion("support" if _supports(r, frame) else r.kind, r.vertices, direction))
     slip += [SlipRegion("rigid", piece) for piece in rigid_pieces if not bool(carried[piece].all())]
     widths = tuple(w for e, _ in maps if (w := e.kept_width()) is not None)
-    return Compiled(edit_set, Constraints(handles, slip), targets[handles], preserved, reference, moves, reshaped, widths)
+    edited = torch.nonzero(edited & ~keep & ~carried).squeeze(1)
+    return Compiled(edit_set, Constraints(pinned, slip, stretch=handles == "sections"), targets[pinned], preserved, reference, moves, reshaped, widths,
+                    edited, targets[edited])
 
 
 def _follow_linear(group: list[Region], linear, ctx: EditContext) -> torch.Tensor | None:

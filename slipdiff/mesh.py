@@ -88,6 +88,13 @@ class Mesh:
         label = torch.from_numpy(label)[ids]
         return [ids[label == k] for k in torch.unique(label)]
 
+    def boundary_edges(self, faces: torch.Tensor) -> torch.Tensor:
+        """Edges (E, 2) that the faces `faces` (ids) use once: where that patch ends or meets the rest."""
+        f = self.faces[faces]
+        edges = torch.sort(torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), dim=1).values
+        unique, count = torch.unique(edges, dim=0, return_counts=True)
+        return unique[count == 1]
+
     def grown(self, mask: torch.Tensor, rings: int) -> torch.Tensor:
         """The vertex mask plus its neighbours up to `rings` edges away."""
         out = mask.clone()

@@ -32,6 +32,7 @@ def quality(mesh: Mesh, regions: list[Region], groups: dict, compiled: Compiled,
     h = compiled.constraints.handles
     return {
         "handle_error": float((v[h] - compiled.targets.detach()).norm(dim=1).max()),
+        "edit_error": edit_error(mesh, compiled, v),
         "slippage_residual": slippage_residual(mesh, regions, groups, compiled, v),
         "preserved_error": preserved_error(mesh, groups, compiled, v),
         "inverted_faces": inverted_faces(mesh, v),
@@ -39,6 +40,26 @@ def quality(mesh: Mesh, regions: list[Region], groups: dict, compiled: Compiled,
         "watertight": bool(mesh.to_trimesh(v).is_watertight),
         "triangle_quality_ratio": triangle_quality(mesh.faces, v) / triangle_quality(mesh.faces, p),
     }
+
+
+def edit_error(mesh: Mesh, compiled: Compiled, v: torch.Tensor) -> float:
+    """How far the edited vertices end from the surface the edits ask for: the largest distance (unit
+    frame) from one to the tangent plane of the intended surface at the nearest closed-form target,
+    so sliding along that surface costs nothing. With 'dense' handles only the margins that edits
+    let go of around preserved features are free to differ."""
+    if len(compiled.edited) == 0:
+        return 0.0
+    from scipy.spatial import cKDTree
+
+    intended = compiled.intended.detach()
+    shape = mesh.vertices.clone()
+    shape[compiled.edited] = intended
+    normals = face_area_vectors(mesh.faces, shape)
+    at_vertex = torch.zeros_like(shape).index_add_(0, mesh.faces.reshape(-1), normals.repeat_interleave(3, dim=0))
+    at_vertex = at_vertex[compiled.edited] / at_vertex[compiled.edited].norm(dim=1, keepdim=True).clamp_min(1e-30)
+    _, nearest = cKDTree(intended.numpy()).query(v[compiled.edited].numpy())
+    nearest = torch.from_numpy(nearest)
+    return float(((v[compiled.edited] - intended[nearest]) * at_vertex[nearest]).sum(dim=1).abs().max())
 
 
 def _relative_rms(kind: str, pts: torch.Tensor, normals: torch.Tensor) -> float:

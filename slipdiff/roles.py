@@ -193,10 +193,7 @@ def _outer_boundary(mesh: Mesh, region: Region, r: torch.Tensor) -> torch.Tensor
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
 
-    f = mesh.faces[region.faces]
-    edges = torch.sort(torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), dim=1).values
-    unique, count = torch.unique(edges, dim=0, return_counts=True)
-    boundary = unique[count == 1].numpy()
+    boundary = mesh.boundary_edges(region.faces).numpy()
     n = mesh.num_vertices
     _, label = connected_components(sp.coo_matrix((np.ones(len(boundary)), (boundary[:, 0], boundary[:, 1])), shape=(n, n)),
                                     directed=False)

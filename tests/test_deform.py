@@ -1,13 +1,16 @@
 """The slippage-preserving solver: fixed point, batching, differentiability, reporting."""
 
+from dataclasses import replace
+
 import pytest
 import torch
 import trimesh
 from conftest import edit_context
 
 from slipdiff.deform import Constraints, SlipRegion, SlippageSolver
-from slipdiff.edits import Bulge, EditSet, Height, Preserve, Radial, compile_edits
+from slipdiff.edits import Bulge, EditError, EditSet, Height, Preserve, Radial, compile_edits
 from slipdiff.fit import fit_cylinder
+from slipdiff.quality import quality
 
 
 @pytest.fixture(scope="module")
@@ -169,3 +172,31 @@ def test_anderson_acceleration_reaches_the_same_fixed_point_sooner(nut):
     accelerated_limit = solver.solve(c.targets, iterations=400, tol=0).vertices[0]
     assert torch.allclose(accelerated_limit, limit, atol=1e-6)
 
+
+
+def test_section_handles_leave_the_inside_of_each_surface_to_the_solver(mug):
+    """'sections' pins only where the mug's walls end; the solver finds the rest, each wall kept a
+    cylinder, and its local frames stretch along the surface: the radius grows 12 % and the wall keeps
+    its thickness. With frames that only scale uniformly (stretch off) the wall thickens."""
+    mesh, regions, groups, frame = mug
+    edits = EditSet("r", (Radial("wall", 1.12), Radial("inner_wall", 1.12, shift_of="wall")))
+    dense, sections = (compile_edits(mesh, regions, groups, frame, edits, handles=h) for h in ("dense", "sections"))
+    assert len(sections.constraints.handles) < 0.5 * len(dense.constraints.handles)
+    wall = groups["wall"][0]
+    for stretch in (True, False):
+        c = replace(sections, constraints=replace(sections.constraints, stretch=stretch))
+        result = SlippageSolver(mesh.vertices, mesh.faces, c.constraints).solve(c.targets)
+        figures = quality(mesh, regions, groups, c, result.vertices[0])
+        if stretch:
+            assert bool(result.converged[0])
+            assert fit_cylinder(result.vertices[0][wall.vertices]).radius == pytest.approx(1.12 * wall.fit.radius, rel=2e-3)
+            assert figures["edit_error"] < 5e-4 and figures["slippage_residual"] < 1e-3
+            assert figures["preserved_error"] < 0.01  # the wall's thickness
+        else:
+            assert figures["preserved_error"] > 0.05
+
+
+def test_an_unknown_handle_mode_is_refused(nut):
+    mesh, regions, groups, frame = nut
+    with pytest.raises(EditError, match="handles must be one of dense, sections"):
+        compile_edits(mesh, regions, groups, frame, EditSet("r", (Radial("bore", 1.1),)), handles="rings")
