@@ -36,6 +36,7 @@ MARGIN_RINGS = 3  # free vertices between a preserved feature and the handles of
 BLEND_STRAIN = 0.2  # at most this strain in the margin where a carried feature and its surroundings disagree
 SNAP_DEGREES = 20  # a stretch's principal direction within this of one of its faces' directions takes that one
 HANDLE_MODES = ("dense", "sections")
+SUPPORT_LIFT = 1e-3  # an edit that moves the plane the object stands on farther than this off itself frees it
 DISK_HOLE = 0.25  # a piece around the axis whose innermost vertex is nearer than this share of its outermost is a disc
 
 
@@ -510,6 +511,7 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
         raise EditError(f"{edit_set.name}: the edits leave no handle vertex; add an edit or a fixed region")
     reshaped = tuple(part for e, _ in maps if e.reshapes for part in e.region.split("+"))
     left_out = {id(r) for e, g in maps if e.reshapes for r in g}
+    by_edits = edited & ~keep & ~carried  # what the edits map, preserved features aside
     slip = []
     for r in regions:
         if r.kind == "other" or id(r) in left_out or bool(handles_mask[r.vertices].all()):
@@ -517,10 +519,13 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
         if any(bool(torch.isin(r.vertices, ids).float().mean() > 0.5) for ids in rigid.values()):
             continue  # inside a preserved feature: the rigid term keeps it
         direction = r.fit.axis if isinstance(r.fit, CylinderFit) else r.fit.normal if isinstance(r.fit, PlaneFit) else None
-        slip.append(SlipRegion("support" if _supports(r, frame) else r.kind, r.vertices, direction))
+        # the plane the object stands on stays put, unless an edit maps it off itself (a deeper well)
+        ids = r.vertices[by_edits[r.vertices]]
+        support = _supports(r, frame) and not (len(ids) and float(((targets[ids] - p[ids]).detach() @ r.fit.normal).abs().max()) > SUPPORT_LIFT)
+        slip.append(SlipRegion("support" if support else r.kind, r.vertices, direction))
     slip += [SlipRegion("rigid", piece) for piece in rigid_pieces if not bool(carried[piece].all())]
     widths = tuple(w for e, _ in maps if (w := e.kept_width()) is not None)
-    edited = torch.nonzero(edited & ~keep & ~carried).squeeze(1)
+    edited = torch.nonzero(by_edits).squeeze(1)
     return Compiled(edit_set, Constraints(pinned, slip, stretch=handles == "sections"), targets[pinned], preserved, reference, moves, reshaped, widths,
                     edited, targets[edited])
 
