@@ -419,21 +419,24 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
     p = mesh.vertices
     n = len(p)
     ctx = EditContext(mesh, groups, frame, handles=handles)
+    addressed = []  # each edit with the regions it addresses
     for edit in edit_set.edits:
         if not isinstance(edit, (MapEdit, Preserve)):
             raise EditError(f"{edit!r} is no edit: use a MapEdit type (Radial, Height, ...) or Preserve")
-        edit.check(ctx, ctx.group(edit.region, edit))
-    preserves = [e for e in edit_set.edits if isinstance(e, Preserve)]
-    maps = [(e, ctx.group(e.region, e)) for e in edit_set.edits if isinstance(e, MapEdit)]
+        group = ctx.group(edit.region, edit)
+        edit.check(ctx, group)
+        addressed.append((edit, group))
+    preserves = [(e, g) for e, g in addressed if isinstance(e, Preserve)]
+    maps = [(e, g) for e, g in addressed if isinstance(e, MapEdit)]
     fixed = torch.zeros(n, dtype=torch.bool)
     rigid: dict[str, torch.Tensor] = {}
-    for edit in preserves:
-        ids = torch.unique(torch.cat([r.vertices for r in ctx.group(edit.region, edit)]))
+    for edit, group in preserves:
+        ids = torch.unique(torch.cat([r.vertices for r in group]))
         if edit.mode == "fixed":
             fixed[ids] = True
         else:
             rigid[edit.region] = ids
-    ctx.rigid = [r for e in preserves if e.mode == "rigid" for r in ctx.group(e.region, e)]
+    ctx.rigid = [r for e, g in preserves if e.mode == "rigid" for r in g]
     targets = p.clone()
     owned = torch.zeros(n, dtype=torch.bool)
     done: dict[type, torch.Tensor] = {}
