@@ -5,8 +5,11 @@ run against libigl's ARAP with the same handles and targets, with the energy sli
 and with libigl's default for triangle meshes (spokes and rims):
 - the default path, the solver `augment` and the main job run (slippage mode, Anderson acceleration,
   float64, eager, their iteration cap and tolerance), eager and with `compile=True` (its one-off
-  compile reported as setup), against libigl at the iteration count the default path took
-  (`speedup_default`);
+  compile reported as setup), against libigl with the same final residual: each variant (every
+  LIBIGL_EVERY-th of the batch) iterated until an iteration moves no vertex by more than the default
+  tolerance times the largest move from rest, the criterion the default path stops at, or LIBIGL_CAP
+  iterations (then the speedup is a lower bound) (`speedup_default`); and against libigl at the
+  iteration count the default path took (`speedup_default_same_iterations`: the cost per iteration);
 - plain local/global iterations at a fixed count (ITERATIONS) in both: ARAP mode (the same algorithm
   and energy as libigl's spokes) eager, compiled, float32, and the slippage solver.
 Time against vertex count on the mug at about 1k, 10k and 100k vertices. Convergence: how far the
@@ -42,6 +45,7 @@ warnings.filterwarnings("ignore")
 # compiles per function it would fall back to eager without a word, and the timings would mix the two
 torch._dynamo.config.recompile_limit = 256
 ITERATIONS = 20
+LIBIGL_EVERY, LIBIGL_CAP = 6, 3000  # libigl to convergence: every 6th variant, at most 3000 iterations each
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
 
 
@@ -83,6 +87,33 @@ def time_libigl(mesh, compiled, iterations, energy):
     return setup, time.perf_counter() - t
 
 
+def time_libigl_converged(mesh, compiled, tol, cap):
+    """libigl's ARAP (spokes) one iteration at a time until the default path's stopping criterion holds
+    (an iteration moves no vertex by more than tol times the largest move from rest) or `cap`
+    iterations: mean solve seconds per variant, iterations per variant, how many converged. One call
+    of k iterations and k calls of one give the same result and time (checked), so only the solve
+    calls are timed, not the test."""
+    import igl
+
+    data = arap_precompute(mesh, compiled[0], 1, "spokes")
+    rest = np.ascontiguousarray(mesh.vertices.numpy())
+    seconds, iterations, converged = 0.0, [], 0
+    for c in compiled:
+        bc, x = np.ascontiguousarray(c.targets.numpy()), rest.copy()
+        for k in range(1, cap + 1):
+            t = time.perf_counter()
+            x_new = igl.arap_solve(bc, data, x)
+            seconds += time.perf_counter() - t
+            step, reach = np.abs(x_new - x).max(), np.abs(x_new - rest).max()
+            x = x_new
+            if step < tol * reach + 1e-13:
+                converged += 1
+                break
+        iterations.append(k)
+    return {"s_per_variant": seconds / len(compiled), "iterations": iterations, "converged": converged,
+            "variants": len(compiled), "cap": cap}
+
+
 def speed():
     mug = load_builtin("mug")
     compiled = radial_batch(mug)
@@ -108,6 +139,8 @@ def speed():
             setup, solve = time_libigl(mug, compiled, iterations, energy)
             libigl[f"{energy}_{iterations}"] = {"s_per_variant": solve / n, "setup_s": setup, "iterations": iterations}
     matched = libigl[f"spokes_{used}"]["s_per_variant"]
+    libigl["spokes_converged"] = time_libigl_converged(mug, compiled[::LIBIGL_EVERY], tol, LIBIGL_CAP)
+    print("libigl to convergence:", json.dumps(libigl["spokes_converged"]), flush=True)
     scaling = []
     tm = mug.to_trimesh()
     for options in ({"target_faces": 2_000}, {}, {"max_edge": 0.0095}):
@@ -121,8 +154,11 @@ def speed():
             "default_s_per_variant": runs["default"]["s_per_variant"],
             "default_compiled_s_per_variant": runs["default_compiled"]["s_per_variant"],
             "libigl_spokes_s_per_variant": matched,
-            "speedup_default": matched / runs["default"]["s_per_variant"],
-            "speedup_default_compiled": matched / runs["default_compiled"]["s_per_variant"],
+            "speedup_default": libigl["spokes_converged"]["s_per_variant"] / runs["default"]["s_per_variant"],
+            "speedup_default_is_lower_bound": libigl["spokes_converged"]["converged"] < libigl["spokes_converged"]["variants"],
+            "speedup_default_compiled": libigl["spokes_converged"]["s_per_variant"] / runs["default_compiled"]["s_per_variant"],
+            "speedup_default_same_iterations": matched / runs["default"]["s_per_variant"],
+            "speedup_default_compiled_same_iterations": matched / runs["default_compiled"]["s_per_variant"],
             "speedup_default_vs_libigl_default_energy": libigl[f"default_{used}"]["s_per_variant"] / runs["default"]["s_per_variant"],
             "speedup_arap_mode": {k: spokes / runs[k]["s_per_variant"] for k in ("arap_eager_f64", "arap_compiled_f64", "arap_compiled_f32")},
             "runs": runs, "libigl": libigl, "scaling": scaling, "loglog_slope": slope}

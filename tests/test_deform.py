@@ -8,7 +8,7 @@ import trimesh
 from conftest import edit_context
 
 from slipdiff.deform import Constraints, SlipRegion, SlippageSolver
-from slipdiff.edits import Bulge, EditError, EditSet, Height, Preserve, Radial, compile_edits
+from slipdiff.edits import Bulge, EditSet, Height, Preserve, Radial, compile_edits
 from slipdiff.fit import fit_cylinder
 from slipdiff.quality import quality
 
@@ -18,42 +18,64 @@ def nut():
     return edit_context("hex_nut")
 
 
-def _compile(nut, *edits):
+def _compile(nut, *edits, handles="sections"):
     mesh, regions, groups, frame = nut
-    return compile_edits(mesh, regions, groups, frame, EditSet("test", tuple(edits)))
+    return compile_edits(mesh, regions, groups, frame, EditSet("test", tuple(edits)), handles=handles)
 
 
-def test_identity_targets_leave_the_mesh_unchanged(nut):
+def _bore(nut, scale):
+    """The nut's bore scaled, its flats kept rigid (free to move), section handles: only the bore's end
+    rings are pinned (about 6 % of the vertices), so the solver places everything else, and an
+    iteration cap of 0, identity local transforms or no primitive projection each break the result."""
+    return _compile(nut, Radial("bore", scale), Preserve("flats", "rigid"))
+
+
+def _assert_bore_scaled(nut, c, vertices, scale, rel=2e-3):
+    """The solved nut has its bore at `scale` times its radius (a cylinder), the flats moved rigidly, no
+    face inverted and every edited vertex on the surface the edit asks for."""
+    mesh, regions, groups, _ = nut
+    bore = groups["bore"][0]
+    assert fit_cylinder(vertices[bore.vertices].double()).radius == pytest.approx(scale * bore.fit.radius, rel=rel)
+    figures = quality(mesh, regions, groups, c, vertices.double())
+    assert figures["preserved_error"] < 1e-3 and figures["slippage_residual"] < 1e-3, figures
+    assert figures["edit_error"] < 5e-4 and figures["inverted_faces"] == 0, figures
+
+
+def test_a_rigid_motion_of_the_handles_moves_the_whole_mesh_rigidly(nut):
+    """Identity targets leave the nut as it is; the handles turned 25 degrees about the vertical and
+    slid along the table (where its bottom face stays) take every vertex with them (the local step must
+    find the turn: identity frames would shear the nut)."""
     mesh = nut[0]
-    c = _compile(nut, Radial("bore", 1.0), Preserve("flats", "fixed"))
-    result = SlippageSolver(mesh.vertices, mesh.faces, c.constraints).solve(c.targets)
-    assert torch.allclose(result.vertices[0], mesh.vertices, atol=1e-10)
-    assert bool(result.converged[0])
+    c = _bore(nut, 1.0)
+    solver = SlippageSolver(mesh.vertices, mesh.faces, c.constraints)
+    still = solver.solve(c.targets)
+    assert bool(still.converged[0]) and torch.allclose(still.vertices[0], mesh.vertices, atol=1e-10)
+    turn = torch.tensor(trimesh.transformations.rotation_matrix(0.436, [0, 0, 1])[:3, :3])
+    moved = solver.solve(c.targets @ turn.T + torch.tensor([0.1, -0.2, 0.0], dtype=torch.float64), tol=1e-6)
+    expected = mesh.vertices @ turn.T + torch.tensor([0.1, -0.2, 0.0], dtype=torch.float64)
+    assert bool(moved.converged[0])
+    assert float((moved.vertices[0] - expected).norm(dim=1).max()) < 1e-4
 
 
 def test_bore_enlarged_flats_kept(nut):
-    mesh, regions, groups, _ = nut
-    c = _compile(nut, Radial("bore", 1.15), Preserve("flats", "fixed"))
-    result = SlippageSolver(mesh.vertices, mesh.faces, c.constraints).solve(c.targets, iterations=60)
-    v = result.vertices[0]
-    bore = groups["bore"][0]
-    assert fit_cylinder(v[bore.vertices]).radius == pytest.approx(1.15 * bore.fit.radius, rel=1e-3)
-    flats = torch.cat([r.vertices for r in groups["flats"]])
-    assert torch.allclose(v[flats], mesh.vertices[flats])
+    mesh = nut[0]
+    c = _bore(nut, 1.15)
+    assert len(c.constraints.handles) < 0.1 * mesh.num_vertices
+    result = SlippageSolver(mesh.vertices, mesh.faces, c.constraints).solve(c.targets)
     assert bool(result.converged[0])
+    _assert_bore_scaled(nut, c, result.vertices[0], 1.15)
 
 
 def test_batch_equals_one_by_one(nut):
     mesh = nut[0]
-    a = _compile(nut, Radial("bore", 0.9), Preserve("flats", "fixed"))
-    b = _compile(nut, Radial("bore", 1.2), Preserve("flats", "fixed"))
+    a, b = _bore(nut, 0.9), _bore(nut, 1.2)
     assert a.constraints.key() == b.constraints.key()
     solver = SlippageSolver(mesh.vertices, mesh.faces, a.constraints)
     both = solver.solve(torch.stack([a.targets, b.targets]), iterations=10, tol=0)
     one = solver.solve(b.targets, iterations=10, tol=0)
     assert torch.allclose(both.vertices[1], one.vertices[0], atol=1e-12)
     # at the default tolerance a variant leaves the batch when it converges: still its own result
-    still = _compile(nut, Radial("bore", 1.0), Preserve("flats", "fixed"))  # at rest: done at once
+    still = _bore(nut, 1.0)  # at rest: done at once
     assert still.constraints.key() == b.constraints.key()
     both = solver.solve(torch.stack([still.targets, b.targets]))
     assert int(both.iterations[0]) < int(both.iterations[1])  # so one left before the other
@@ -61,28 +83,37 @@ def test_batch_equals_one_by_one(nut):
         alone = solver.solve(c.targets)
         assert bool(alone.converged.all()) and int(alone.iterations[0]) == int(both.iterations[k])
         assert torch.allclose(both.vertices[k], alone.vertices[0], atol=1e-12)
+    _assert_bore_scaled(nut, b, both.vertices[1], 1.2)
 
 
 def test_too_few_iterations_are_reported_not_converged(nut):
     mesh = nut[0]
-    c = _compile(nut, Radial("bore", 1.25), Preserve("flats", "fixed"))
-    result = SlippageSolver(mesh.vertices, mesh.faces, c.constraints).solve(c.targets, iterations=2)
-    assert not bool(result.converged[0]) and int(result.iterations[0]) == 2 and float(result.residual[0]) > 0
+    c = _bore(nut, 1.15)
+    solver = SlippageSolver(mesh.vertices, mesh.faces, c.constraints)
+    short = solver.solve(c.targets, iterations=2)
+    assert not bool(short.converged[0]) and int(short.iterations[0]) == 2 and float(short.residual[0]) > 0
+    full = solver.solve(c.targets)
+    assert bool(full.converged[0]) and 2 < int(full.iterations[0]) < 150
+    # two iterations are far from the converged shape, which has the bore where the edit puts it
+    assert float((short.vertices[0] - full.vertices[0]).norm(dim=1).max()) > 1e-3
+    _assert_bore_scaled(nut, c, full.vertices[0], 1.15)
 
 
 def test_float32_matches_float64(nut):
     mesh = nut[0]
-    c = _compile(nut, Radial("bore", 1.1), Preserve("flats", "fixed"))
-    r64 = SlippageSolver(mesh.vertices, mesh.faces, c.constraints).solve(c.targets, iterations=10, tol=0)
-    r32 = SlippageSolver(mesh.vertices, mesh.faces, c.constraints, dtype=torch.float32).solve(c.targets, iterations=10, tol=0)
+    c = _bore(nut, 1.1)
+    r64 = SlippageSolver(mesh.vertices, mesh.faces, c.constraints).solve(c.targets, iterations=60, tol=0)
+    r32 = SlippageSolver(mesh.vertices, mesh.faces, c.constraints, dtype=torch.float32).solve(c.targets, iterations=60, tol=0)
     assert r32.vertices.dtype == torch.float32
     assert torch.allclose(r32.vertices.double(), r64.vertices, atol=1e-4)
+    _assert_bore_scaled(nut, c, r32.vertices[0], 1.1)
 
 
 @pytest.mark.parametrize("accelerate", [True, False])
 def test_gradcheck_of_the_converged_solution_on_a_small_mesh(accelerate):
     """The implicit gradient against finite differences of the solution, with plain and accelerated
-    iterations (both run to convergence)."""
+    iterations (both run to convergence), for handles turned 29 degrees and moved off the ball: the
+    solution turns with them and keeps its rigid cap (within the soft projection's give)."""
     ball = trimesh.creation.icosphere(subdivisions=1, radius=0.5)
     rest = torch.tensor(ball.vertices, dtype=torch.float64)
     faces = torch.tensor(ball.faces, dtype=torch.int64)
@@ -91,8 +122,13 @@ def test_gradcheck_of_the_converged_solution_on_a_small_mesh(accelerate):
     constraints = Constraints(handles, [SlipRegion("sphere", torch.arange(len(rest))), SlipRegion("rigid", top)])
     solver = SlippageSolver(rest, faces, constraints)
     gen = torch.Generator().manual_seed(0)
-    base = rest[handles] + 0.05 * torch.randn(len(handles), 3, dtype=torch.float64, generator=gen)
+    turn = torch.tensor(trimesh.transformations.rotation_matrix(0.5, [0, 0, 1])[:3, :3])
+    base = (rest[handles] + 0.05 * torch.randn(len(handles), 3, dtype=torch.float64, generator=gen)) @ turn.T
     weights = torch.randn(len(rest), 3, dtype=torch.float64, generator=gen)
+    x = solver.solve(base, iterations=1000, tol=0, accelerate=accelerate).vertices[0]
+    # measured 0.044 and 0.134; without iterations, local transforms or the projection: 0.087 to 0.27
+    assert float((torch.cdist(x[top], x[top]) - torch.cdist(rest[top], rest[top])).abs().max()) < 0.06
+    assert float((x - rest @ turn.T).norm(dim=1).max()) < 0.2
 
     def f(t):
         return (solver.solve(t, iterations=1000, tol=0, accelerate=accelerate).vertices[0] * weights).sum()
@@ -104,13 +140,17 @@ def test_gradient_of_an_edit_parameter_matches_finite_differences(nut):
     mesh = nut[0]
     probe = torch.arange(0, mesh.num_vertices, 7)
 
+    def solve(scale):
+        c = _bore(nut, scale)
+        return c, SlippageSolver(mesh.vertices, mesh.faces, c.constraints).solve(c.targets, iterations=300, tol=0).vertices[0]
+
     def loss(scale):
-        c = _compile(nut, Radial("bore", scale), Preserve("flats", "fixed"))
-        solver = SlippageSolver(mesh.vertices, mesh.faces, c.constraints)
-        return solver.solve(c.targets, iterations=300, tol=0).vertices[0, probe].norm(dim=1).sum()
+        return solve(scale)[1][probe].norm(dim=1).sum()
 
     s = torch.tensor(1.1, dtype=torch.float64, requires_grad=True)
-    (grad,) = torch.autograd.grad(loss(s), s)
+    c, solved = solve(s)
+    _assert_bore_scaled(nut, c, solved.detach(), 1.1)
+    (grad,) = torch.autograd.grad(solved[probe].norm(dim=1).sum(), s)
     h = 1e-5
     fd = (loss(torch.tensor(1.1 + h, dtype=torch.float64)) - loss(torch.tensor(1.1 - h, dtype=torch.float64))) / (2 * h)
     assert float(grad) == pytest.approx(float(fd), rel=1e-4)
@@ -141,7 +181,7 @@ def test_gradients_of_the_mug_are_those_of_the_converged_shape(mug, edit):
     def targets(s):
         return compile_edits(mesh, regions, groups, frame, EditSet(edit, make(s))).targets
 
-    solver = SlippageSolver(mesh.vertices, mesh.faces, _compile(mug, *make(at)).constraints)
+    solver = SlippageSolver(mesh.vertices, mesh.faces, _compile(mug, *make(at), handles="dense").constraints)
 
     def reach(vertices):
         return vertices[..., handle, :].norm(dim=-1).mean(dim=-1)
@@ -163,7 +203,7 @@ def test_gradients_of_the_mug_are_those_of_the_converged_shape(mug, edit):
 
 def test_anderson_acceleration_reaches_the_same_fixed_point_sooner(nut):
     mesh = nut[0]
-    c = _compile(nut, Radial("bore", 1.2), Preserve("flats", "fixed"))
+    c = _bore(nut, 1.2)
     solver = SlippageSolver(mesh.vertices, mesh.faces, c.constraints)
     limit = solver.solve(c.targets, iterations=400, tol=0, accelerate=False).vertices[0]
     plain = solver.solve(c.targets, iterations=5, tol=0, accelerate=False).vertices[0]
@@ -194,9 +234,3 @@ def test_section_handles_leave_the_inside_of_each_surface_to_the_solver(mug):
             assert figures["preserved_error"] < 0.01  # the wall's thickness
         else:
             assert figures["preserved_error"] > 0.05
-
-
-def test_an_unknown_handle_mode_is_refused(nut):
-    mesh, regions, groups, frame = nut
-    with pytest.raises(EditError, match="handles must be one of dense, sections"):
-        compile_edits(mesh, regions, groups, frame, EditSet("r", (Radial("bore", 1.1),)), handles="rings")

@@ -53,6 +53,12 @@ def test_bad_edits_are_refused_before_any_solve(mug, edit, message):
         _compile(mug, edit)
 
 
+def test_an_unknown_handle_mode_is_refused(mug):
+    mesh, regions, groups, frame = mug
+    with pytest.raises(EditError, match="handles must be one of dense, sections"):
+        compile_edits(mesh, regions, groups, frame, EditSet("r", (Radial("wall", 1.1),)), handles="rings")
+
+
 def test_conflicting_preserves_are_refused(mug):
     with pytest.raises(EditError, match="both rigid and fixed"):
         _compile(mug, Radial("wall", 1.1), Preserve("handle", "rigid"), Preserve("handle", "fixed"))
@@ -122,6 +128,7 @@ def test_augment_cli_writes_variants_with_the_canonical_connectivity(tmp_path, c
     assert len(entries) == 3
     for e in entries:
         assert {"handle_error", "slippage_residual", "preserved_error", "inverted_faces", "watertight", "edits"} <= set(e)
+        assert e["converged"] and e["inverted_faces"] == 0
         variant = trimesh.load(out / e["file"], process=False)
         assert (variant.faces == canonical.faces).all() and len(variant.vertices) == len(canonical.vertices)
     assert (out / "variants.png").stat().st_size > 10_000
@@ -217,7 +224,7 @@ def test_a_smaller_screw_head_narrows_about_the_shank_without_folding():
     head = next(e for e in preset("fastener", set(groups)) if e.name == "head x0.85")
     aug = augment(mesh, [head], regions=regions)
     figures = aug.variants[0].figures
-    assert figures["inverted_faces"] == 0 and figures["slippage_residual"] < 0.01
+    assert aug.variants[0].converged and figures["inverted_faces"] == 0 and figures["slippage_residual"] < 0.01
     c = compile_edits(*ctx, head)
     on_head = torch.isin(c.constraints.handles, mesh.labels["head"])
 
@@ -236,7 +243,9 @@ def test_a_smaller_screw_head_narrows_about_the_shank_without_folding():
 def test_a_deeper_cup_keeps_its_outside_and_stands_where_it_stood(mug):
     mesh, regions, groups, frame = mug
     deeper = next(e for e in preset("container", set(groups)) if e.name == "depth +0.04 of height")
-    v = augment(mesh, [deeper], regions=regions).variants[0].vertices
+    variant = augment(mesh, [deeper], regions=regions).variants[0]
+    assert variant.converged and variant.figures["inverted_faces"] == 0
+    v = variant.vertices
     z = lambda p: p @ frame.axis  # noqa: E731
     inner = groups["inner_bottom"][0].vertices
     assert float((z(v[inner]) - z(mesh.vertices[inner])).mean()) == pytest.approx(-0.04 * frame.height, rel=1e-6)
@@ -268,8 +277,9 @@ def test_a_gear_without_labels_gets_one_piece_per_tooth(shared_meshes):
 def test_a_bulge_on_a_cup_without_labels_is_not_counted_as_slippage(shared_meshes):
     mesh = prepare(shared_meshes / "container_cup.stl", max_edge=0.05)
     bulge = EditSet("bulge", (Bulge("wall", 0.07), Bulge("inner_wall", 0.07, reference="wall")))
-    figures = augment(mesh, [bulge], category="container").variants[0].figures
-    assert figures["slippage_residual"] < 0.01 and figures["inverted_faces"] == 0
+    variant = augment(mesh, [bulge], category="container").variants[0]
+    figures = variant.figures
+    assert variant.converged and figures["slippage_residual"] < 0.01 and figures["inverted_faces"] == 0
 
 
 def test_a_closed_can_gets_the_closed_container_preset(shared_meshes):
