@@ -37,6 +37,7 @@ BLEND_STRAIN = 0.2  # at most this strain in the margin where a carried feature 
 SNAP_DEGREES = 20  # a stretch's principal direction within this of one of its faces' directions takes that one
 HANDLE_MODES = ("dense", "sections")
 SUPPORT_LIFT = 1e-3  # an edit that moves the plane the object stands on farther than this off itself frees it
+HEIGHT_SECTIONS = 3  # a height edit in 'sections' mode also pins this many cross-sections inside each surface
 DISK_HOLE = 0.25  # a piece around the axis whose innermost vertex is nearer than this share of its outermost is a disc
 
 
@@ -211,6 +212,22 @@ class Height(MapEdit):
 
     def check(self, ctx, group):
         _positive_scale(self)
+
+    def handles(self, ctx, group):
+        """As for every edit, plus (in 'sections' mode) HEIGHT_SECTIONS cross-sections of each plane,
+        cylinder and sphere, evenly spaced along the axis: the vertices of the faces that each section
+        cuts (the paper puts a height edit's handles on sections along the axis)."""
+        ends = super().handles(ctx, group)
+        if ctx.handles == "dense":
+            return ends
+        h = (ctx.rest - ctx.frame.origin) @ ctx.frame.axis
+        rings = [ends]
+        for r in (r for r in group if r.kind != "other"):
+            fh = h[ctx.mesh.faces[r.faces]]  # (F, 3) heights of each face's corners
+            low, high = fh.min(dim=1).values, fh.max(dim=1).values
+            for c in torch.linspace(float(low.min()), float(high.max()), HEIGHT_SECTIONS + 2, dtype=h.dtype)[1:-1]:
+                rings.append(ctx.mesh.faces[r.faces[(low < c) & (high >= c)]].reshape(-1))
+        return torch.unique(torch.cat(rings))
 
     def apply(self, ctx, region, group, x):
         a, origin, rest = ctx.frame.axis.to(x), ctx.frame.origin.to(x), ctx.rest

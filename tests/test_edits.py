@@ -304,6 +304,26 @@ def test_a_taller_flange_grows_above_the_base_plate():
     assert torch.allclose(after[~below], top_of_base + 1.3 * (before[~below] - top_of_base))
 
 
+def test_a_height_edit_with_section_handles_pins_sections_along_the_axis():
+    """In 'sections' mode a height edit pins, besides each surface's ends, cross-sections along the
+    axis; with its ends alone the l_bracket's flange folded at x0.8 (no variant)."""
+    ctx = edit_context("l_bracket")
+    mesh, regions, groups, frame = ctx
+    shorter = next(e for e in preset("bracket", set(groups)) if e.name == "flange taller x0.8, holes kept")
+    c = compile_edits(*ctx, shorter, handles="sections")
+    flange = max(groups["flange"], key=lambda r: r.area)
+    h = (mesh.vertices - frame.origin) @ frame.axis
+    pinned = torch.isin(flange.vertices, c.constraints.handles)
+    ends = torch.isin(flange.vertices, mesh.boundary_edges(flange.faces).reshape(-1))
+    inside = h[flange.vertices[pinned & ~ends]]
+    assert len(inside) > 0 and float(inside.max() - inside.min()) > 0.3 * float(h[flange.vertices].max() - h[flange.vertices].min())
+    assert int(pinned.sum()) < 0.5 * len(flange.vertices)
+    aug = augment(mesh, [shorter], regions=regions, handles="sections")
+    (variant,) = aug.variants
+    f = variant.figures
+    assert f["inverted_faces"] == 0 and f["slippage_residual"] < 0.01 and f["edit_error"] < 0.01
+
+
 @pytest.fixture(scope="module")
 def joint(shared_meshes):
     """The CGAL joint: a block with a bore through a boss flush with its faces, and a small hole."""
