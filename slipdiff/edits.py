@@ -223,10 +223,10 @@ class Height(MapEdit):
         h = (ctx.rest - ctx.frame.origin) @ ctx.frame.axis
         rings = [ends]
         for r in (r for r in group if r.kind != "other"):
-            fh = h[ctx.mesh.faces[r.faces]]  # (F, 3) heights of each face's corners
-            low, high = fh.min(dim=1).values, fh.max(dim=1).values
+            faces = ctx.mesh.faces[r.faces]
+            low, high = h[faces].min(dim=1).values, h[faces].max(dim=1).values  # each face's height span
             for c in torch.linspace(float(low.min()), float(high.max()), HEIGHT_SECTIONS + 2, dtype=h.dtype)[1:-1]:
-                rings.append(ctx.mesh.faces[r.faces[(low < c) & (high >= c)]].reshape(-1))
+                rings.append(faces[(low < c) & (high >= c)].reshape(-1))
         return torch.unique(torch.cat(rings))
 
     def apply(self, ctx, region, group, x):
