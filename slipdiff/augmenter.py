@@ -49,7 +49,7 @@ class Augmenter:
     """Shape variants and transferred episodes of one object, from parameters.
 
     source: a built-in name, a mesh file (at real size: its units inferred from its size and
-    category unless given) or a prepared `Mesh`; category: the preset's (a built-in's own by default);
+    category unless given; up: the axis that points up in it, "z" by default) or a prepared `Mesh`; category: the preset's (a built-in's own by default);
     demo: the source demonstration (default: the scripted expert's, cached); reach: how many times
     the span of the preset's own points each range is (`Preset.widened`; 1, the default: the span);
     ranges: narrower value ranges than that, {"family.value" or "value": (lo, hi)}; points: object surface points per
@@ -63,8 +63,8 @@ class Augmenter:
     def __init__(self, source, category: str | None = None, demo: Demo | None = None, *, reach: float = 1.0,
                  ranges: dict | None = None,
                  points: int = POINTS, iterations: int = ITERATIONS, stage2: str = "slipdiff", compile: bool = False,
-                 dtype: torch.dtype = torch.float32, units=None, size=None, device="cpu"):
-        self.mesh = _load(source, category, units, size)
+                 dtype: torch.dtype = torch.float32, units=None, size=None, up: str = "z", device="cpu"):
+        self.mesh = _load(source, category, units, size, up)
         if self.mesh.category not in CATEGORIES:
             raise SlipdiffError(f"{self.mesh.name}: unknown category {self.mesh.category!r}; choose one of "
                                 f"{', '.join(CATEGORIES)}")
@@ -171,7 +171,7 @@ class Augmenter:
         return out
 
 
-def _load(source, category: str | None, units, size) -> Mesh:
+def _load(source, category: str | None, units, size, up) -> Mesh:
     """A mesh at real size: a prepared Mesh as it is, a built-in by name, a file with its scale set."""
     from .pipeline import ready_for_the_table
 
@@ -190,5 +190,5 @@ def _load(source, category: str | None, units, size) -> Mesh:
     mesh.category = category
     if category is None:
         raise SlipdiffError(f"{path.name}: a mesh file needs its category (one of {', '.join(CATEGORIES)})")
-    mesh, _ = ready_for_the_table(mesh, units, size)
+    mesh, _ = ready_for_the_table(mesh, units, size, up)
     return mesh

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from .deform import ITERATIONS
 from .errors import SlipdiffError
+from .mesh import UP_AXES
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -31,6 +32,10 @@ def main(argv: list[str] | None = None) -> int:
 REMESH_HELP = ("remesh isotropically to this edge length (unit box, e.g. 0.02), creases kept; 'auto' (default) does so "
                "where most triangles are slivers or many are needles (CAD exports: they fold under edits) and else "
                "splits edges longer than 0.05, 'off' leaves the triangles as they are")
+
+
+UP_HELP = ("the axis that points up in the mesh file (default z; y for most OBJ and glTF exports, which "
+           "would otherwise lie on their side)")
 
 
 DEVICE_HELP = ("where the deformation solver and the IK run: auto (default: a CUDA GPU where torch sees one, else the "
@@ -119,6 +124,7 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--units", choices=["m", "cm", "mm"], help="the mesh file's length unit (default: inferred from its size)")
     d.add_argument("--size", type=_positive, metavar="METRES", help="instead of --units: the mesh's largest extent in metres "
                    "(for a file drawn without a unit)")
+    d.add_argument("--up", choices=UP_AXES, default="z", help=UP_HELP)
     d.add_argument("--seed", type=int, default=0, help="seed of the grasp sampler (default 0)")
     d.set_defaults(run=_demo)
 
@@ -129,6 +135,7 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--units", choices=["m", "cm", "mm"], help="the length unit of --mesh (default: inferred from its size)")
     g.add_argument("--size", type=_positive, metavar="METRES", help="instead of --units: the largest extent of --mesh in metres "
                    "(for a file drawn without a unit)")
+    g.add_argument("--up", choices=UP_AXES, default="z", help=UP_HELP)
     g.add_argument("--remesh", type=_remesh, default="auto", metavar="EDGE|auto|off", help=REMESH_HELP)
     g.add_argument("--variants", type=_count(1), default=24, help="shape variants per object from its preset (default 24)")
     g.add_argument("--out", default="out", help="output folder (default: out); a resumed run needs the same options")
@@ -262,7 +269,7 @@ def _demo(args) -> int:
     for name in tqdm(names, desc="demos", disable=len(names) == 1, leave=False):
         mesh = load_object(name)
         if mesh.units is None:
-            mesh, note = ready_for_the_table(mesh, args.units, args.size)
+            mesh, note = ready_for_the_table(mesh, args.units, args.size, args.up)
             if note:
                 tqdm.write(f"{mesh.name}: {note}")
         demo = cached_demo(mesh, seed=args.seed)
@@ -288,7 +295,7 @@ def _generate(args) -> int:
                             "(a mesh file goes with --mesh PATH --category C)")
     names = args.objects if args.objects is not None else ([] if args.mesh else builtin_names())
     sources = [Source(n) for n in names]
-    sources += [Source(Path(p).stem, p, args.category, args.units, args.size, args.remesh) for p in args.mesh or []]
+    sources += [Source(Path(p).stem, p, args.category, args.units, args.size, args.remesh, args.up) for p in args.mesh or []]
     summary = generate(sources, args.out, variants=args.variants, seed=args.seed, workers=args.workers,
                        keep_failures=args.keep_failures, image_size=args.image_size, images=args.images, stage2=args.stage2,
                        friction=args.friction, backend=args.backend, address=args.address, device=args.device)

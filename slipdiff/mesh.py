@@ -9,7 +9,7 @@ bounding box centred at the origin, its largest side 1, as the paper normalises)
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +28,7 @@ SLIVER_SHARE = 0.02  # ... more than this share of all: a few of them already fo
 AUTO_EDGE = 0.02  # ... to this edge length (unit box): finer than the root gap of a gear's teeth
 AUTO_MAX_EDGE = 0.05  # else remesh="auto" splits edges longer than this, so that every face has vertices to move
 
+UP_AXES = ("z", "y", "x", "-z", "-y", "-x")  # the axis that points up in a mesh file
 
 @dataclass
 class Mesh:
@@ -477,3 +478,20 @@ def triangle_aspects(tm: trimesh.Trimesh) -> np.ndarray:
     t = np.asarray(tm.vertices)[np.asarray(tm.faces)]
     longest = np.square(t - t[:, [1, 2, 0]]).sum(axis=2).max(axis=1)
     return longest / np.maximum(2 * np.asarray(tm.area_faces), 1e-300)
+
+
+def turned_upright(mesh: Mesh, up: str = "z") -> Mesh:
+    """`mesh` turned so that the axis `up` of its file ("y": most OBJ and glTF exports) points up, +z,
+    as slipdiff's table does; the same mesh for "z". A y-up cup read as z-up lies on its side."""
+    if up not in UP_AXES:
+        raise MeshError(f"{mesh.name}: up axis {up!r} is not one of {', '.join(UP_AXES)}")
+    if up == "z":
+        return mesh
+    u = np.zeros(3)
+    u["xyz".index(up[-1])] = -1.0 if up.startswith("-") else 1.0
+    v, c = np.cross(u, [0.0, 0.0, 1.0]), u[2]
+    cross = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    turn = np.diag([1.0, -1.0, -1.0]) if c < 0 else np.eye(3) + cross + cross @ cross / (1.0 + c)  # u onto +z
+    turned = replace(mesh, vertices=mesh.vertices @ torch.as_tensor(turn, dtype=mesh.vertices.dtype).T)
+    turned.repairs = mesh.repairs + [f"turned so that its {up} axis points up (up={up})"]
+    return turned

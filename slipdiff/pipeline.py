@@ -35,6 +35,7 @@ from .demo import FPS, METRES_PER_UNIT, cached_demo, object_points, turned_to_re
 from .devices import resolve_device
 from .errors import SlipdiffError
 from .lerobot_io import IMAGE_FORMATS, EpisodeWriter, pose_to_vector
+from .mesh import turned_upright
 from .objects import builtin_names, load_object
 from .render import regions_picture
 from .report import write_report
@@ -70,8 +71,8 @@ class Config:
 
 @dataclass
 class Source:
-    """An object to process: a built-in name, or a mesh file with its category and its units or size
-    (largest extent in metres)."""
+    """An object to process: a built-in name, or a mesh file with its category, its units or size
+    (largest extent in metres) and the axis that points up in it."""
 
     name: str
     path: str | None = None
@@ -79,6 +80,7 @@ class Source:
     units: str | None = None
     size: float | None = None
     remesh: float | str | None = "auto"  # isotropic remeshing edge length (unit box), "auto" or None: see `prepare`
+    up: str = "z"  # the file's up axis: see `demo.turned_upright`
 
 
 def infer_units(extent: float, category: str | None) -> str | float:
@@ -117,11 +119,12 @@ def set_units(mesh, units: str | None = None, size: float | None = None) -> str 
             f"the typical {mesh.category or 'object'} size; pass --units or --size to choose")
 
 
-def ready_for_the_table(mesh, units: str | None = None, size: float | None = None):
-    """A mesh file as the simulation needs it: its scale set (`set_units`) and, if it would tip over
-    as drawn, turned into the pose it rests in. Returns the mesh and a note of what was assumed."""
+def ready_for_the_table(mesh, units: str | None = None, size: float | None = None, up: str = "z"):
+    """A mesh file as the simulation needs it: its scale set (`set_units`), its `up` axis turned to
+    +z and, if it would tip over as drawn, turned into the pose it rests in. Returns the mesh and a
+    note of what was assumed."""
     note = set_units(mesh, units, size)
-    mesh, angle = turned_to_rest(mesh)
+    mesh, angle = turned_to_rest(turned_upright(mesh, up))
     if angle:
         note = "; ".join(filter(None, [note, f"turned {angle:.0f} degrees into the pose it rests in (as given, it tips over)"]))
     return mesh, note
@@ -132,7 +135,7 @@ def _load(source: Source):
         return load_object(source.name), None
     mesh = load_object(source.path, remesh=source.remesh)
     mesh.name, mesh.category = source.name, source.category
-    return ready_for_the_table(mesh, source.units, source.size)
+    return ready_for_the_table(mesh, source.units, source.size, source.up)
 
 
 def _check_config(out: Path, config: Config) -> None:

@@ -191,3 +191,26 @@ def test_auto_remesh_takes_cad_slivers_and_leaves_even_meshes_alone(shared_meshe
     assert float(_aspect(can).quantile(0.99)) < 5
     with pytest.raises(MeshError, match="'auto' or None"):
         prepare(shared_meshes / "container_cup.stl", remesh="yes")
+
+
+def test_a_y_up_file_stands_with_up_y_and_lies_on_its_side_without():
+    """Most OBJ and glTF exports are y-up: read as z-up, a tall box drawn y-up lies on its side."""
+    from slipdiff.mesh import turned_upright
+    from slipdiff.pipeline import ready_for_the_table
+
+    box = trimesh.creation.box([0.03, 0.02, 0.05])
+    upright = prepare(box.copy(), name="box", remesh=None)
+    box.apply_transform(trimesh.transformations.rotation_matrix(np.radians(-90), [1, 0, 0]))  # z onto y
+    drawn_y_up = prepare(box, name="box", remesh=None)
+    as_z_up, note = ready_for_the_table(drawn_y_up, units="m")
+    assert note is None  # it rests on its side as drawn: nothing to turn
+    extent = as_z_up.vertices.max(0).values - as_z_up.vertices.min(0).values
+    assert extent.tolist() == pytest.approx([0.6, 1.0, 0.4], abs=1e-9)
+    stood, note = ready_for_the_table(drawn_y_up, units="m", up="y")
+    assert note is None and stood.repairs[-1] == "turned so that its y axis points up (up=y)"
+    assert torch.allclose(stood.vertices, upright.vertices, atol=1e-12)  # the shape drawn z-up, vertex by vertex
+    upside_down = turned_upright(drawn_y_up, "-y")
+    assert torch.allclose(upside_down.vertices[:, 2], -stood.vertices[:, 2], atol=1e-12)
+    assert turned_upright(upright, "z") is upright
+    with pytest.raises(MeshError, match="up axis 'w' is not one of z, y, x, -z, -y, -x"):
+        turned_upright(upright, "w")
