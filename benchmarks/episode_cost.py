@@ -1,0 +1,113 @@
+"""CPU seconds per validated episode of the main job, stage by stage, each stage measured alone.
+
+`benchmarks/pipeline.py` gives the main job's wall time, in which the stages overlap and share the
+cores; this prints what each stage costs in core-seconds (process CPU time, all threads and child
+processes counted) per episode of the built-in mug (300 frames, cameras at --image-size), so that a
+user can size a cluster and see where the time goes:
+- prepare: deformation, transfer, collision checks and IK of --variants variants in one batch
+  (`Augmenter.jobs`), per variant;
+- simulate: the whole-robot collision check and the MuJoCo rollout without cameras;
+- cameras: what rendering the front and wrist cameras at every frame adds;
+- store: the resumable work file of a finished episode (`write_npz`, compressed, as the main job
+  keeps it);
+- write: the LeRobot dataset writer (`EpisodeWriter`), H.264 videos and PNG frames.
+Last line: one JSON object, with the episodes per hour that 2 cores would make were the stages all
+that ran (no start-up, no report pictures).
+Run: python benchmarks/episode_cost.py [--variants 8] [--image-size 128]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from slipdiff.atomic import write_npz
+from slipdiff.augmenter import Augmenter
+from slipdiff.lerobot_io import EpisodeWriter, pose_to_vector
+from slipdiff.sim.replay import actions_from_targets
+from slipdiff.sim.validate import run_job
+
+
+def cpu_seconds() -> float:
+    """CPU time of this process (all its threads) and of its finished child processes."""
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + children.ru_utime + children.ru_stime
+
+
+def timed(fn, *args, **kwargs):
+    start = cpu_seconds()
+    out = fn(*args, **kwargs)
+    return out, cpu_seconds() - start
+
+
+def episode_of(job, points: np.ndarray, rollout) -> dict:
+    """The episode the main job writes for a rollout (its object points placed frame by frame)."""
+    poses = rollout.object_poses
+    world = (np.einsum("tij,pj->tpi", poses[:, :3, :3], points) + poses[:, None, :3, 3]).astype(np.float32)
+    return {"state": rollout.qpos, "action": actions_from_targets(job.q, job.fingers),
+            "object_pose": pose_to_vector(poses), "object_points": world, "images": rollout.images,
+            "edit_set": json.dumps({"name": "benchmark"}), "task": "pick up the mug and place it at the goal",
+            "success": True, "object": "mug", "variant": 0}
+
+
+def writer_cost(episodes: list[dict], image_size: int, images: str) -> float:
+    """CPU seconds per episode of writing `episodes` (the first one, which creates the dataset, not counted)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        writer = EpisodeWriter(Path(tmp) / "dataset", fps=20, image_size=image_size, repo_id="bench/cost", images=images)
+        writer.add(episodes[0])
+        start = cpu_seconds()
+        for ep in episodes[1:]:
+            writer.add(ep)
+        cost = (cpu_seconds() - start) / (len(episodes) - 1)
+        writer.finish()
+    return cost
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--variants", type=int, default=8)
+    parser.add_argument("--image-size", type=int, default=128)
+    args = parser.parse_args()
+    aug = Augmenter("mug")
+    params = aug.get_params(torch.Generator().manual_seed(0), args.variants)
+    aug.jobs(params[:2])  # warm: factorisations, convex parts, the demo
+    made, prepare = timed(aug.jobs, params)
+    jobs = [m for m in made if m is not None]
+    simulate, cameras, store, episodes = [], [], [], []
+    for job, points in jobs:
+        (_, rollout), plain = timed(run_job, dataclasses.replace(job, image_size=0))
+        if args.image_size:
+            (_, rollout), seen = timed(run_job, dataclasses.replace(job, image_size=args.image_size))
+        simulate.append(plain)
+        cameras.append(seen - plain if args.image_size else 0.0)
+        if rollout is not None:
+            episodes.append(episode_of(job, points, rollout))
+    with tempfile.TemporaryDirectory() as tmp:
+        for k, ep in enumerate(episodes):
+            arrays = {key: v for key, v in ep.items() if isinstance(v, np.ndarray)}
+            images = {f"images_{c}": v for c, v in ep["images"].items()}
+            store.append(timed(write_npz, Path(tmp) / f"{k}.npz", True, **arrays, **images)[1])
+    figures = {"prepare": prepare / len(params), "simulate": float(np.mean(simulate)), "cameras": float(np.mean(cameras)),
+               "store": float(np.mean(store)), "write_video": writer_cost(episodes, args.image_size, "video"),
+               "write_png": writer_cost(episodes, args.image_size, "png")}
+    per_episode = sum(v for k, v in figures.items() if k != "write_png")
+    print(f"{'stage':<12} {'core-s per episode':>18}   (mug, {len(episodes)} episodes, cameras {args.image_size} px)")
+    for name, value in figures.items():
+        print(f"{name:<12} {value:>18.3f}")
+    print(f"{'total':<12} {per_episode:>18.3f}   (with video; 2 cores: {7200 / per_episode:.0f} episodes per hour)")
+    print(json.dumps({"object": "mug", "episodes": len(episodes), "variants": len(params), "image_size": args.image_size,
+                      "core_seconds_per_episode": {k: round(v, 4) for k, v in figures.items()},
+                      "total_core_seconds": round(per_episode, 4),
+                      "episodes_per_hour_on_2_cores": round(7200 / per_episode, 1)}))
+
+
+if __name__ == "__main__":
+    main()
