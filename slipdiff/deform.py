@@ -45,6 +45,11 @@ ROTATION_STEPS = 2  # warm-started rotation steps per iteration: the fixed point
 # a preserved feature holds its shape harder than a slippable region holds its kind (weights relative
 # to `region_weight`): holes in a stretched bracket plate stay round within 1 %
 KIND_WEIGHT = {"rigid": 10.0}
+# with Constraints.fit_to_handles, a slippable region's primitive (a plane's offset, a circle or
+# sphere) is fitted with its handle vertices weighing this many times its free ones: where handles
+# pin it (a wall's end rings, the boundary of a tooth flank), its parameters follow from them, and the
+# free inside cannot bulge it (the spur gear's teeth flanks at x0.88: 8.8 % slippage without, 0.1 % with)
+HANDLE_FIT_WEIGHT = 100.0
 
 
 @dataclass
@@ -67,11 +72,14 @@ class Constraints:
     # map of the tangent plane, the normal kept), as the reference method's do: a radius or a height
     # then changes without straining the surface (`SlippageSolver._stretch`)
     stretch: bool = False
+    # each region's primitive is fitted with its handles weighing HANDLE_FIT_WEIGHT times its free
+    # vertices, so that its parameters follow from the handles (`SlippageSolver._projections`)
+    fit_to_handles: bool = False
 
     def key(self) -> tuple:
         """Variants with equal keys share one factorisation."""
         return (tuple(self.handles.tolist()),
-                tuple((r.kind, tuple(r.vertices.tolist())) for r in self.regions), self.stretch)
+                tuple((r.kind, tuple(r.vertices.tolist())) for r in self.regions), self.stretch, self.fit_to_handles)
 
 
 @dataclass
@@ -199,7 +207,10 @@ class SlippageSolver:
         # sum_j w_ij |p_i - p_j|^2, the denominator of the closed-form local scale
         spread = np.bincount(wc.row, wc.data * np.square(edge).sum(axis=1), minlength=n)
         self.spread = torch.as_tensor(spread, dtype=dtype, device=device)
-        fits = [_rest_frame(self.rest, r, dtype, device) for r in self.regions]
+        pinned = torch.zeros(n, dtype=dtype, device=device)
+        if constraints.fit_to_handles:
+            pinned[constraints.handles.to(device)] = HANDLE_FIT_WEIGHT - 1.0
+        fits = [_rest_frame(self.rest, r, 1.0 + pinned[r.vertices.to(device)], dtype, device) for r in self.regions]
         self._rest_fits = [dict(f, offset=self._offset(r, f)) for r, f in zip(self.regions, fits)]
         # all region memberships in one list, so region rotations are found in one batched call
         sizes = [len(r.vertices) for r in self.regions]
@@ -582,9 +593,11 @@ def _tangent_frames(rest: torch.Tensor, regions: list[SlipRegion], wc, edge: np.
     return ids, U, normal, torch.linalg.inv(G + 1e-12 * torch.eye(2, dtype=dtype, device=device))
 
 
-def _rest_frame(rest, region: SlipRegion, dtype, device) -> dict:
+def _rest_frame(rest, region: SlipRegion, weights: torch.Tensor, dtype, device) -> dict:
+    """What the projection onto `region` needs: rest positions, direction and its basis, and the
+    weights (n,) of the region's vertices in the primitive's fit (HANDLE_FIT_WEIGHT on handles)."""
     pts = rest[region.vertices.to(device)]
-    out = {"centred": pts - pts.mean(dim=0), "mean": pts.mean(dim=0)}
+    out = {"centred": pts - pts.mean(dim=0), "mean": pts.mean(dim=0), "weights": weights / weights.sum()}
     if region.direction is not None:
         a = region.direction.to(device, dtype)
         out["direction"] = a
@@ -596,7 +609,7 @@ def _project_plane(pts, turn, rest):
     n = turn @ rest["direction"]
     n = n / n.norm(dim=-1, keepdim=True)
     h = (pts * n[:, None]).sum(-1)
-    return pts - (h - h.mean(dim=1, keepdim=True))[..., None] * n[:, None]
+    return pts - (h - (h * rest["weights"]).sum(dim=1, keepdim=True))[..., None] * n[:, None]
 
 
 def _project_support(pts, turn, rest):
@@ -612,14 +625,14 @@ def _project_cylinder(pts, turn, rest):
     d = pts - origin
     along = (d * a[:, None]).sum(-1, keepdim=True)
     xy = d @ basis
-    c, r = algebraic_sphere(xy)  # the circle in the plane perpendicular to a
+    c, r = algebraic_sphere(xy, weights=rest["weights"])  # the circle in the plane perpendicular to a
     radial = xy - c[:, None]
     radial = radial / radial.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     return origin + ((c[:, None] + r[:, None, None] * radial) @ basis.transpose(1, 2)) + along * a[:, None]
 
 
 def _project_sphere(pts, turn, rest):
-    c, r = algebraic_sphere(pts)
+    c, r = algebraic_sphere(pts, weights=rest["weights"])
     d = pts - c[:, None]
     return c[:, None] + r[:, None, None] * d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 

@@ -546,7 +546,7 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
     slip += [SlipRegion("rigid", piece) for piece in rigid_pieces if not bool(carried[piece].all())]
     widths = tuple(w for e, _ in maps if (w := e.kept_width()) is not None)
     edited = torch.nonzero(by_edits).squeeze(1)
-    return Compiled(edit_set, Constraints(pinned, slip, stretch=handles == "sections"), targets[pinned], preserved, reference, moves, reshaped, widths,
+    return Compiled(edit_set, Constraints(pinned, slip, stretch=handles == "sections", fit_to_handles=handles == "sections"), targets[pinned], preserved, reference, moves, reshaped, widths,
                     edited, targets[edited])
 
 

@@ -199,14 +199,19 @@ def _newton_cylinder(points, axis0, c_m, lam, lam_h, tol, max_iter):
     return fit, energy_value
 
 
-def algebraic_sphere(points: torch.Tensor, *, robust: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+def algebraic_sphere(points: torch.Tensor, *, robust: bool = False,
+                     weights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Centre (..., d) and radius (...) of the algebraic least-squares circle (d = 2) or sphere (d = 3)
     through points (..., n, d): |p - c|^2 = r^2 as a linear system. robust: solved by an orthogonal
     factorisation, which also answers (minimum norm) for points on a line, as a fit's first guess at
     an axis may leave them; else by the normal equations, batched, fast and differentiable, for the
-    solver's projections onto regions that are cylinders and spheres."""
+    solver's projections onto regions that are cylinders and spheres. weights (n,): of each point's
+    equation (default 1)."""
     A = torch.cat([2 * points, torch.ones_like(points[..., :1])], dim=-1)
     b = points.pow(2).sum(-1, keepdim=True)
+    if weights is not None:
+        root = weights.sqrt()[:, None]
+        A, b = A * root, b * root
     if robust:
         sol = torch.linalg.lstsq(A, b).solution[..., 0]
     else:

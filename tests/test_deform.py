@@ -7,9 +7,11 @@ import torch
 import trimesh
 from conftest import edit_context
 
+from slipdiff.augment import augment
 from slipdiff.deform import Constraints, SlipRegion, SlippageSolver
 from slipdiff.edits import Bulge, EditSet, Height, Preserve, Radial, compile_edits
 from slipdiff.fit import fit_cylinder
+from slipdiff.presets import preset
 from slipdiff.quality import quality
 
 
@@ -206,9 +208,10 @@ def test_anderson_acceleration_reaches_the_same_fixed_point_sooner(nut):
     c = _bore(nut, 1.2)
     solver = SlippageSolver(mesh.vertices, mesh.faces, c.constraints)
     limit = solver.solve(c.targets, iterations=400, tol=0, accelerate=False).vertices[0]
-    plain = solver.solve(c.targets, iterations=5, tol=0, accelerate=False).vertices[0]
-    mixed = solver.solve(c.targets, iterations=5, tol=0).vertices[0]
-    assert float((mixed - limit).norm(dim=1).max()) < 0.5 * float((plain - limit).norm(dim=1).max())
+    plain = solver.solve(c.targets, iterations=400, accelerate=False)
+    mixed = solver.solve(c.targets, iterations=400)
+    assert bool(plain.converged[0]) and bool(mixed.converged[0])
+    assert int(mixed.iterations[0]) < 0.5 * int(plain.iterations[0])  # measured: 23 against 91
     accelerated_limit = solver.solve(c.targets, iterations=400, tol=0).vertices[0]
     assert torch.allclose(accelerated_limit, limit, atol=1e-6)
 
@@ -217,20 +220,39 @@ def test_anderson_acceleration_reaches_the_same_fixed_point_sooner(nut):
 def test_section_handles_leave_the_inside_of_each_surface_to_the_solver(mug):
     """'sections' pins only where the mug's walls end; the solver finds the rest, each wall kept a
     cylinder, and its local frames stretch along the surface: the radius grows 12 % and the wall keeps
-    its thickness. With frames that only scale uniformly (stretch off) the wall thickens."""
+    its thickness. With frames that only scale uniformly (stretch off) the wall thickens: measured
+    1.2 % against 0.03 % (before the handles weighed in the walls' fits: over 5 %)."""
     mesh, regions, groups, frame = mug
     edits = EditSet("r", (Radial("wall", 1.12), Radial("inner_wall", 1.12, shift_of="wall")))
     dense, sections = (compile_edits(mesh, regions, groups, frame, edits, handles=h) for h in ("dense", "sections"))
     assert len(sections.constraints.handles) < 0.5 * len(dense.constraints.handles)
     wall = groups["wall"][0]
+    thickness = {}
     for stretch in (True, False):
         c = replace(sections, constraints=replace(sections.constraints, stretch=stretch))
         result = SlippageSolver(mesh.vertices, mesh.faces, c.constraints).solve(c.targets)
         figures = quality(mesh, regions, groups, c, result.vertices[0])
+        thickness[stretch] = figures["preserved_error"]
         if stretch:
             assert bool(result.converged[0])
             assert fit_cylinder(result.vertices[0][wall.vertices]).radius == pytest.approx(1.12 * wall.fit.radius, rel=2e-3)
             assert figures["edit_error"] < 5e-4 and figures["slippage_residual"] < 1e-3
             assert figures["preserved_error"] < 0.01  # the wall's thickness
         else:
-            assert figures["preserved_error"] > 0.05
+            assert thickness[False] > 0.01 and thickness[False] > 10 * thickness[True]
+
+
+def test_section_handles_decide_the_primitive_so_shrunk_tooth_flanks_do_not_bulge(monkeypatch):
+    """The spur gear's tooth flanks are narrow cylinder strips pinned on their boundary: shrinking the
+    gear compresses them, and a cylinder refitted to all their vertices followed the bulging inside
+    (slippage 8.8 %, edit error 1.1 %). Fitted with the handles weighing in, the flanks stay on the
+    cylinder their boundary gives (measured 0.11 % and 0.04 %)."""
+    import slipdiff.deform as deform
+
+    mesh, regions, groups, _ = edit_context("spur_gear")
+    shrink = [e for e in preset("gear", set(groups)) if e.name == "widen x0.88 teeth scaled"]
+    figures = augment(mesh, shrink, category="gear", handles="sections", regions=regions).variants[0].figures
+    assert figures["slippage_residual"] < 0.005 and figures["edit_error"] < 0.001
+    monkeypatch.setattr(deform, "HANDLE_FIT_WEIGHT", 1.0)
+    unweighted = augment(mesh, shrink, category="gear", handles="sections", regions=regions).variants[0].figures
+    assert unweighted["slippage_residual"] > 0.05 and unweighted["edit_error"] > 0.005
