@@ -45,11 +45,13 @@ ROTATION_STEPS = 2  # warm-started rotation steps per iteration: the fixed point
 # a preserved feature holds its shape harder than a slippable region holds its kind (weights relative
 # to `region_weight`): holes in a stretched bracket plate stay round within 1 %
 KIND_WEIGHT = {"rigid": 10.0}
-# with Constraints.fit_to_handles, a slippable region's primitive (a plane's offset, a circle or
-# sphere) is fitted with its handle vertices weighing this many times its free ones: where handles
-# pin it (a wall's end rings, the boundary of a tooth flank), its parameters follow from them, and the
-# free inside cannot bulge it (the spur gear's teeth flanks at x0.88: 8.8 % slippage without, 0.1 % with)
+# with Constraints.fit_to_handles, the circle of a cylinder region is fitted with its handle vertices
+# weighing this many times its free ones: where handles pin it (a wall's end rings, the boundary of a
+# tooth flank), its radius and axis follow from them, and the free inside cannot bulge it (the spur
+# gear's tooth flanks at x0.88: 8.8 % slippage without, 0.1 % with). Planes' offsets and spheres
+# weighted as well made 9 fewer section variants meet the targets (folds on CAD brackets, the real nut).
 HANDLE_FIT_WEIGHT = 100.0
+HANDLE_FIT_KINDS = ("cylinder",)
 
 
 @dataclass
@@ -72,8 +74,8 @@ class Constraints:
     # map of the tangent plane, the normal kept), as the reference method's do: a radius or a height
     # then changes without straining the surface (`SlippageSolver._stretch`)
     stretch: bool = False
-    # each region's primitive is fitted with its handles weighing HANDLE_FIT_WEIGHT times its free
-    # vertices, so that its parameters follow from the handles (`SlippageSolver._projections`)
+    # each cylinder region's circle is fitted with its handles weighing HANDLE_FIT_WEIGHT times its
+    # free vertices, so that its parameters follow from the handles (see HANDLE_FIT_KINDS)
     fit_to_handles: bool = False
 
     def key(self) -> tuple:
@@ -210,7 +212,8 @@ class SlippageSolver:
         pinned = torch.zeros(n, dtype=dtype, device=device)
         if constraints.fit_to_handles:
             pinned[constraints.handles.to(device)] = HANDLE_FIT_WEIGHT - 1.0
-        fits = [_rest_frame(self.rest, r, 1.0 + pinned[r.vertices.to(device)], dtype, device) for r in self.regions]
+        fits = [_rest_frame(self.rest, r, 1.0 + pinned[r.vertices.to(device)] * (r.kind in HANDLE_FIT_KINDS), dtype, device)
+                for r in self.regions]
         self._rest_fits = [dict(f, offset=self._offset(r, f)) for r, f in zip(self.regions, fits)]
         # all region memberships in one list, so region rotations are found in one batched call
         sizes = [len(r.vertices) for r in self.regions]
@@ -595,7 +598,7 @@ def _tangent_frames(rest: torch.Tensor, regions: list[SlipRegion], wc, edge: np.
 
 def _rest_frame(rest, region: SlipRegion, weights: torch.Tensor, dtype, device) -> dict:
     """What the projection onto `region` needs: rest positions, direction and its basis, and the
-    weights (n,) of the region's vertices in the primitive's fit (HANDLE_FIT_WEIGHT on handles)."""
+    weights (n,) of the region's vertices in the primitive's fit (see HANDLE_FIT_WEIGHT)."""
     pts = rest[region.vertices.to(device)]
     out = {"centred": pts - pts.mean(dim=0), "mean": pts.mean(dim=0), "weights": weights / weights.sum()}
     if region.direction is not None:
