@@ -51,7 +51,6 @@ KIND_WEIGHT = {"rigid": 10.0}
 # gear's tooth flanks at x0.88: 8.8 % slippage without, 0.1 % with). Planes' offsets and spheres
 # weighted as well made 9 fewer section variants meet the targets (folds on CAD brackets, the real nut).
 HANDLE_FIT_WEIGHT = 100.0
-HANDLE_FIT_KINDS = ("cylinder",)
 
 
 @dataclass
@@ -75,7 +74,7 @@ class Constraints:
     # then changes without straining the surface (`SlippageSolver._stretch`)
     stretch: bool = False
     # each cylinder region's circle is fitted with its handles weighing HANDLE_FIT_WEIGHT times its
-    # free vertices, so that its parameters follow from the handles (see HANDLE_FIT_KINDS)
+    # free vertices, so that its parameters follow from the handles (see HANDLE_FIT_WEIGHT)
     fit_to_handles: bool = False
 
     def key(self) -> tuple:
@@ -209,11 +208,10 @@ class SlippageSolver:
         # sum_j w_ij |p_i - p_j|^2, the denominator of the closed-form local scale
         spread = np.bincount(wc.row, wc.data * np.square(edge).sum(axis=1), minlength=n)
         self.spread = torch.as_tensor(spread, dtype=dtype, device=device)
-        pinned = torch.zeros(n, dtype=dtype, device=device)
+        weight = torch.ones(n, dtype=dtype, device=device)  # of each vertex in its cylinder's circle fit
         if constraints.fit_to_handles:
-            pinned[constraints.handles.to(device)] = HANDLE_FIT_WEIGHT - 1.0
-        fits = [_rest_frame(self.rest, r, 1.0 + pinned[r.vertices.to(device)] * (r.kind in HANDLE_FIT_KINDS), dtype, device)
-                for r in self.regions]
+            weight[constraints.handles.to(device)] = HANDLE_FIT_WEIGHT
+        fits = [_rest_frame(self.rest, r, weight[r.vertices.to(device)], dtype, device) for r in self.regions]
         self._rest_fits = [dict(f, offset=self._offset(r, f)) for r, f in zip(self.regions, fits)]
         # all region memberships in one list, so region rotations are found in one batched call
         sizes = [len(r.vertices) for r in self.regions]
@@ -598,9 +596,9 @@ def _tangent_frames(rest: torch.Tensor, regions: list[SlipRegion], wc, edge: np.
 
 def _rest_frame(rest, region: SlipRegion, weights: torch.Tensor, dtype, device) -> dict:
     """What the projection onto `region` needs: rest positions, direction and its basis, and the
-    weights (n,) of the region's vertices in the primitive's fit (see HANDLE_FIT_WEIGHT)."""
+    weights (n,) of the region's vertices in a cylinder's circle fit (see HANDLE_FIT_WEIGHT)."""
     pts = rest[region.vertices.to(device)]
-    out = {"centred": pts - pts.mean(dim=0), "mean": pts.mean(dim=0), "weights": weights / weights.sum()}
+    out = {"centred": pts - pts.mean(dim=0), "mean": pts.mean(dim=0), "weights": weights}
     if region.direction is not None:
         a = region.direction.to(device, dtype)
         out["direction"] = a
@@ -612,7 +610,7 @@ def _project_plane(pts, turn, rest):
     n = turn @ rest["direction"]
     n = n / n.norm(dim=-1, keepdim=True)
     h = (pts * n[:, None]).sum(-1)
-    return pts - (h - (h * rest["weights"]).sum(dim=1, keepdim=True))[..., None] * n[:, None]
+    return pts - (h - h.mean(dim=1, keepdim=True))[..., None] * n[:, None]
 
 
 def _project_support(pts, turn, rest):
@@ -635,7 +633,7 @@ def _project_cylinder(pts, turn, rest):
 
 
 def _project_sphere(pts, turn, rest):
-    c, r = algebraic_sphere(pts, weights=rest["weights"])
+    c, r = algebraic_sphere(pts)
     d = pts - c[:, None]
     return c[:, None] + r[:, None, None] * d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 

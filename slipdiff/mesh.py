@@ -30,6 +30,7 @@ AUTO_MAX_EDGE = 0.05  # else remesh="auto" splits edges longer than this, so tha
 
 UP_AXES = ("z", "y", "x", "-z", "-y", "-x")  # the axis that points up in a mesh file
 
+
 @dataclass
 class Mesh:
     """A closed triangle mesh in the unit frame, with the map back to the input's units.
