@@ -170,33 +170,40 @@ def mug():
     return edit_context("mug")
 
 
-@pytest.mark.parametrize("edit", sorted(MUG_EDITS))
-def test_gradients_of_the_mug_are_those_of_the_converged_shape(mug, edit):
+@pytest.mark.parametrize(("edit", "handles"), [(e, "dense") for e in sorted(MUG_EDITS)] + [("radius", "sections")])
+def test_gradients_of_the_mug_are_those_of_the_converged_shape(mug, edit, handles):
     """d(mean distance of the handle from the axis) / d(edit parameter): the gradient with 50 and with
     300 iterations allowed equals central differences of the converged shape for h = 1e-3 and 1e-5
     within 1 %: the implicit gradient does not depend on how many iterations the forward took, once
-    it has converged (the default tolerance, 1e-3, stops the height edit short by 1-2 %)."""
+    it has converged (the default tolerance, 1e-3, stops the height edit short by 1-2 %). The converged
+    shape meets the quality targets. The default dense handles pin the whole wall and the solver only
+    carries the handle along; with section handles on the radial edit (348 of 9860 vertices pinned)
+    it places the walls too, so identity local frames or no projection fail that case (the wall
+    thickens 1.7 %, the slippage residual is 0.11 %)."""
     mesh, regions, groups, frame = mug
     at, make = MUG_EDITS[edit]
     handle = torch.cat([r.vertices for r in groups["handle"]])
 
-    def targets(s):
-        return compile_edits(mesh, regions, groups, frame, EditSet(edit, make(s))).targets
+    def compiled(s):
+        return compile_edits(mesh, regions, groups, frame, EditSet(edit, make(s)), handles=handles)
 
-    solver = SlippageSolver(mesh.vertices, mesh.faces, _compile(mug, *make(at), handles="dense").constraints)
+    solver = SlippageSolver(mesh.vertices, mesh.faces, compiled(at).constraints)
 
     def reach(vertices):
         return vertices[..., handle, :].norm(dim=-1).mean(dim=-1)
 
     s = [at + d for d in (-1e-3, -1e-5, 1e-5, 1e-3)]
-    converged = solver.solve(torch.stack([targets(torch.tensor(v, dtype=torch.float64)) for v in s]), iterations=300, tol=1e-10,
-                             rotation_steps=4)  # 4: the tail below 1e-9 converges faster
+    converged = solver.solve(torch.stack([compiled(torch.tensor(v, dtype=torch.float64)).targets for v in s]),
+                             iterations=600, tol=1e-10, rotation_steps=4)  # 4: the tail below 1e-9 converges faster
     assert bool(converged.converged.all())
+    figures = quality(mesh, regions, groups, compiled(s[1]), converged.vertices[1])
+    assert figures["slippage_residual"] < 1e-3 and figures["edit_error"] < 5e-4, figures
+    assert figures["preserved_error"] < 1e-3 and figures["inverted_faces"] == 0, figures
     r = reach(converged.vertices)
     differences = [float(r[3] - r[0]) / 2e-3, float(r[2] - r[1]) / 2e-5]
     for iterations in (50, 300):
         scale = torch.tensor(at, dtype=torch.float64, requires_grad=True)
-        solved = solver.solve(targets(scale), iterations=iterations, tol=GRADIENT_TOL)
+        solved = solver.solve(compiled(scale).targets, iterations=iterations, tol=GRADIENT_TOL)
         (grad,) = torch.autograd.grad(reach(solved.vertices[0]), scale)
         for fd in differences:
             assert float(grad) == pytest.approx(fd, rel=0.01), (iterations, differences)
