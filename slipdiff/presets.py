@@ -241,17 +241,31 @@ _PLATE_POINTS = ([{"family": "widen", "scale": s} for s in _WIDEN]
 
 # --- gears ----------------------------------------------------------------------------------------
 
+def _bore_kept(names):
+    # a gear blank without a bore grows about its axis
+    return (Preserve("bore"),) if "bore" in names else ()
+
+
+def _gear_radius(names):
+    return "bore" if "bore" in names else None
+
+
+def _gear_all(names):
+    return "teeth+body+bore" if "bore" in names else "teeth+body"
+
+
 _GEAR = {
     "widen, teeth scaled": lambda names, scale: EditSet(
-        f"widen x{_n(scale)} teeth scaled", (Radial("teeth+body", scale, keep_radius="bore"), Preserve("bore"))),
+        f"widen x{_n(scale)} teeth scaled", (Radial("teeth+body", scale, keep_radius=_gear_radius(names)),) + _bore_kept(names)),
     # teeth of kept thickness only move apart: shrinking would push them into each other
     "widen, teeth kept": lambda names, scale: EditSet(
-        f"widen x{_n(scale)} teeth kept", (Radial("body", scale, keep_radius="bore"),
-                                            Radial("teeth", scale, shift_of="body", keep_radius="bore"), Preserve("bore"))),
-    "face width": lambda names, height: EditSet(f"face width x{_n(height)}", (Height("teeth+body+bore", height),)),
+        f"widen x{_n(scale)} teeth kept", (Radial("body", scale, keep_radius=_gear_radius(names)),
+                                            Radial("teeth", scale, shift_of="body", keep_radius=_gear_radius(names)))
+        + _bore_kept(names)),
+    "face width": lambda names, height: EditSet(f"face width x{_n(height)}", (Height(_gear_all(names), height),)),
     "widen and face width": lambda names, scale, height: EditSet(
-        f"widen x{_n(scale)} face width x{_n(height)}", (Radial("teeth+body", scale, keep_radius="bore"), Preserve("bore"),
-                                                         Height("teeth+body+bore", height))),
+        f"widen x{_n(scale)} face width x{_n(height)}", (Radial("teeth+body", scale, keep_radius=_gear_radius(names)),)
+        + _bore_kept(names) + (Height(_gear_all(names), height),)),
 }
 _GEAR_WIDEN = (0.88, 0.94, 1.06, 1.12, 1.18, 1.25)
 _GEAR_POINTS = ([{"family": "widen, teeth scaled", "scale": s} for s in _GEAR_WIDEN]
@@ -351,7 +365,7 @@ _BRACKET_POINTS = ([{"family": "base wider", "scale": s} for s in (0.8, 0.85, 0.
 _KINDS = {
     "container": [({"wall", "inner_wall"}, _CUP, _CUP_POINTS), ({"rim", "well", "base"}, _PLATE, _PLATE_POINTS),
                   ({"wall"}, _CAN, _CAN_POINTS)],
-    "gear": [({"teeth", "body", "bore"}, _GEAR, _GEAR_POINTS)],
+    "gear": [({"teeth", "body"}, _GEAR, _GEAR_POINTS)],  # with a bore where it has one
     "fastener": [({"head", "shank", "thread"}, _SCREW, _SCREW_POINTS), ({"bore", "flats"}, _NUT, _NUT_POINTS),
                  ({"head", "shank"}, _BOLT, _BOLT_POINTS), ({"bore", "outer"}, _RING, _RING_POINTS)],
     "bracket": [({"base", "holes"}, _BRACKET, _BRACKET_POINTS)],

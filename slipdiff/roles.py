@@ -128,32 +128,55 @@ def _gear_roles(mesh, regions):
     TEETH_FROM of the tooth height above the root circle, so each tooth is a piece of its own and
     moves as one in a 'teeth kept' edit; the rest is the body. The root circle is the least radius of
     the outer boundary of the gear's largest face. Where that gives no set of teeth (a bevel gear,
-    whose root is a cone), root and tip are taken per slice along the axis (`_teeth_by_slices`)."""
+    whose root is a cone), root and tip are taken per slice along the axis (`_teeth_by_slices`).
+    A gear without a bore (a blank) turns about its largest face's normal through that face's
+    centroid, and is a gear only where teeth are found."""
     cyl, planes = _axis_rules(mesh, regions)
     bores = [r for r in cyl if r.inward]
-    faces = _perpendicular_planes(planes, bores[0].fit.axis)[:2] if bores else []
+    if bores:
+        bore = bores[0]
+        axis, centre = bore.fit.axis, bore.fit.center
+        faces = _perpendicular_planes(planes, axis)[:2]
+    elif planes:
+        bore = None
+        axis = planes[0].fit.normal
+        faces = _perpendicular_planes(planes, axis)[:2]
+        centre = _area_centroid(mesh, faces[0])
+    else:
+        return {}
     if not faces:
         return {}
-    bore = bores[0]
-    d = mesh.vertices - bore.fit.center
-    z = d @ bore.fit.axis
-    radial = d - z[:, None] * bore.fit.axis
+    d = mesh.vertices - centre
+    z = d @ axis
+    radial = d - z[:, None] * axis
     r = radial.norm(dim=1)
     outline = _outer_boundary(mesh, faces[0], r)
     root, tip = float(r[outline].min()), float(r.max())
     by_circle = (r > root + TEETH_FROM * (tip - root), root) if tip - root >= MIN_TOOTH_HEIGHT * tip else None
-    for candidate in (by_circle, _teeth_by_slices(bore, z, radial, r)):
+    for candidate in (by_circle, _teeth_by_slices(axis, z, radial, r)):
         if candidate is not None and _are_teeth(mesh, *candidate, r):
             teeth = candidate[0]
             break
     else:
+        if bore is None:
+            return {}
         teeth = torch.zeros_like(r, dtype=torch.bool)
     body = ~teeth
-    body[bore.vertices] = False
-    groups = {"bore": [bore], "body": [_vertex_region(mesh, body)]}
+    groups = {}
+    if bore is not None:
+        body[bore.vertices] = False
+        groups["bore"] = [bore]
+    groups["body"] = [_vertex_region(mesh, body)]
     if teeth.any():
         groups["teeth"] = [_vertex_region(mesh, teeth)]
     return groups
+
+
+def _area_centroid(mesh: Mesh, region: Region) -> torch.Tensor:
+    """The centroid of a region's surface (its triangles weighted by area): a gear face's centre."""
+    corners = mesh.vertices[mesh.faces[region.faces]]
+    area = face_area_vectors(mesh.faces[region.faces], mesh.vertices).norm(dim=1)
+    return (corners.mean(dim=1) * area[:, None]).sum(dim=0) / area.sum()
 
 
 def _are_teeth(mesh: Mesh, teeth: torch.Tensor, root: float, r: torch.Tensor) -> bool:
@@ -164,7 +187,7 @@ def _are_teeth(mesh: Mesh, teeth: torch.Tensor, root: float, r: torch.Tensor) ->
     return sum(tips) >= MIN_TEETH and sum(tips) >= 0.8 * len(tips)
 
 
-def _teeth_by_slices(bore: Region, z: torch.Tensor, radial: torch.Tensor, r: torch.Tensor,
+def _teeth_by_slices(axis: torch.Tensor, z: torch.Tensor, radial: torch.Tensor, r: torch.Tensor,
                      slices: int = 16, phases: int = 8) -> tuple[torch.Tensor, float] | None:
     """Teeth of a gear whose root radius changes along the axis (a bevel gear). The tooth count N is
     the strongest angular frequency of the outermost vertices; then, per slice along the axis, root
@@ -172,7 +195,7 @@ def _teeth_by_slices(bore: Region, z: torch.Tensor, radial: torch.Tensor, r: tor
     `phases` bins, so that no bin is empty), and the teeth are what lies TEETH_FROM of the slice's
     tooth height above its root. Returns the teeth and the least root, or None where no slice has
     teeth as high as MIN_TOOTH_HEIGHT."""
-    basis = tangent_basis(bore.fit.axis)
+    basis = tangent_basis(axis)
     theta = torch.atan2(radial @ basis[:, 1], radial @ basis[:, 0])
     outer = theta[r > 0.9 * r.max()].to(torch.complex128)
     counts = torch.arange(MIN_TEETH, 121)

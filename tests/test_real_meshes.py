@@ -43,6 +43,28 @@ def test_a_bevel_gear_gets_one_piece_per_tooth_although_its_root_is_a_cone(name)
     assert not bool(torch.isin(groups["teeth"][0].vertices, groups["body"][0].vertices).any())
 
 
+def test_a_gear_blank_without_a_bore_turns_about_its_face_and_widens_about_its_axis():
+    """SGI's coarse gear (read from binary Open Inventor) has no bore: the axis is its face's normal
+    through the face's centroid, each of its 32 teeth is a piece of its own, and a widened blank's tips
+    and body move out by the scale about that axis (the preset's edits keep no bore)."""
+    mesh, _ = _load(next(s for s in real_sources(None) if s.name == "gear_coarse_gear"))
+    regions = detect_regions(mesh)
+    groups = name_regions(mesh, regions, "gear")
+    assert sorted(groups) == ["body", "teeth"] and len(mesh.pieces(groups["teeth"][0].vertices)) == 32
+    frame = object_frame(mesh, groups, regions)
+    widen = next(e for e in preset("gear", set(groups)) if e.name == "widen x1.12 teeth scaled")
+    variant = augment(mesh, [widen], regions=regions).variants[0]
+
+    def radii(vertices):
+        d = vertices - frame.origin
+        r = (d - (d @ frame.axis)[:, None] * frame.axis).norm(dim=1)
+        return float(r.max()), float(r[groups["body"][0].vertices].max())
+
+    (tip, body), (tip_after, body_after) = radii(mesh.vertices), radii(variant.vertices.double())
+    assert tip_after == pytest.approx(1.12 * tip, rel=2e-3) and body_after == pytest.approx(1.12 * body, rel=2e-3)
+    assert variant.figures["inverted_faces"] == 0 and variant.figures["slippage_residual"] < 0.01
+
+
 def test_faces_already_inside_a_cad_export_are_not_counted_against_its_variants():
     """The differential's arm has 32 faces just inside another part as drawn: its own shape, and an edit
     set that pushes nothing into the solid, count none; a fold is still found."""
