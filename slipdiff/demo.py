@@ -17,7 +17,6 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-import roma
 import torch
 import trimesh
 
@@ -95,11 +94,9 @@ def resting_turn(mesh: Mesh) -> np.ndarray:
     nearest = down[int(np.argmax(np.where(steady, -down[:, 2], -np.inf)))]
     if -nearest[2] >= np.cos(np.radians(REST_TOLERANCE_DEGREES)):
         return np.eye(3)
-    # about nearest x (-z): the turn that tips it over onto that face, without any spin about z
-    axis = np.cross(nearest, [0.0, 0.0, -1.0])
-    axis = axis / np.linalg.norm(axis) if np.linalg.norm(axis) > 1e-9 else np.array([1.0, 0.0, 0.0])  # upside down
-    rotvec = axis * np.arccos(np.clip(-nearest[2], -1, 1))
-    return roma.rotvec_to_rotmat(torch.as_tensor(rotvec)).numpy()
+    # the turn that tips it over onto that face, without any spin about z
+    down = torch.as_tensor(nearest / np.linalg.norm(nearest))
+    return se3.turn_onto(down, torch.tensor([0.0, 0.0, -1.0], dtype=down.dtype)).numpy()
 
 
 def tipping_margin(tm: trimesh.Trimesh, pose: np.ndarray) -> float:

@@ -17,6 +17,7 @@ import torch
 import trimesh
 
 from .errors import MeshError
+from .se3 import turn_onto
 
 FORMATS = (".obj", ".stl", ".ply", ".off", ".glb", ".gltf")
 DEFAULT_MAX_FACES = 200_000
@@ -488,11 +489,9 @@ def turned_upright(mesh: Mesh, up: str = "z") -> Mesh:
         raise MeshError(f"{mesh.name}: up axis {up!r} is not one of {', '.join(UP_AXES)}")
     if up == "z":
         return mesh
-    u = np.zeros(3)
+    u = torch.zeros(3, dtype=mesh.vertices.dtype)
     u["xyz".index(up[-1])] = -1.0 if up.startswith("-") else 1.0
-    v, c = np.cross(u, [0.0, 0.0, 1.0]), u[2]
-    cross = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-    turn = np.diag([1.0, -1.0, -1.0]) if c < 0 else np.eye(3) + cross + cross @ cross / (1.0 + c)  # u onto +z
-    turned = replace(mesh, vertices=mesh.vertices @ torch.as_tensor(turn, dtype=mesh.vertices.dtype).T)
+    turn = turn_onto(u, torch.tensor([0.0, 0.0, 1.0], dtype=u.dtype))
+    turned = replace(mesh, vertices=mesh.vertices @ turn.T)
     turned.repairs = mesh.repairs + [f"turned so that its {up} axis points up (up={up})"]
     return turned

@@ -1,4 +1,5 @@
-"""Rigid transforms as (..., 4, 4) torch tensors: compose, invert, exp/log and the geodesic between two poses.
+"""Rigid transforms as (..., 4, 4) torch tensors: compose, invert, exp/log and the geodesic between two poses,
+and the smallest turn of one direction onto another.
 
 SO(3) maps come from roma (robust near 0 and pi, differentiable); this module adds the SE(3) part (the
 left Jacobian V that couples rotation and translation), so a geodesic is T0 exp(s log(T0^-1 T1)).
@@ -97,3 +98,17 @@ def pose_error(current: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """6-vector (position error, rotation error as a world-frame rotation vector), target minus current."""
     dR = target[..., :3, :3] @ current[..., :3, :3].transpose(-1, -2)
     return torch.cat([target[..., :3, 3] - current[..., :3, 3], roma.rotmat_to_rotvec(dR)], -1)
+
+
+def turn_onto(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """The smallest rotation (3, 3) that turns the unit vector `a` onto the unit vector `b`: about their
+    cross product; where they are opposite, half a turn about the axis across `a` nearest to x."""
+    axis = torch.linalg.cross(a, b)
+    s, c = axis.norm(), a @ b
+    if s > 1e-9:
+        return roma.rotvec_to_rotmat(axis / s * torch.atan2(s, c))
+    if c > 0:
+        return torch.eye(3, dtype=a.dtype, device=a.device)
+    eye = torch.eye(3, dtype=a.dtype, device=a.device)
+    across = max((e - (e @ a) * a for e in eye[:2]), key=lambda v: float(v.norm()))
+    return roma.rotvec_to_rotmat(across / across.norm() * torch.pi)

@@ -202,3 +202,20 @@ def test_the_hand_opens_wider_by_what_the_object_slid_in_it_before_it_lets_go(nu
     widened = (out.fingers - still.fingers)[0].numpy()
     assert np.abs(widened[:lowered + 1]).max() < 1e-12
     assert widened[lowered + 1:] == pytest.approx(0.003, abs=1e-4)
+
+
+def test_turn_onto_is_the_shortest_turn_and_half_a_turn_for_opposite_directions():
+    """se3.turn_onto (a file's up axis onto +z, a resting face onto the table): a proper rotation taking
+    a onto b by the angle between them, about an axis across both; opposite directions get half a
+    turn about the axis across a nearest to x."""
+    rng = np.random.default_rng(3)
+    for a, b in rng.normal(size=(20, 2, 3)):
+        a, b = (torch.as_tensor(v / np.linalg.norm(v)) for v in (a, b))
+        turn = se3.turn_onto(a, b)
+        assert torch.allclose(turn @ a, b, atol=1e-12) and float(torch.det(turn)) == pytest.approx(1.0)
+        angle = torch.arccos(((torch.trace(turn) - 1) / 2).clamp(-1, 1))
+        assert float(angle) == pytest.approx(float(torch.arccos((a @ b).clamp(-1, 1))), abs=1e-7)
+    z, x = torch.eye(3, dtype=torch.float64)[2], torch.eye(3, dtype=torch.float64)[0]
+    assert torch.allclose(se3.turn_onto(-z, z), torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64)), atol=1e-12)
+    assert torch.allclose(se3.turn_onto(x, -x), torch.diag(torch.tensor([-1.0, 1.0, -1.0], dtype=torch.float64)), atol=1e-12)
+    assert torch.equal(se3.turn_onto(z, z), torch.eye(3, dtype=torch.float64))
