@@ -31,6 +31,7 @@ import torch
 
 from slipdiff.atomic import write_npz
 from slipdiff.augmenter import Augmenter
+from slipdiff.correspondence import placed
 from slipdiff.lerobot_io import EpisodeWriter, pose_to_vector
 from slipdiff.sim.replay import actions_from_targets
 from slipdiff.sim.validate import run_job
@@ -51,9 +52,8 @@ def timed(fn, *args, **kwargs):
 def episode_of(job, points: np.ndarray, rollout) -> dict:
     """The episode the main job writes for a rollout (its object points placed frame by frame)."""
     poses = rollout.object_poses
-    world = (np.einsum("tij,pj->tpi", poses[:, :3, :3], points) + poses[:, None, :3, 3]).astype(np.float32)
     return {"state": rollout.qpos, "action": actions_from_targets(job.q, job.fingers),
-            "object_pose": pose_to_vector(poses), "object_points": world, "images": rollout.images,
+            "object_pose": pose_to_vector(poses), "object_points": placed(points, poses), "images": rollout.images,
             "edit_set": json.dumps({"name": "benchmark"}), "task": "pick up the mug and place it at the goal",
             "success": True, "object": "mug", "variant": 0}
 

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from .augment import Variant, solve_edit_sets
-from .correspondence import map_points, surface_samples
+from .correspondence import map_points, placed, surface_samples
 from .demo import Demo, cached_demo, object_points
 from .devices import resolve_device
 from .edits import EditSet
@@ -142,8 +142,7 @@ class Augmenter:
             held = np.where(gripping, np.maximum(fingers, float(moved.width[b]) / 2), fingers)
             state = np.concatenate([q, np.repeat(held[:, None], 2, 1)], 1)
             poses = moved.object_poses[b].detach().numpy()
-            local = self.local_points(metric[b])
-            world = np.einsum("tij,pj->tpi", poses[:, :3, :3], local) + poses[:, None, :3, 3]
+            world = placed(self.local_points(metric[b]), poses)
             verdict = {"ik": causes[b] != "ik", "collision": causes[b] != "collision",
                        "cone": not bool(moved.curvature_change[b]), "shape": v.figures["inverted_faces"] == 0}
             verdict["ok"] = all(verdict.values())

@@ -65,5 +65,9 @@ def points_in_world(vertices: np.ndarray, faces: np.ndarray, samples: tuple[torc
     """(T, P, 3) float32: the surface samples of a mesh with `vertices` (N, 3) (object frame) placed by
     the object poses (T, 4, 4), frame by frame (what a policy sees of the object)."""
     # copies: arrays from Ray's object store are read-only
-    local = map_points(torch.tensor(vertices)[None], torch.tensor(faces), *samples)[0].numpy()
-    return (np.einsum("tij,pj->tpi", poses[:, :3, :3], local) + poses[:, None, :3, 3]).astype(np.float32)
+    return placed(map_points(torch.tensor(vertices)[None], torch.tensor(faces), *samples)[0].numpy(), poses)
+
+
+def placed(points: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """(T, P, 3) float32: points (P, 3) of the object frame placed by the object poses (T, 4, 4)."""
+    return (np.einsum("tij,pj->tpi", poses[:, :3, :3], points) + poses[:, None, :3, 3]).astype(np.float32)
