@@ -135,11 +135,23 @@ def shape_change(rest: torch.Tensor, cur: torch.Tensor) -> float:
     return rms / max(float(a.norm(dim=1).max()) * 2, 1e-12)
 
 
+DEGENERATE = 1e-8  # a face whose height is below this share of its longest edge has no side (its corners on a line)
+
+
+def _degenerate(faces: torch.Tensor, v: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+    """(F,) bool: faces of (nearly) no area for their size, whose normal is rounding noise."""
+    corners = v[faces]
+    longest = (corners - corners.roll(1, dims=1)).norm(dim=2).max(dim=1).values
+    return normals.norm(dim=1) <= DEGENERATE * longest**2
+
+
 def inverted_faces(mesh: Mesh, v: torch.Tensor) -> int:
-    """Faces whose normal turned by more than 90 degrees, or that collapsed to zero area."""
+    """Faces whose normal turned by more than 90 degrees, or that collapsed to zero area; a face that
+    has no area on the canonical mesh already (a CAD export's needle) has no side to turn."""
     n0, n1 = face_area_vectors(mesh.faces, mesh.vertices), face_area_vectors(mesh.faces, v)
     area0 = n0.norm(dim=1)
-    return int(((n0 * n1).sum(1) <= 1e-12 * area0.pow(2)).sum())
+    turned = (n0 * n1).sum(1) <= 1e-12 * area0.pow(2)
+    return int((turned & ~_degenerate(mesh.faces, mesh.vertices, n0)).sum())
 
 
 def self_intersections(mesh: Mesh, v: torch.Tensor, inside_before: np.ndarray | None = None) -> int:
@@ -152,17 +164,17 @@ def self_intersections(mesh: Mesh, v: torch.Tensor, inside_before: np.ndarray | 
 
 
 def inside_faces(mesh: Mesh, v: torch.Tensor) -> np.ndarray:
-    """(F,) bool: the point just outside each face is inside the surface `v` (winding number over 0.5)."""
+    """(F,) bool: the point just outside each face is inside the surface `v` (winding number over 0.5).
+    A face of (nearly) no area, its corners on a line, has no direction outward and is never inside
+    (its probe would go wherever the rounding points its normal)."""
     import igl
 
     n = face_area_vectors(mesh.faces, v)
-    length = n.norm(dim=1, keepdim=True)
-    centres = v[mesh.faces].mean(dim=1)
     scale = float((v.max(0).values - v.min(0).values).max())
-    probes = centres + 1e-4 * scale * n / length.clamp_min(1e-30)
+    probes = v[mesh.faces].mean(dim=1) + 1e-4 * scale * n / n.norm(dim=1, keepdim=True).clamp_min(1e-30)
     w = igl.fast_winding_number(np.ascontiguousarray(v.numpy()), np.ascontiguousarray(mesh.faces.numpy()),
                                 np.ascontiguousarray(probes.numpy()))
-    return np.abs(w) > 0.5
+    return (np.abs(w) > 0.5) & ~_degenerate(mesh.faces, v, n).numpy()
 
 
 def triangle_quality(faces: torch.Tensor, v: torch.Tensor) -> float:

@@ -35,6 +35,7 @@ KATOR_LEGAZ_LICENCE = "CC-BY-3.0-US, Andrew Kator & Jennifer Legaz (sizes: the l
 PYBULLET = "installed:pybullet_data"  # pybullet's wheel, a dependency (the Panda comes from it too)
 DIFFERENTIAL = "zlib (pybullet); parts of a differential drawn by otvinta.com (differential/modelorigin.txt)"
 INVENTOR_DATA = "debian:inventor-data"  # SGI's Open Inventor demo models
+SGI_MACHINES = "usr/share/inventor/data/models/machines"
 SGI_GEAR = "public domain (the file's own note: created by Thad Beier)"
 SHARED_CATEGORY = {"gear": "gear", "fastener": "fastener", "bracket": "bracket", "container": "container"}
 
@@ -69,8 +70,10 @@ CATALOGUE = (
     _cgal("pinion", "gear", "pinion.off", "a spur pinion, CAD", 0.03),
     _cgal("pinion_small", "gear", "pinion_small.off", "a second spur pinion, CAD", 0.03),
     # drawn without a unit: at the built-in spur gear's size (6 cm across the tips)
-    RealMesh("coarse_gear", "gear", INVENTOR_DATA, "usr/share/inventor/data/models/machines/coarseGear.iv", SGI_GEAR,
+    RealMesh("coarse_gear", "gear", INVENTOR_DATA, f"{SGI_MACHINES}/coarseGear.iv", SGI_GEAR,
              "a spur gear blank without a bore, 32 teeth, Open Inventor", 0.06),
+    RealMesh("fine_gear", "gear", INVENTOR_DATA, f"{SGI_MACHINES}/fineGear.iv", SGI_GEAR,
+             "a thin spur gear blank without a bore, 64 teeth, Open Inventor", 0.06),
     RealMesh("side_gear", "gear", PYBULLET, "differential/diff_side.stl", DIFFERENTIAL, "a bevel gear with a hub, mm"),
     RealMesh("spider_gear", "gear", PYBULLET, "differential/diff_spider.stl", DIFFERENTIAL, "a bevel gear, mm"),
     RealMesh("nail", "fastener", METAWORLD, "metaworld/assets/objects/meshes/hammer/nail.stl", "MIT",

@@ -3,6 +3,7 @@
 import json
 from dataclasses import dataclass
 
+import numpy as np
 import pytest
 import torch
 import trimesh
@@ -478,6 +479,29 @@ def test_an_edit_set_that_folds_the_surface_is_no_variant_and_the_next_set_is_ma
     assert dropped["edit_set"] == "wall x0.5" and dropped["replaced_by"] in [e.name for e in mild]
     assert "folds the surface over or makes it intersect itself" in dropped["reason"]
     assert all(v.figures["inverted_faces"] == 0 and v.figures["self_intersections"] == 0 for v in aug.variants)
+
+
+def test_a_face_of_no_area_has_no_side_to_turn_or_push_inside():
+    """A CAD export's needle (three corners on a line: SGI's fine gear has one) has a normal of
+    rounding noise: stretching the part must not count it as inverted or inside the solid (it made
+    12 of that gear's 24 edit sets no variant). A face that really turns over still counts."""
+    from types import SimpleNamespace
+
+    from slipdiff.quality import inverted_faces, self_intersections
+
+    box = trimesh.creation.box()
+    v, f = np.asarray(box.vertices, dtype=np.float64), [list(x) for x in box.faces]
+    a, b, c = f[0]
+    m = len(v)
+    v = np.vstack([v, (v[a] + v[b]) / 2])  # on the edge a-b: (b, m, a) has no area
+    f[0:1] = [[a, m, c], [m, b, c], [b, m, a]]
+    mesh = SimpleNamespace(faces=torch.tensor(f), vertices=torch.tensor(v))
+    assert trimesh.Trimesh(v, f, process=False).is_watertight
+    stretched = mesh.vertices * torch.tensor([1.3, 0.8, 1.1], dtype=torch.float64)
+    assert inverted_faces(mesh, stretched) == 0 and self_intersections(mesh, stretched) == 0
+    flipped = stretched.clone()
+    flipped[c] = -2 * flipped[c]  # a corner pushed through the opposite side
+    assert inverted_faces(mesh, flipped) > 0
 
 
 def test_cli_refuses_an_edit_that_changes_nothing(tmp_path, capsys):

@@ -65,6 +65,19 @@ def test_a_gear_blank_without_a_bore_turns_about_its_face_and_widens_about_its_a
     assert variant.figures["inverted_faces"] == 0 and variant.figures["slippage_residual"] < 0.01
 
 
+def test_a_needle_face_of_a_cad_export_does_not_make_a_widened_gear_fold():
+    """SGI's fine gear keeps one face of no area after preparation (its corners on a line): its normal
+    is rounding noise, and its probe was found inside the solid, so 'widen x1.06 teeth scaled', a
+    scaling about the axis, was no variant (12 of 24 sets so). It is now a variant, as it should be."""
+    mesh, _ = _load(next(s for s in real_sources(None) if s.name == "gear_fine_gear"))
+    regions = detect_regions(mesh)
+    groups = name_regions(mesh, regions, "gear")
+    widen = next(e for e in preset("gear", set(groups)) if e.name == "widen x1.06 teeth scaled")
+    aug = augment(mesh, [widen], regions=regions)
+    assert not aug.dropped and aug.variants[0].figures["self_intersections"] == 0
+    assert aug.variants[0].figures["inverted_faces"] == 0
+
+
 def test_faces_already_inside_a_cad_export_are_not_counted_against_its_variants():
     """The differential's arm has 32 faces just inside another part as drawn: its own shape, and an edit
     set that pushes nothing into the solid, count none; a fold is still found."""
