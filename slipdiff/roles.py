@@ -56,14 +56,17 @@ def object_frame(mesh: Mesh, groups: dict[str, list[Region]], regions: list[Regi
     support = next((r for name in ("bottom", "base") for r in groups.get(name, []) if r.kind == "plane"), None)
     primary = next((max(cyl, key=lambda r: r.area) for name in ("wall", "shank", "thread", "bore")
                     if (cyl := [r for r in groups.get(name, []) if r.kind == "cylinder"])), None)
+    centre = primary.fit.center if primary is not None else mesh.vertices.mean(dim=0)
     if primary is not None:
         axis = primary.fit.axis.clone()
     elif support is not None:
         axis = -support.fit.normal.clone()
     elif cylinders:
-        axis = max(cylinders, key=lambda r: r.area).fit.axis.clone()
-    else:
-        axis = max((r for r in regions if r.kind == "plane"), key=lambda r: r.area).fit.normal.clone()
+        widest = max(cylinders, key=lambda r: r.area)
+        axis, centre = widest.fit.axis.clone(), widest.fit.center
+    else:  # through the centroid of the largest face (a gear blank without a bore turns about it)
+        face = max((r for r in regions if r.kind == "plane"), key=lambda r: r.area)
+        axis, centre = face.fit.normal.clone(), _area_centroid(mesh, face)
     if support is not None and float(support.fit.normal @ axis) > 0:
         axis = -axis
     elif support is None:
@@ -71,7 +74,6 @@ def object_frame(mesh: Mesh, groups: dict[str, list[Region]], regions: list[Regi
         if float(z.max() - z.mean()) < float(z.mean() - z.min()):  # heavier end down
             axis = -axis
     z = mesh.vertices @ axis
-    centre = primary.fit.center if primary is not None else mesh.vertices.mean(dim=0)
     origin = centre + axis * (z.min() - centre @ axis)  # on the axis, at the support end
     radial = {}
     for name, group in groups.items():

@@ -52,6 +52,11 @@ def test_a_gear_blank_without_a_bore_turns_about_its_face_and_widens_about_its_a
     groups = name_regions(mesh, regions, "gear")
     assert sorted(groups) == ["body", "teeth"] and len(mesh.pieces(groups["teeth"][0].vertices)) == 32
     frame = object_frame(mesh, groups, regions)
+    d = mesh.vertices - frame.origin
+    r = (d - (d @ frame.axis)[:, None] * frame.axis).norm(dim=1)
+    tips = torch.tensor([float(r[piece].max()) for piece in mesh.pieces(groups["teeth"][0].vertices)])
+    assert float(tips.max() - tips.min()) < 1e-3 * float(tips.mean())  # the axis is the gear's own (0.8 % off
+    # through the vertices' mean)
     widen = next(e for e in preset("gear", set(groups)) if e.name == "widen x1.12 teeth scaled")
     variant = augment(mesh, [widen], regions=regions).variants[0]
 
