@@ -134,20 +134,14 @@ def _gear_roles(mesh, regions):
     A gear without a bore (a blank) turns about its largest face's normal through that face's
     centroid, and is a gear only where teeth are found."""
     cyl, planes = _axis_rules(mesh, regions)
-    bores = [r for r in cyl if r.inward]
-    if bores:
-        bore = bores[0]
-        axis, centre = bore.fit.axis, bore.fit.center
-        faces = _perpendicular_planes(planes, axis)[:2]
-    elif planes:
-        bore = None
-        axis = planes[0].fit.normal
-        faces = _perpendicular_planes(planes, axis)[:2]
-        centre = _area_centroid(mesh, faces[0])
-    else:
+    bore = next((r for r in cyl if r.inward), None)
+    if bore is None and not planes:
         return {}
+    axis = bore.fit.axis if bore is not None else planes[0].fit.normal
+    faces = _perpendicular_planes(planes, axis)[:2]
     if not faces:
         return {}
+    centre = bore.fit.center if bore is not None else _area_centroid(mesh, faces[0])
     d = mesh.vertices - centre
     z = d @ axis
     radial = d - z[:, None] * axis

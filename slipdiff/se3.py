@@ -107,8 +107,8 @@ def turn_onto(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     s, c = axis.norm(), a @ b
     if s > 1e-9:
         return roma.rotvec_to_rotmat(axis / s * torch.atan2(s, c))
-    if c > 0:
-        return torch.eye(3, dtype=a.dtype, device=a.device)
     eye = torch.eye(3, dtype=a.dtype, device=a.device)
+    if c > 0:
+        return eye
     across = max((e - (e @ a) * a for e in eye[:2]), key=lambda v: float(v.norm()))
     return roma.rotvec_to_rotmat(across / across.norm() * torch.pi)
