@@ -39,7 +39,7 @@ demo: setup
 	$(VENV)/bin/slipdiff generate --out $(OUT)
 
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=20
 
 bench: setup
 	$(PY) benchmarks/fit.py

@@ -4,11 +4,11 @@ Each edit type is one class: its fields are its parameters, and it owns its vali
 the vertices it pins (`handles`) and its targets (`apply`, torch arithmetic on the rest positions,
 so a tensor parameter carries gradients to the targets). `compile_edits` composes a set of them with
 no case per type: edits on the same vertices compose in order (radial then height is the paper's
-combined edit), and two edits of one type on a shared vertex (a shifted tooth on a scaled body) map it
-once, by the first. `Preserve` keeps a feature as it is: `rigid` (it may move, never change shape: wall
-thickness, hole diameter, thread pitch) or `fixed` (v* = v, the paper's zero displacement); a
-preserved feature wins over an edit on the vertices they share, with a margin of free vertices
-(MARGIN_RINGS) so the solver has room to blend.
+combined edit), and two edits of one type on a shared vertex (where a plate's rim meets its side) map
+it once, by the first. `Preserve` keeps a feature as it is: `rigid` (it may move, never change shape: wall
+thickness, hole diameter, thread pitch, a gear's teeth riding out on a wider body) or `fixed` (v* = v,
+the paper's zero displacement); a preserved feature wins over an edit on the vertices they share or
+next to it, with a margin of free vertices (MARGIN_RINGS) so the solver has room to blend.
 
 A new edit type subclasses `MapEdit`, writes `apply` (and `check` where parameters can invert the
 shape) and is registered with `register_edit`; it is then parsed from `--edit`, saved in edit sets
@@ -29,7 +29,7 @@ from .deform import Constraints, SlipRegion
 from .errors import SlipdiffError
 from .fit import CylinderFit, PlaneFit
 from .mesh import Mesh
-from .regions import Region
+from .regions import Region, dominant_cylinder
 from .roles import ObjectFrame
 
 MARGIN_RINGS = 3  # free vertices between a preserved feature and the handles of an edit around it
@@ -71,14 +71,13 @@ class EditContext:
         return out
 
     def radius_of(self, name: str) -> float:
-        """Radius of a group's largest cylinder, else its largest distance from the object's axis."""
+        """Radius of a group's dominant cylinder (`regions.dominant_cylinder`), else its largest distance from the
+        object's axis (a gear body's: a strip of tooth flank in it is no radius of the body)."""
         group = self.groups.get(name) or []
         if not group:
             raise EditError(f"no region named {name!r} to take a radius from; named regions: {', '.join(sorted(self.groups))}")
-        cyl = [r for r in group if isinstance(r.fit, CylinderFit)]
-        if cyl:
-            return max(cyl, key=lambda r: r.area).fit.radius
-        return float(self.frame.extent_radius[name])
+        cylinder = dominant_cylinder(group)
+        return float(self.frame.extent_radius[name]) if cylinder is None else cylinder.fit.radius
 
 
 EDIT_TYPES: dict[str, type] = {}
@@ -170,8 +169,7 @@ class Radial(MapEdit):
                 raise EditError(f"{self}: shifting {self.region} by {(_num(self.scale) - 1) * r_ref:.3g} collapses its radius {r:.3g}")
 
     def parts(self, ctx, group, ids):
-        # a shift walks connected pieces: each gear tooth, apart from where the body already moved it,
-        # goes out along its own direction, unchanged
+        # a shift walks connected pieces: a plate's well (a disc) scales, its rim and side shift
         return _parts(group, ids, ctx.mesh if self.shift_of else None)
 
     def apply(self, ctx, region, group, x):
@@ -181,11 +179,7 @@ class Radial(MapEdit):
         if not self.shift_of:
             return c + along + (r + (self.scale - 1) * (r - r_keep).clamp_min(0)) * unit
         shift = (self.scale - 1) * (ctx.radius_of(self.shift_of) - r_keep)
-        mid = radial.mean(dim=0, keepdim=True)
-        if region is None and mid.norm() > 0.5 * r.mean():
-            # a piece off the axis (a gear tooth) moves as one, along the direction of its centre
-            unit = (mid / mid.norm().clamp_min(1e-12)).expand_as(radial)
-        elif region is None and r.min() < DISK_HOLE * r.max():
+        if region is None and r.min() < DISK_HOLE * r.max():
             # a disc (a plate's well) cannot keep its width: it scales so that its edge shifts
             return x + shift * r / r.max() * unit
         # else (a wall, a plate's rim around the axis) every vertex moves outward, keeping widths
@@ -337,13 +331,23 @@ class Bulge(MapEdit):
 @register_edit
 @dataclass(frozen=True)
 class Preserve(Edit):
-    """Keep a feature as it is: mode 'rigid' (shape kept, may move) or 'fixed' (stays in place)."""
+    """Keep a feature as it is: mode 'rigid' (shape kept, may move) or 'fixed' (stays in place).
+
+    on: a group the rigid feature stands on without sharing a vertex with it (a gear's teeth on its
+    body): each piece of the feature moves by the mean move the edits give that group's vertices next
+    to it, and the group lets go of a margin beside it to blend in.
+    """
 
     mode: str = "rigid"
+    on: str | None = None
 
     def check(self, ctx, group):
         if self.mode not in ("rigid", "fixed"):
             raise EditError(f"{self}: mode must be 'rigid' or 'fixed'")
+        if self.on is not None:
+            if self.mode != "rigid":
+                raise EditError(f"{self}: only a rigid feature rides on another group ('on')")
+            ctx.group(self.on, self)
 
 
 @dataclass(frozen=True)
@@ -447,12 +451,15 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
     maps = [(e, g) for e, g in addressed if isinstance(e, MapEdit)]
     fixed = torch.zeros(n, dtype=torch.bool)
     rigid: dict[str, torch.Tensor] = {}
+    ground: dict[str, torch.Tensor] = {}  # a rigid feature -> the mask of the group it stands on
     for edit, group in preserves:
         ids = torch.unique(torch.cat([r.vertices for r in group]))
         if edit.mode == "fixed":
             fixed[ids] = True
         else:
             rigid[edit.region] = ids
+        if edit.on is not None:
+            ground[edit.region] = _mask(n, torch.cat([r.vertices for r in ctx.group(edit.on, edit)]))
     ctx.rigid = [r for e, g in preserves if e.mode == "rigid" for r in g]
     targets = p.clone()
     owned = torch.zeros(n, dtype=torch.bool)
@@ -462,7 +469,7 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
     for edit, group in maps:
         ids = torch.unique(torch.cat([r.vertices for r in group]))
         edited[ids] = True
-        # each vertex once per type of edit: where two radial edits meet (teeth on a body) the first
+        # each vertex once per type of edit: where two radial edits meet (a plate's rim and side) the first
         # wins; edits of different types compose (radial, then height)
         mapped = done.setdefault(type(edit), torch.zeros(n, dtype=torch.bool))
         for region, vid in edit.parts(ctx, group, ids[~mapped[ids]]):
@@ -484,7 +491,9 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
                 del rigid[name]
     # A preserved feature that an edit touches moves with it, unchanged: each connected piece (each
     # hole of a set of holes) translates by the mean displacement the edits give the vertices it
-    # shares with them (a hole in a widened plate, a mug's handle); untouched pieces stay rigid.
+    # shares with them (a hole in a widened plate, a mug's handle), or by that of the vertices next to
+    # it of the group it stands on (`Preserve.on`: a gear's tooth on its widened body); untouched
+    # pieces stay rigid.
     # A linear edit (a stretch) moves a piece by its value at the piece's centre rather than at the
     # shared vertices: a boss standing on one end of its footprint would otherwise lag behind the part
     # around it, and the faces between them fold.
@@ -492,9 +501,11 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
     # margin wide enough (`_blend_rings`) that the free vertices in it are strained by BLEND_STRAIN at most.
     carried = torch.zeros(n, dtype=torch.bool)
     margins: list[tuple[torch.Tensor, int]] = []
-    rigid_pieces = [piece for ids in rigid.values() for piece in mesh.pieces(ids)]
-    for piece in rigid_pieces:
+    rigid_pieces = [(name, piece) for name, ids in rigid.items() for piece in mesh.pieces(ids)]
+    for name, piece in rigid_pieces:
         shared = piece[owned[piece]]
+        if name in ground:
+            shared = torch.nonzero(mesh.grown(_mask(n, piece), 1) & ground[name] & owned).squeeze(1)
         if len(shared):
             move = (targets[shared] - p[shared]).mean(dim=0)
             if linear:
@@ -516,11 +527,11 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
     keep |= fixed
     if bool((keep & owned).any()):
         owned &= ~mesh.grown(keep, MARGIN_RINGS)  # preserved features win, with a margin to blend in
+    for name in ground.keys() & rigid.keys():
+        owned &= ~mesh.grown(_mask(n, rigid[name]), MARGIN_RINGS)  # and what a feature stands on
     for piece, rings in margins:
         if rings > MARGIN_RINGS:
-            mask = torch.zeros(n, dtype=torch.bool)
-            mask[piece] = True
-            owned &= ~mesh.grown(mask, rings)
+            owned &= ~mesh.grown(_mask(n, piece), rings)
     handles_mask = owned | fixed | carried
     targets[fixed] = p[fixed]
     both = [k for k, ids in rigid.items() if bool(fixed[ids].any())]
@@ -536,14 +547,15 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
     for r in regions:
         if r.kind == "other" or id(r) in left_out or bool(handles_mask[r.vertices].all()):
             continue
-        if any(bool(torch.isin(r.vertices, ids).float().mean() > 0.5) for ids in rigid.values()):
-            continue  # inside a preserved feature: the rigid term keeps it
+        if any(bool(torch.isin(r.vertices, ids).all()) for ids in rigid.values()):
+            continue  # wholly inside a preserved feature: the rigid term keeps it (a tooth's flank reaching
+            # down into the margin its body lets go of stays a cylinder there)
         direction = r.fit.axis if isinstance(r.fit, CylinderFit) else r.fit.normal if isinstance(r.fit, PlaneFit) else None
         # the plane the object stands on stays put, unless an edit maps it off itself (a deeper well)
         ids = r.vertices[by_edits[r.vertices]]
         support = _supports(r, frame) and not (len(ids) and float(((targets[ids] - p[ids]).detach() @ r.fit.normal).abs().max()) > SUPPORT_LIFT)
         slip.append(SlipRegion("support" if support else r.kind, r.vertices, direction))
-    slip += [SlipRegion("rigid", piece) for piece in rigid_pieces if not bool(carried[piece].all())]
+    slip += [SlipRegion("rigid", piece) for _, piece in rigid_pieces if not bool(carried[piece].all())]
     widths = tuple(w for e, _ in maps if (w := e.kept_width()) is not None)
     edited = torch.nonzero(by_edits).squeeze(1)
     return Compiled(edit_set, Constraints(pinned, slip, stretch=handles == "sections", fit_to_handles=handles == "sections"), targets[pinned], preserved, reference, moves, reshaped, widths,
@@ -591,11 +603,9 @@ def _cylinder_of(region: Region | None, group: list[Region], frame: ObjectFrame)
     (over half its area), or the object's axis."""
     if region is not None and isinstance(region.fit, CylinderFit):
         return region.fit.center, region.fit.axis, region.fit.radius
-    cyl = [r for r in group if isinstance(r.fit, CylinderFit)]
-    if cyl:
-        big = max(cyl, key=lambda r: r.area)
-        if big.area > 0.5 * sum(r.area for r in group):
-            return big.fit.center, big.fit.axis, big.fit.radius
+    big = dominant_cylinder(group)
+    if big is not None:
+        return big.fit.center, big.fit.axis, big.fit.radius
     return frame.origin, frame.axis, None
 
 
@@ -648,6 +658,12 @@ def _principal(points: torch.Tensor, axis: torch.Tensor, which: str) -> torch.Te
     d = d - (d @ axis)[:, None] * axis
     _, vecs = torch.linalg.eigh(d.T @ d)
     return vecs[:, 2] if which == "long" else vecs[:, 1]
+
+
+def _mask(n: int, ids: torch.Tensor) -> torch.Tensor:
+    mask = torch.zeros(n, dtype=torch.bool)
+    mask[ids] = True
+    return mask
 
 
 def _blend_rings(mesh: Mesh, gap: float) -> int:

@@ -257,10 +257,10 @@ def _gear_all(names):
 _GEAR = {
     "widen, teeth scaled": lambda names, scale: EditSet(
         f"widen x{_n(scale)} teeth scaled", (Radial("teeth+body", scale, keep_radius=_gear_radius(names)),) + _bore_kept(names)),
-    # teeth of kept thickness only move apart: shrinking would push them into each other
+    # the teeth ride out on the body, each one as it is: shrinking would push them into each other
     "widen, teeth kept": lambda names, scale: EditSet(
         f"widen x{_n(scale)} teeth kept", (Radial("body", scale, keep_radius=_gear_radius(names)),
-                                            Radial("teeth", scale, shift_of="body", keep_radius=_gear_radius(names)))
+                                            Preserve("teeth", on="body"))
         + _bore_kept(names)),
     "face width": lambda names, height: EditSet(f"face width x{_n(height)}", (Height(_gear_all(names), height),)),
     "widen and face width": lambda names, scale, height: EditSet(

@@ -19,7 +19,7 @@ import torch
 from .edits import Compiled
 from .fit import CylinderFit, SphereFit, fit_cylinder, fit_plane, fit_sphere
 from .mesh import Mesh, face_area_vectors
-from .regions import Region
+from .regions import Region, dominant_cylinder
 from .roles import ObjectFrame
 
 
@@ -98,8 +98,12 @@ def preserved_error(mesh: Mesh, groups: dict, compiled: Compiled, v: torch.Tenso
     worst = 0.0
     for name, ids in compiled.preserved.items():
         for r in groups.get(name, []):
+            # a part of a region cut at a label (a strip of a tooth's flank) whose refit is not the
+            # region's fit has no radius to keep: the shape change of its piece below judges it
             if isinstance(r.fit, CylinderFit) and len(r.vertices) >= 6:
-                worst = max(worst, abs(_radius(r, v, normals["now"]) / r.fit.radius - 1))
+                rest = _radius(r, p, normals["rest"])
+                if abs(rest / r.fit.radius - 1) < 0.01:
+                    worst = max(worst, abs(_radius(r, v, normals["now"]) / rest - 1))
             elif isinstance(r.fit, SphereFit) and len(r.vertices) >= 6:
                 worst = max(worst, abs(fit_sphere(v[r.vertices], max_iter=20).radius / r.fit.radius - 1))
         for piece in mesh.pieces(ids):  # each hole of a set keeps its shape; they may move apart
@@ -114,15 +118,17 @@ def preserved_error(mesh: Mesh, groups: dict, compiled: Compiled, v: torch.Tenso
 
 
 def _radius(region: Region, x: torch.Tensor, normals: torch.Tensor) -> float:
-    return fit_cylinder(x[region.vertices], normals[region.faces], max_iter=20).radius
+    # centred, so that a region moved as a whole refits to the same radius (a narrow strip's fit
+    # drifts with where it lies)
+    pts = x[region.vertices]
+    return fit_cylinder(pts - pts.mean(dim=0), normals[region.faces], max_iter=20).radius
 
 
 def _thickness(outer, inner, x, normals) -> float | None:
-    o = [r for r in outer if isinstance(r.fit, CylinderFit)]
-    i = [r for r in inner if isinstance(r.fit, CylinderFit)]
-    if not o or not i:
+    o, i = dominant_cylinder(outer), dominant_cylinder(inner)
+    if o is None or i is None:
         return None
-    return abs(_radius(max(o, key=lambda r: r.area), x, normals) - _radius(max(i, key=lambda r: r.area), x, normals))
+    return abs(_radius(o, x, normals) - _radius(i, x, normals))
 
 
 def shape_change(rest: torch.Tensor, cur: torch.Tensor) -> float:

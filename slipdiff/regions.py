@@ -278,6 +278,14 @@ def _leftovers(mesh: Mesh, surf: _Surface, free: np.ndarray) -> list[Region]:
     return out
 
 
+def dominant_cylinder(group: list[Region]) -> Region | None:
+    """The group's largest cylinder where it covers over half the group's area (a wall, a bore), else
+    None: a strip of tooth flank in a gear's body is no cylinder of the body."""
+    cylinders = [r for r in group if isinstance(r.fit, CylinderFit)]
+    big = max(cylinders, key=lambda r: r.area, default=None)
+    return big if big is not None and big.area > 0.5 * sum(r.area for r in group) else None
+
+
 def _label(mesh: Mesh, verts: np.ndarray) -> str | None:
     """The semantic label that covers most (over half) of these vertices, if any."""
     best, share = None, 0.5

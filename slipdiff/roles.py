@@ -10,7 +10,7 @@ finds nothing it recognises it returns {} and the presets say which role they mi
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -43,11 +43,35 @@ def name_regions(mesh: Mesh, regions: list[Region], category: str | None) -> dic
     if mesh.labels:
         groups: dict[str, list[Region]] = {}
         for r in regions:
-            if r.name:
-                groups.setdefault(r.name, []).append(r)
+            for part in _label_parts(mesh, r):
+                groups.setdefault(part.name, []).append(part)
         return groups
     rule = _ROLE_RULES.get(category or "")
     return {} if rule is None else {k: v for k, v in rule(mesh, regions).items() if v}
+
+
+def _label_parts(mesh: Mesh, region: Region) -> list[Region]:
+    """A region as its label names it, or, where it runs into other labels (some of its faces lie
+    wholly in another), cut at them: one part per label, that label's vertices of the region and the
+    faces among them, of the region's kind and fit. A gear's face planes run out into its teeth and its
+    flanks down to the root land; cut, the body ends where the teeth begin, and each tooth is a piece
+    of its own (no vertex of the root land joins two), as the generator labels them."""
+    faces = mesh.faces[region.faces]
+    own = mesh.labels.get(region.name)
+    foreign = [name for name, ids in mesh.labels.items() if name != region.name
+               and bool((torch.isin(faces, ids).all(dim=1) & ~(torch.isin(faces, own).any(dim=1) if own is not None else False)).any())]
+    if not foreign:
+        return [region] if region.name else []
+    parts = []
+    for name in ([region.name] if region.name else []) + foreign:
+        ids = mesh.labels[name]
+        inside = torch.isin(faces, ids).all(dim=1)
+        if bool(inside.any()):
+            part_faces = region.faces[inside]
+            area = float(face_area_vectors(mesh.faces[part_faces], mesh.vertices).norm(dim=1).sum() / 2)
+            parts.append(replace(region, faces=part_faces, vertices=region.vertices[torch.isin(region.vertices, ids)],
+                                 area=area, name=name))
+    return parts
 
 
 def object_frame(mesh: Mesh, groups: dict[str, list[Region]], regions: list[Region]) -> ObjectFrame:

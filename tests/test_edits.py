@@ -16,6 +16,7 @@ from slipdiff.edits import (EDIT_TYPES, Bulge, EditContext, EditError, EditSet, 
                             compile_edits, parse_edit, register_edit)
 from slipdiff.fit import fit_cylinder, tangent_basis
 from slipdiff.presets import preset
+from slipdiff.quality import shape_change
 from slipdiff.roles import name_regions, object_frame
 
 
@@ -48,6 +49,8 @@ def test_parse_edit_specs():
     (Bulge("wall", -0.2), "larger than the wall"),
     (Radial("spout", 1.1), "no region named 'spout'"),
     (Radial("inner_wall", 0.05, shift_of="wall"), "collapses its radius"),
+    (Preserve("handle", "fixed", on="wall"), "only a rigid feature rides on another group"),
+    (Preserve("handle", on="saucer"), "no region named 'saucer'"),
 ])
 def test_bad_edits_are_refused_before_any_solve(mug, edit, message):
     with pytest.raises(EditError, match=message):
@@ -149,7 +152,7 @@ def test_augment_cli_bad_edit_is_one_line(tmp_path, capsys):
 def test_widened_mug_keeps_handle_and_wall_where_scaling_does_not(mug):
     """The paper's Fig. 2, measured: axis-aligned scaling thickens the wall and distorts the handle."""
     from slipdiff.augment import compile_all
-    from slipdiff.quality import axis_scaling, shape_change
+    from slipdiff.quality import axis_scaling
 
     mesh, regions, groups, _ = mug
     edits = (Radial("wall", 1.2), Radial("inner_wall", 1.2, shift_of="wall"))
@@ -273,6 +276,32 @@ def test_a_gear_without_labels_gets_one_piece_per_tooth(shared_meshes):
         groups = name_regions(mesh, detect_regions(mesh), "gear")
         assert len(mesh.pieces(groups["teeth"][0].vertices)) == 40
         assert not bool(torch.isin(groups["teeth"][0].vertices, groups["body"][0].vertices).any())
+
+
+def test_a_widened_gear_keeps_its_teeth_as_they_are():
+    """"Teeth kept": the body widens about the bore and each of the 18 teeth rides out on it unchanged,
+    so the teeth stand no taller above the root circle (they grew 25 % at x1.25 when the labelled
+    body's face planes ran out into the teeth and the teeth were one connected piece), and the
+    variant meets the quality targets (`Preserve("teeth", on="body")`: the body lets go of a margin
+    beside each tooth to blend)."""
+    mesh = load_builtin("spur_gear")
+    regions = detect_regions(mesh)
+    groups = name_regions(mesh, regions, "gear")
+    teeth, body = (torch.cat([r.vertices for r in groups[k]]) for k in ("teeth", "body"))
+    assert len(mesh.pieces(torch.unique(teeth))) == 18 and not bool(torch.isin(teeth, body).any())
+    kept = next(e for e in preset("gear", set(groups)) if e.name == "widen x1.2 teeth kept")
+    variant = augment(mesh, [kept], category="gear", regions=regions).variants[0]
+    radius = lambda v: np.hypot(*mesh.to_input_units(v).numpy()[:, :2].T)  # noqa: E731 (metres, about the bore)
+    before, after = radius(mesh.vertices), radius(variant.vertices)
+    land = np.abs(before - 23.25e-3) < 0.3e-3  # the root circle: module 3 mm, 18 teeth
+    height = lambda r: r.max() - r[land].mean()  # noqa: E731
+    assert height(after) / height(before) - 1 < 0.012, (height(before), height(after))
+    assert after[land].mean() - before[land].mean() > 0.15 * (before[land].mean() - 6e-3)  # the root grew
+    for piece in mesh.pieces(torch.unique(teeth)):
+        assert shape_change(mesh.vertices[piece], variant.vertices[piece]) < 1e-9
+    figures = variant.figures
+    assert figures["slippage_residual"] < 0.01 and figures["edit_error"] < 0.01, figures
+    assert figures["preserved_error"] < 1e-3 and figures["inverted_faces"] == 0, figures
 
 
 def test_a_bulge_on_a_cup_without_labels_is_not_counted_as_slippage(shared_meshes):

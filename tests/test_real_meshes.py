@@ -2,6 +2,8 @@
 its category's roles are found, and its preset compiles; a fastener drawn without a thread gets a
 preset of its own."""
 
+from functools import lru_cache
+
 import manifold3d as mf
 import numpy as np
 import pytest
@@ -17,12 +19,17 @@ from slipdiff.presets import preset
 from slipdiff.realmeshes import CATALOGUE, real_sources
 
 
+@lru_cache(maxsize=None)
+def _prepared(name: str):
+    """A fetched real mesh, prepared, and its regions: once per session (each takes seconds)."""
+    mesh, _ = _load(next(s for s in real_sources(None) if s.name == name))
+    return mesh, detect_regions(mesh)
+
+
 @pytest.mark.parametrize("entry", CATALOGUE, ids=[m.file.stem for m in CATALOGUE])
 def test_a_fetched_real_mesh_is_prepared_and_its_preset_compiles(entry):
     assert entry.file.exists(), f"{entry.file} is missing: the set-up runs `slipdiff meshes --fetch`"
-    source = next(s for s in real_sources(None) if s.path == str(entry.file))
-    mesh, _ = _load(source)
-    regions = detect_regions(mesh)
+    mesh, regions = _prepared(entry.file.stem)
     groups = name_regions(mesh, regions, entry.category)
     assert set(groups) <= set(ROLES[entry.category]) and all(groups.values())  # the rules' contract
     sets = preset(entry.category, set(groups))
@@ -35,9 +42,8 @@ def test_a_fetched_real_mesh_is_prepared_and_its_preset_compiles(entry):
 @pytest.mark.parametrize("name", ["side_gear", "spider_gear"])
 def test_a_bevel_gear_gets_one_piece_per_tooth_although_its_root_is_a_cone(name):
     """The differential's bevel gears have 20 teeth each; the root circle of their largest face finds none."""
-    source = next(s for s in real_sources(None) if s.name == f"gear_{name}")
-    mesh, _ = _load(source)
-    groups = name_regions(mesh, detect_regions(mesh), "gear")
+    mesh, regions = _prepared(f"gear_{name}")
+    groups = name_regions(mesh, regions, "gear")
     teeth = [p for p in mesh.pieces(groups["teeth"][0].vertices) if len(p) > 10]
     assert len(teeth) == 20
     assert not bool(torch.isin(groups["teeth"][0].vertices, groups["body"][0].vertices).any())
@@ -47,8 +53,7 @@ def test_a_gear_blank_without_a_bore_turns_about_its_face_and_widens_about_its_a
     """SGI's coarse gear (read from binary Open Inventor) has no bore: the axis is its face's normal
     through the face's centroid, each of its 32 teeth is a piece of its own, and a widened blank's tips
     and body move out by the scale about that axis (the preset's edits keep no bore)."""
-    mesh, _ = _load(next(s for s in real_sources(None) if s.name == "gear_coarse_gear"))
-    regions = detect_regions(mesh)
+    mesh, regions = _prepared("gear_coarse_gear")
     groups = name_regions(mesh, regions, "gear")
     assert sorted(groups) == ["body", "teeth"] and len(mesh.pieces(groups["teeth"][0].vertices)) == 32
     frame = object_frame(mesh, groups, regions)
@@ -74,8 +79,7 @@ def test_a_needle_face_of_a_cad_export_does_not_make_a_widened_gear_fold():
     """SGI's fine gear keeps one face of no area after preparation (its corners on a line): its normal
     is rounding noise, and its probe was found inside the solid, so 'widen x1.06 teeth scaled', a
     scaling about the axis, was no variant (12 of 24 sets so). It is now a variant, as it should be."""
-    mesh, _ = _load(next(s for s in real_sources(None) if s.name == "gear_fine_gear"))
-    regions = detect_regions(mesh)
+    mesh, regions = _prepared("gear_fine_gear")
     groups = name_regions(mesh, regions, "gear")
     widen = next(e for e in preset("gear", set(groups)) if e.name == "widen x1.06 teeth scaled")
     aug = augment(mesh, [widen], regions=regions)
@@ -88,11 +92,11 @@ def test_faces_already_inside_a_cad_export_are_not_counted_against_its_variants(
     set that pushes nothing into the solid, count none; a fold is still found."""
     from slipdiff.quality import inside_faces, self_intersections
 
-    mesh, _ = _load(next(s for s in real_sources(None) if s.name == "bracket_arm"))
+    mesh, regions = _prepared("bracket_arm")
     assert int(inside_faces(mesh, mesh.vertices).sum()) == 32 and self_intersections(mesh, mesh.vertices) == 0
-    mild = next(e for e in preset("bracket", set(name_regions(mesh, detect_regions(mesh), "bracket")))
+    mild = next(e for e in preset("bracket", set(name_regions(mesh, regions, "bracket")))
                 if e.name == "base wider x1.1, holes kept")
-    assert augment(mesh, [mild]).variants[0].figures["self_intersections"] == 0
+    assert augment(mesh, [mild], regions=regions).variants[0].figures["self_intersections"] == 0
     squashed = mesh.vertices.clone()
     squashed[:, 0] = squashed[:, 0].abs()  # one half folded onto the other
     assert self_intersections(mesh, squashed) > 100
