@@ -7,8 +7,9 @@ no case per type: edits on the same vertices compose in order (radial then heigh
 combined edit), and two edits of one type on a shared vertex (where a plate's rim meets its side) map
 it once, by the first. `Preserve` keeps a feature as it is: `rigid` (it may move, never change shape: wall
 thickness, hole diameter, thread pitch, a gear's teeth riding out on a wider body) or `fixed` (v* = v,
-the paper's zero displacement); a preserved feature wins over an edit on the vertices they share or
-next to it, with a margin of free vertices (MARGIN_RINGS) so the solver has room to blend.
+the paper's zero displacement); a preserved feature wins over an edit on the vertices they share
+(and, standing `on` a group, beside it), with a margin of free vertices (MARGIN_RINGS) so the solver
+has room to blend.
 
 A new edit type subclasses `MapEdit`, writes `apply` (and `check` where parameters can invert the
 shape) and is registered with `register_edit`; it is then parsed from `--edit`, saved in edit sets

@@ -57,9 +57,9 @@ def _label_parts(mesh: Mesh, region: Region) -> list[Region]:
     flanks down to the root land; cut, the body ends where the teeth begin, and each tooth is a piece
     of its own (no vertex of the root land joins two), as the generator labels them."""
     faces = mesh.faces[region.faces]
-    own = mesh.labels.get(region.name)
-    foreign = [name for name, ids in mesh.labels.items() if name != region.name
-               and bool((torch.isin(faces, ids).all(dim=1) & ~(torch.isin(faces, own).any(dim=1) if own is not None else False)).any())]
+    apart = ~torch.isin(faces, mesh.labels[region.name]).any(dim=1) if region.name else torch.ones(len(faces), dtype=torch.bool)
+    foreign = [name for name, ids in mesh.labels.items()
+               if name != region.name and bool((torch.isin(faces, ids).all(dim=1) & apart).any())]
     if not foreign:
         return [region] if region.name else []
     parts = []
