@@ -112,10 +112,18 @@ class MapEdit(Edit):
         ctx.handles 'sections' and an edit that keeps its regions' kinds, each plane's, cylinder's
         and sphere's boundary (a wall's end rings, where it meets its neighbours) and every vertex of
         the rest; the solver then finds the inside, each region held to its kind and free to slide."""
+        vertices = torch.unique(torch.cat([r.vertices for r in group]))
         if ctx.handles == "dense" or self.reshapes:
-            return torch.unique(torch.cat([r.vertices for r in group]))
-        return torch.unique(torch.cat([r.vertices if r.kind == "other" else ctx.mesh.boundary_edges(r.faces).reshape(-1)
-                                       for r in group]))
+            return vertices
+        # a region cut at a label ends where its whole surface ends, within the group: an edit of both
+        # labels is not pinned along the cut
+        inside = torch.zeros(ctx.mesh.num_vertices, dtype=torch.bool)
+        inside[vertices] = True
+        wholes = {id(r.whole or r): r.whole or r for r in group}.values()
+        ends = [r.vertices if r.kind == "other" else
+                ctx.mesh.boundary_edges(r.faces[inside[ctx.mesh.faces[r.faces]].any(dim=1)]).reshape(-1) for r in wholes]
+        ends = torch.unique(torch.cat(ends))
+        return ends[inside[ends]]
 
     def parts(self, ctx: EditContext, group: list[Region], ids: torch.Tensor) -> list[tuple[Region | None, torch.Tensor]]:
         """How the map walks the group's not yet mapped vertices `ids`: (region or None, vertex ids) pairs."""

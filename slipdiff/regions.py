@@ -46,6 +46,7 @@ class Region:
     area: float
     inward: bool = False
     name: str | None = None
+    whole: "Region | None" = None  # the detected region this one was cut from at a label (`roles._label_parts`)
 
 
 @dataclass

@@ -70,7 +70,7 @@ def _label_parts(mesh: Mesh, region: Region) -> list[Region]:
             part_faces = region.faces[inside]
             area = float(face_area_vectors(mesh.faces[part_faces], mesh.vertices).norm(dim=1).sum() / 2)
             parts.append(replace(region, faces=part_faces, vertices=region.vertices[torch.isin(region.vertices, ids)],
-                                 area=area, name=name))
+                                 area=area, name=name, whole=region))
     return parts
 
 
