@@ -536,8 +536,11 @@ def compile_edits(mesh: Mesh, regions: list[Region], groups: dict[str, list[Regi
     keep |= fixed
     if bool((keep & owned).any()):
         owned &= ~mesh.grown(keep, MARGIN_RINGS)  # preserved features win, with a margin to blend in
+    # and what a feature stands on; with 'sections' handles only the ring next to the feature: further
+    # out lie the group's own section handles (the bottom of each gap between a gear's teeth), and
+    # letting them go leaves the gap bottoms to lag behind the widened body
     for name in ground.keys() & rigid.keys():
-        owned &= ~mesh.grown(_mask(n, rigid[name]), MARGIN_RINGS)  # and what a feature stands on
+        owned &= ~mesh.grown(_mask(n, rigid[name]), MARGIN_RINGS if handles == "dense" else 1)
     for piece, rings in margins:
         if rings > MARGIN_RINGS:
             owned &= ~mesh.grown(_mask(n, piece), rings)

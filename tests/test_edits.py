@@ -278,25 +278,27 @@ def test_a_gear_without_labels_gets_one_piece_per_tooth(shared_meshes):
         assert not bool(torch.isin(groups["teeth"][0].vertices, groups["body"][0].vertices).any())
 
 
-def test_a_widened_gear_keeps_its_teeth_as_they_are():
+@pytest.mark.parametrize("handles,scale", [("dense", 1.2), ("sections", 1.16)])
+def test_a_widened_gear_keeps_its_teeth_as_they_are(handles, scale):
     """"Teeth kept": the body widens about the bore and each of the 18 teeth rides out on it unchanged,
     so the teeth stand no taller above the root circle (they grew 25 % at x1.25 when the labelled
     body's face planes ran out into the teeth and the teeth were one connected piece), and the
     variant meets the quality targets (`Preserve("teeth", on="body")`: the body lets go of a margin
-    beside each tooth to blend)."""
+    beside each tooth to blend; with section handles only of the ring next to it, else the bottoms of
+    the gaps lag: teeth 3.9 % taller and 1.1 % edit error at x1.16)."""
     mesh = load_builtin("spur_gear")
     regions = detect_regions(mesh)
     groups = name_regions(mesh, regions, "gear")
     teeth, body = (torch.cat([r.vertices for r in groups[k]]) for k in ("teeth", "body"))
     assert len(mesh.pieces(torch.unique(teeth))) == 18 and not bool(torch.isin(teeth, body).any())
-    kept = next(e for e in preset("gear", set(groups)) if e.name == "widen x1.2 teeth kept")
-    variant = augment(mesh, [kept], category="gear", regions=regions).variants[0]
+    kept = next(e for e in preset("gear", set(groups)) if e.name == f"widen x{scale} teeth kept")
+    variant = augment(mesh, [kept], category="gear", regions=regions, handles=handles).variants[0]
     radius = lambda v: np.hypot(*mesh.to_input_units(v).numpy()[:, :2].T)  # noqa: E731 (metres, about the bore)
     before, after = radius(mesh.vertices), radius(variant.vertices)
     land = np.abs(before - 23.25e-3) < 0.3e-3  # the root circle: module 3 mm, 18 teeth
     height = lambda r: r.max() - r[land].mean()  # noqa: E731
     assert height(after) / height(before) - 1 < 0.012, (height(before), height(after))
-    assert after[land].mean() - before[land].mean() > 0.15 * (before[land].mean() - 6e-3)  # the root grew
+    assert after[land].mean() - before[land].mean() > 0.75 * (scale - 1) * (before[land].mean() - 6e-3)  # the root grew
     for piece in mesh.pieces(torch.unique(teeth)):
         assert shape_change(mesh.vertices[piece], variant.vertices[piece]) < 1e-9
     figures = variant.figures
