@@ -459,7 +459,12 @@ def remesh(tm: trimesh.Trimesh, edge: float) -> trimesh.Trimesh:
         raise MeshError(f"remesh edge length must be > 0, got {edge}")
     meshes = pymeshlab.MeshSet()
     meshes.add_mesh(pymeshlab.Mesh(np.asarray(tm.vertices, dtype=np.float64), np.asarray(tm.faces, dtype=np.int32)))
-    meshes.meshing_isotropic_explicit_remeshing(iterations=10, targetlen=pymeshlab.PureValue(float(edge)), featuredeg=30.0)
+    # every option given: one left to its default is read from uninitialised memory in this build, and
+    # the result then depended on the path pymeshlab is installed at (the arm: 2,774 to 2,829 vertices)
+    meshes.meshing_isotropic_explicit_remeshing(
+        iterations=10, adaptive=False, selectedonly=False, targetlen=pymeshlab.PureValue(float(edge)), featuredeg=30.0,
+        checksurfdist=True, maxsurfdist=pymeshlab.PercentageValue(1.0), splitflag=True, collapseflag=True,
+        swapflag=True, smoothflag=True, reprojectflag=True)
     m = meshes.current_mesh()
     out = trimesh.Trimesh(m.vertex_matrix(), m.face_matrix().astype(np.int64), process=False)
     if not out.is_watertight:

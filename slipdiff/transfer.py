@@ -171,7 +171,7 @@ def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Te
     if adjust:
         # A replacement grasp is a new choice, not a function of the edit: it carries no gradient.
         grasp, contacts, width = grasp.clone(), contacts.clone(), width.clone()
-        pads = surface_samples(mesh, GRASP_SAMPLES, seed=1)
+        pads = surface_samples(mesh, GRASP_SAMPLES)  # the very points the demo's grasp search checked its pads on
         collides = _grasp_collides(mesh, samples, pads, points, grasp, width)
         for b in torch.nonzero(collides & ~curvature)[:, 0].tolist():
             higher = _raised(mesh, samples, pads, points[b:b + 1], grasp[b], width[b:b + 1], contacts[b])
@@ -242,7 +242,8 @@ def _from_start(demo: Demo, tcp: torch.Tensor) -> torch.Tensor:
 def _grasp_collides(mesh, samples, pads, points, grasp, width) -> torch.Tensor:
     """(B,) the open hand at the grasp, swept along the approach, meets the variant (at the points
     `samples`) or comes within 1 mm of the table (the variant's lowest point), or a pad sits on an edge
-    (at the denser points `pads`, as dense as those the demo's grasp was checked on)."""
+    (at the denser points `pads`: those the demo's grasp was checked on, carried onto the variant, so an
+    unchanged shape keeps its grasp; other samples as dense put a pad near an edge on or off it)."""
     surface = map_points(points.detach(), mesh.faces, *samples).numpy()
     dense = map_points(points.detach(), mesh.faces, *pads).numpy()
     table = points.detach()[..., 2].amin(-1)

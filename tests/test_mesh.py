@@ -177,6 +177,29 @@ def test_remesh_turns_cad_slivers_into_even_triangles_on_the_same_surface(shared
         prepare(path, remesh=-1.0)
 
 
+def test_the_remesh_gives_meshlab_every_option(monkeypatch):
+    """MeshLab's remeshing (pymeshlab 2025.7) reads an option left to its default from uninitialised
+    memory: the differential's arm came out with 2,774, 2,795 or 2,829 vertices depending on the
+    length of the path pymeshlab was imported from, and tests on it passed or failed with the folder
+    CI ran in. Every option is given, so no default is read."""
+    import pymeshlab
+
+    from slipdiff.mesh import remesh
+
+    given = {}
+
+    class Recording(pymeshlab.MeshSet):
+        def meshing_isotropic_explicit_remeshing(self, **options):
+            given.update(options, defaults=set(self.filter_parameter_values("meshing_isotropic_explicit_remeshing")))
+            return super().meshing_isotropic_explicit_remeshing(**options)
+
+    monkeypatch.setattr(pymeshlab, "MeshSet", Recording)
+    out = remesh(trimesh.creation.box(), 0.2)
+    assert out.is_watertight and len(out.vertices) > 8
+    defaults = given.pop("defaults")
+    assert set(given) == defaults, defaults - set(given)
+
+
 def test_auto_remesh_takes_cad_slivers_and_leaves_even_meshes_alone(shared_meshes):
     anchor = prepare(shared_meshes / "bracket_anchor.off")  # remesh="auto" is the default
     assert any("remeshed" in r and "aspect 12.0" in r for r in anchor.repairs)
