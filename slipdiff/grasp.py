@@ -33,6 +33,7 @@ OPENING_MARGIN = 0.01  # extra opening before closing, m
 TABLE_CLEARANCE = 0.004  # fingertips stay this far above the table, m
 MAX_NORMAL_ANGLE = np.radians(15)  # between a contact normal and the closing axis
 CLOSING_TURN = np.radians(10)  # closing directions turned from straight in, for faces that are not parallel
+LEVEL_SLOPE = np.sin(np.radians(1))  # a side sloping more than this is also closed on horizontally
 GRASP_SAMPLES = 6000  # surface points a grasp is searched and its pads checked on (`pad_misses` needs them this dense)
 COLLISION_STRIDE = 3  # every third surface sample is enough to find the hand inside the object
 MAX_TILT = np.radians(40)  # of the closing axis from horizontal (a plate's sloped rim)
@@ -224,7 +225,8 @@ def antipodal_grasps(mesh: trimesh.Trimesh, *, table_height: float = 0.0, sample
     """Collision-free antipodal grasps on `mesh` (object frame, metres, resting on z = table_height), best first.
 
     Each candidate contact p (normal n, near horizontal) is paired with the first surface point q
-    behind it along -n, and along -n turned CLOSING_TURN about the vertical either way; the pair is
+    behind it along -n, and along -n turned CLOSING_TURN about the vertical either way (each levelled
+    too where the side slopes by less than the cone: `_closing_directions`); the pair is
     kept when both normals lie within MAX_NORMAL_ANGLE of the closing axis p -> q, the width fits the
     hand, the fingertips clear the table, and neither the grasp nor the descent along
     `approach` metres puts the hand into the object. Score: normal misalignment plus the horizontal
@@ -257,8 +259,14 @@ def antipodal_grasps(mesh: trimesh.Trimesh, *, table_height: float = 0.0, sample
 def _closing_directions(normal: np.ndarray) -> list[np.ndarray]:
     """Directions to close along from a contact: straight in (-normal), and turned about the vertical
     by CLOSING_TURN either way, so that two faces up to twice that from parallel (a tapered part) are
-    each met within its cone."""
-    return [-normal] + [-(turn @ normal) for turn in _CLOSING_TURNS]
+    each met within its cone; for a side that slopes by less than the cone (a drafted edge), each of
+    them levelled too, which meets the opposite side at the same height rather than lower down (on
+    a flat part, too near the table for the fingertips)."""
+    straight = [-normal] + [-(turn @ normal) for turn in _CLOSING_TURNS]
+    if not LEVEL_SLOPE < abs(normal[2]) < np.sin(MAX_NORMAL_ANGLE):
+        return straight
+    level = [d * [1.0, 1.0, 0.0] for d in straight]
+    return straight + [d / np.linalg.norm(d) for d in level]
 
 
 def _opposite_contacts(points: np.ndarray, closing: np.ndarray, i: int) -> set[int]:
