@@ -321,8 +321,8 @@ def record_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), atte
                         f"({', '.join(f'{k}: {v}' for k, v in causes.items())})")
 
 
-# Bump when recording changes, so cached demos are recorded again (8: each contact within its own cone).
-DEMO_FORMAT = 8
+# Bump when recording changes, so cached demos are recorded again (9: levelled closing on drafted sides).
+DEMO_FORMAT = 9
 
 
 def cached_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), seed: int = 0) -> Demo:

@@ -46,6 +46,31 @@ def test_a_tapered_block_is_pinched_across_faces_that_are_not_parallel():
         assert abs(g.pose[:3, 1][0]) > np.cos(MAX_NORMAL_ANGLE)  # closing across the sides
 
 
+def test_a_drafted_slab_is_pinched_level_across_its_sloping_sides():
+    # a 1 cm slab, 4 x 9 cm, whose sides slope 5 degrees (drafted): closing straight in along a side's
+    # normal runs 3.5 mm down across it, so every pair was tilted and the far contact low; levelled
+    # closing meets the far side at the same height
+    inset = 0.01 * np.tan(np.radians(5))
+    corners = [(x * (0.02 - inset * z / 0.01), y * (0.045 - inset * z / 0.01), z)
+               for x in (-1, 1) for y in (-1, 1) for z in (0.0, 0.01)]
+    slab = trimesh.convex.convex_hull(corners)
+    best = antipodal_grasps(slab, table_height=0.0)[0]
+    assert abs(best.pose[2, 1]) < np.sin(np.radians(1)) and abs(best.contacts[0, 2] - best.contacts[1, 2]) < 1e-3
+    assert abs(best.width - 0.04) < 2e-3 and best.normal_angle <= MAX_NORMAL_ANGLE
+
+
+def test_the_u_plate_is_pinched_across_both_arms_and_lifted():
+    """CGAL's slotted u-plate: its sides slope 5 degrees, and no grasp across the whole plate was
+    tried (the far contact came out below the fingertips' reach); the grasps found were across one
+    arm of the U, and the plate pivoted out of them. Now it is held level across both arms."""
+    from slipdiff.realmeshes import real_sources
+
+    mesh, _ = _load(next(s for s in real_sources(None) if s.name == "bracket_u_plate"))
+    demo = record_demo(mesh)  # raises unless the judge passed it
+    assert demo.width > 0.05 and abs(demo.grasp[2, 1]) < np.sin(np.radians(1))
+    assert demo.figures["lift_m"] >= LIFT_HEIGHT - 0.005 and demo.figures["placement_error_m"] < PLACEMENT_TOLERANCE
+
+
 def test_object_too_wide_for_the_hand_is_refused_with_a_reason():
     cube = trimesh.creation.box([0.12, 0.12, 0.12])
     mesh = prepare(cube, name="big_cube")
