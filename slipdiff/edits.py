@@ -117,8 +117,7 @@ class MapEdit(Edit):
             return vertices
         # a region cut at a label ends where its whole surface ends, within the group: an edit of both
         # labels is not pinned along the cut
-        inside = torch.zeros(ctx.mesh.num_vertices, dtype=torch.bool)
-        inside[vertices] = True
+        inside = _mask(ctx.mesh.num_vertices, vertices)
         wholes = {id(r.whole or r): r.whole or r for r in group}.values()
         ends = [r.vertices if r.kind == "other" else
                 ctx.mesh.boundary_edges(r.faces[inside[ctx.mesh.faces[r.faces]].any(dim=1)]).reshape(-1) for r in wholes]
