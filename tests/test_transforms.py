@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from slipdiff.augmenter import Augmenter
+from slipdiff.augmenter import CANONICAL, Augmenter
 from slipdiff.edits import EditError
 from slipdiff.errors import SlipdiffError
 from slipdiff.lerobot_io import save_demo
@@ -162,6 +162,9 @@ def test_the_experiment_runs_end_to_end_in_its_quick_form(tmp_path):
     results = json.loads((tmp_path / "results.json").read_text())
     assert set(results["held_out"]) == {"source_only", "generated", "on_the_fly", "pose_only"}
     assert all(0.0 <= r <= 1.0 for r in results["held_out"].values()) and results["seeds"] == 1
+    # the shapes where the source demo fails are looked for in the held-out draw and 2 more
+    assert results["hard_shapes"]["hex_nut"]["draws"] == 3 and set(results["hard"]) == set(results["held_out"])
+    assert all(r is None or 0.0 <= r <= 1.0 for r in results["hard"].values())
     assert "fastener_hex_nut" in results["per_mesh"]  # the real nut of ../shared/meshes is a held-out shape
     assert (tmp_path / "table.md").exists() and (tmp_path / "plot.png").exists()
     assert (tmp_path / "policies" / "hex_nut-on_the_fly-0" / "model.pt").exists()
@@ -202,3 +205,15 @@ def test_the_dataset_cards_are_current():
     script = Path(__file__).resolve().parents[1] / "datasets" / "cards.py"
     proc = subprocess.run([sys.executable, str(script), "--check"], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_the_source_demo_is_told_apart_where_it_does_not_carry_over():
+    """The experiment's shapes that ask a policy to adapt: the mug's own demo, replayed unchanged,
+    passes the judge on the mug and fails on the mug 28 % taller (whose transferred demo holds)."""
+    from slipdiff.sim.validate import demo_carries_over, run_job
+
+    aug = Augmenter("mug", reach=1.5)
+    (same, _), (taller, _) = aug.jobs([{"family": CANONICAL}, {"family": "height", "height": 1.28}])
+    assert demo_carries_over(aug.demo, same)
+    assert not demo_carries_over(aug.demo, taller)
+    assert run_job(taller)[0].success

@@ -1,7 +1,7 @@
 """What augmentation buys: policies trained four ways, judged closed loop in MuJoCo on shapes they
 never saw.
 
-For each object (default: the mug and the nut) and each of --seeds training seeds, a
+For each object (default: the mug and the spur gear) and each of --seeds training seeds, a
 `slipdiff.policy.PointCloudPolicy` is trained for the same number of gradient steps on
   (a) source_only: the single source demonstration (`slipdiff demo --out`),
   (b) generated:   the validated dataset of `slipdiff generate` (24 variants of the preset),
@@ -13,9 +13,13 @@ For each object (default: the mug and the nut) and each of --seeds training seed
 and judged by the main job's judge (slipdiff.sim.criteria) on held-out shapes: variants drawn from
 the same widened space with a seed never used in training, and the real meshes of the object's category
 in ../shared/meshes (prepared as the main job prepares them; they have no mapped contacts, so there
-the judge does not check the pads against them). Writes DIR/results.json, DIR/table.md, DIR/plot.png.
+the judge does not check the pads against them). Apart from those, each policy is also judged on the
+held-out variants on which the source demonstration itself, played unchanged, fails the judge (the
+shapes that ask a policy to adapt; found among the held-out draws and --hard-draws more, at most
+HARD_SHAPES an object, chosen before any policy is trained). Writes DIR/results.json, DIR/table.md,
+DIR/plot.png and DIR/plot_hard.png.
 
-Run: python training/experiment.py --out DIR [--quick] [--reach 1.5] [--eval-mesh PATH --eval-category C ...]
+Run: python training/experiment.py --out DIR [--quick] [--reach 1.5] [--hard-draws 40] [--eval-mesh PATH --eval-category C ...]
 """
 
 from __future__ import annotations
@@ -46,7 +50,7 @@ from slipdiff.robot import load_panda
 from slipdiff.render import bar_chart
 from slipdiff.sim.replay import actions_from_targets
 from slipdiff.sim import convex_parts
-from slipdiff.sim.validate import Job, run_job
+from slipdiff.sim.validate import Job, demo_carries_over, run_job
 from slipdiff.transforms import AugmentedWindows, SlippageAugment
 
 SETS = ("source_only", "generated", "on_the_fly", "pose_only")
@@ -58,6 +62,15 @@ EVAL_SEED = 987_654  # held-out shapes: never a training seed
 # would not tell the training sets apart; (b) still trains on the 24 points themselves.
 REACH = 1.5
 HORIZON, BATCH = 10, 64
+# The shapes the source demo does not carry over to: from the held-out draws and HARD_DRAWS more
+# (seed EVAL_SEED + 1, also never a training seed), at most HARD_SHAPES an object. Within the
+# preset's span there are few (the mug's 2 of 10 at reach 1.5), so the held-out rate alone says little
+# about what a policy does where the demonstration does not already work.
+HARD_DRAWS, HARD_SHAPES = 40, 8
+# The mug and the gear: in 50 draws at reach 1.5 the source demo fails on 19 of the mug's shapes and 7
+# of the gear's (widened 1.26 to 1.32 times), on none of the nut's (its bore edits leave the flats it
+# is held by), so on the nut every training set does as well as the demo itself.
+DEFAULT_OBJECTS = ["mug", "spur_gear"]
 
 
 def relocations(generator: torch.Generator, count: int, start: torch.Tensor, goal: torch.Tensor,
@@ -137,19 +150,28 @@ def loader(kind: str, data: dict, seed: int, workers: int):
                                        generator=torch.Generator().manual_seed(seed))
 
 
-def evaluation_jobs(aug: Augmenter, count: int, extra: list) -> list[tuple[str, object, np.ndarray, np.ndarray]]:
-    """(name, job, object points in its frame, robot start) of every held-out shape: `count` variants
-    drawn with EVAL_SEED, and each real mesh of the category (its own job, no mapped contacts)."""
-    out = []
+def evaluation_jobs(aug: Augmenter, count: int, extra: list, hard_draws: int) -> list[dict]:
+    """Every shape a policy is judged on, as {"shape", "job", "points" (object frame), "start" (robot),
+    "held_out", "hard"}: `count` variants drawn with EVAL_SEED and each real mesh of the category (its
+    own job, no mapped contacts) are the held-out shapes; "hard" marks the held-out variants, and those
+    of `hard_draws` more, on which the source demo played unchanged fails (at most HARD_SHAPES)."""
     params = aug.get_params(torch.Generator().manual_seed(EVAL_SEED), count)
+    params += aug.get_params(torch.Generator().manual_seed(EVAL_SEED + 1), hard_draws)
+    out, hard = [], 0
     for k, item in enumerate(aug.jobs(params)):
-        if item is not None:  # a shape whose transferred demo fails before simulation is no test of a policy
-            out.append((f"{aug.mesh.name} held-out {k}", item[0], item[1], aug.demo.joints[0]))
+        if item is None:  # a shape whose transferred demo fails before simulation is no test of a policy
+            continue
+        fails = hard < HARD_SHAPES and not demo_carries_over(aug.demo, item[0])
+        hard += fails
+        if k < count or fails:
+            out.append({"shape": f"{aug.mesh.name} held-out {k}" + (" (demo fails)" if fails else ""), "job": item[0], "points": item[1],
+                        "start": aug.demo.joints[0], "held_out": k < count, "hard": fails})
     for source in extra:
         real = Augmenter(source.path, source.category, size=source.size)
         job, points = real.jobs([{"family": CANONICAL}])[0]
         job.contacts = None
-        out.append((source.name, job, points, aug.demo.joints[0]))
+        out.append({"shape": source.name, "job": job, "points": points, "start": aug.demo.joints[0],
+                    "held_out": True, "hard": False})
     return out
 
 
@@ -157,13 +179,16 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True)
     p.add_argument("--quick", action="store_true", help="tiny step counts: that the pieces fit, not the result")
-    p.add_argument("--objects", nargs="+", help="built-in objects (default: mug and hex_nut; --quick: hex_nut)")
+    p.add_argument("--objects", nargs="+", help="built-in objects (default: mug and spur_gear; --quick: hex_nut)")
     p.add_argument("--seeds", type=int, help="training seeds per set (default 3; --quick 1)")
     p.add_argument("--steps", type=int, help="gradient steps per policy (default 1500; --quick 20)")
     p.add_argument("--held-out", type=int, help="held-out variants per object (default 10; --quick 1)")
     p.add_argument("--reach", type=float, default=REACH,
                    help=f"the space (c) trains on and the held-out shapes come from: the span of the preset's 24 "
                         f"points widened this many times about its centre (default {REACH:g}; 1: the span)")
+    p.add_argument("--hard-draws", type=int,
+                   help=f"held-out draws beyond --held-out in which to look for shapes the source demo fails on "
+                        f"(default {HARD_DRAWS}; --quick 2)")
     p.add_argument("--eval-mesh", action="append", default=[], help="another held-out real mesh (repeatable)")
     p.add_argument("--eval-category", action="append", default=[], help="its category (one per --eval-mesh)")
     p.add_argument("--evaluate-only", action="store_true",
@@ -175,22 +200,26 @@ def main(argv=None) -> int:
         print("experiment: error: give one --eval-category per --eval-mesh", file=sys.stderr)
         return 2
     quick = args.quick
-    objects = args.objects or (["hex_nut"] if quick else ["mug", "hex_nut"])
+    objects = args.objects or (["hex_nut"] if quick else DEFAULT_OBJECTS)
     seeds = args.seeds or (1 if quick else 3)
     steps = args.steps or (20 if quick else 1500)
     held_out = args.held_out or (1 if quick else 10)
+    hard_draws = args.hard_draws if args.hard_draws is not None else (2 if quick else HARD_DRAWS)
     device = resolve_device(args.device)
     out = Path(args.out)
     started = time.perf_counter()
     extra = [Source(Path(m).stem, m, c) for m, c in zip(args.eval_mesh, args.eval_category)]
-    rows, per_mesh = [], {}
+    rows, per_mesh, found = [], {}, {}
     for name in objects:
         data = None if args.evaluate_only else training_data(name, out, 2 if quick else 24, args.workers, args.reach)
         aug = Augmenter(name, reach=args.reach) if data is None else data["augmenter"]
         reals = [s for s in real_sources(SHARED, fetched=False) if s.category == aug.category][: 1 if quick else None]
-        jobs = evaluation_jobs(aug, held_out, reals + [s for s in extra if s.category == aug.category])
+        shapes = evaluation_jobs(aug, held_out, reals + [s for s in extra if s.category == aug.category], hard_draws)
+        hard = sum(s["hard"] for s in shapes)
+        found[name] = {"hard": hard, "draws": held_out + hard_draws}
         made = f"{data['episodes']} episodes for (b) and (d)" if data else "the policies trained before"
-        print(f"{name}: {made}; {len(jobs)} held-out shapes", flush=True)
+        print(f"{name}: {made}; {sum(s['held_out'] for s in shapes)} held-out shapes, {hard} of them or of "
+              f"{hard_draws} more draws where the source demo fails", flush=True)
         for kind in SETS:
             for seed in range(seeds):
                 folder = out / "policies" / f"{name}-{kind}-{seed}"
@@ -203,41 +232,59 @@ def main(argv=None) -> int:
                     losses = train(policy, loader(kind, data, seed, args.workers), steps, device=device, progress=not quick)
                     policy.cpu()
                     save_policy(policy, folder, {"object": name, "set": kind, "seed": seed, "steps": steps}, losses)
-                for shape, job, points, start in jobs:
-                    _, verdict = rollout_policy(policy, job, points, start)
-                    rows.append({"object": name, "set": kind, "seed": seed, "shape": shape, "success": verdict.success,
-                                 "cause": verdict.cause, "held_out_variant": "held-out" in shape})
-                    per_mesh.setdefault(shape, {}).setdefault(kind, []).append(verdict.success)
-                done = [r["success"] for r in rows if r["object"] == name and r["set"] == kind and r["seed"] == seed]
-                print(f"  {kind:<11} seed {seed}: {sum(done)}/{len(done)} held-out shapes, train {time.perf_counter() - t:.0f} s, "
-                      f"loss {np.mean(losses[-20:]):.4f}", flush=True)
+                for s in shapes:
+                    _, verdict = rollout_policy(policy, s["job"], s["points"], s["start"])
+                    rows.append({"object": name, "set": kind, "seed": seed, "shape": s["shape"], "success": verdict.success,
+                                 "cause": verdict.cause, "held_out": s["held_out"], "hard": s["hard"]})
+                    per_mesh.setdefault(s["shape"], {}).setdefault(kind, []).append(verdict.success)
+                mine = [r for r in rows if r["object"] == name and r["set"] == kind and r["seed"] == seed]
+                done = [r["success"] for r in mine if r["held_out"]]
+                tough = [r["success"] for r in mine if r["hard"]]
+                print(f"  {kind:<11} seed {seed}: {sum(done)}/{len(done)} held-out shapes, {sum(tough)}/{len(tough)} where "
+                      f"the source demo fails, train {time.perf_counter() - t:.0f} s, loss {np.mean(losses[-20:]):.4f}", flush=True)
     results = summarise(rows, per_mesh, seeds)
     results.update(objects=objects, steps=steps, reach=args.reach, minutes=round((time.perf_counter() - started) / 60, 1), quick=quick,
-                   evaluate_only=args.evaluate_only)
+                   evaluate_only=args.evaluate_only, hard_shapes=found)
     write_json(out / "results.json", results)
     write_json(out / "rollouts.json", rows)
     write_text(out / "table.md", table(results))
     bar_chart({k: results["held_out"][k] for k in SETS}, {k: results["spread"][k] for k in SETS}, out / "plot.png",
               title=f"success on held-out shapes ({', '.join(objects)}; {seeds} seeds)")
+    if None not in results["hard"].values():
+        bar_chart(results["hard"], results["hard_spread"], out / "plot_hard.png",
+                  title=f"where the source demo fails ({', '.join(objects)}; {seeds} seeds)")
     print(table(results))
     return 0
 
 
 def summarise(rows: list[dict], per_mesh: dict, seeds: int) -> dict:
-    """Success per training set on held-out shapes: mean over seeds (and objects) and its spread."""
-    held, spread = {}, {}
-    for kind in SETS:
-        by_seed = [np.mean([r["success"] for r in rows if r["set"] == kind and r["seed"] == s]) for s in range(seeds)
-                   if any(r["set"] == kind and r["seed"] == s for r in rows)]
-        held[kind] = round(float(np.mean(by_seed)), 4) if by_seed else math.nan
-        spread[kind] = round(float(np.std(by_seed)), 4) if by_seed else math.nan
-    return {"held_out": held, "spread": spread, "seeds": seeds,
-            "per_mesh": {m: {k: round(float(np.mean(v)), 4) for k, v in sets.items()} for m, sets in per_mesh.items()}}
+    """Success per training set, mean over seeds (and objects) and its spread: on the held-out shapes
+    ("held_out", "spread") and on those where the source demo fails ("hard", "hard_spread"; None
+    where there are none)."""
+    out = {"seeds": seeds,
+           "per_mesh": {m: {k: round(float(np.mean(v)), 4) for k, v in sets.items()} for m, sets in per_mesh.items()}}
+    for key, spread in (("held_out", "spread"), ("hard", "hard_spread")):
+        out[key], out[spread] = {}, {}
+        for kind in SETS:
+            by_seed = [np.mean(hits) for s in range(seeds)
+                       if (hits := [r["success"] for r in rows if r["set"] == kind and r["seed"] == s and r[key]])]
+            out[key][kind] = round(float(np.mean(by_seed)), 4) if by_seed else None
+            out[spread][kind] = round(float(np.std(by_seed)), 4) if by_seed else None
+    return out
 
 
 def table(results: dict) -> str:
-    lines = ["| training set | success on held-out shapes (mean over seeds) | spread (std) |", "|---|---|---|"]
-    lines += [f"| {k} | {100 * results['held_out'][k]:.1f} % | {100 * results['spread'][k]:.1f} |" for k in SETS]
+    def rate(value):
+        return "-" if value is None else f"{100 * value:.1f} %"
+
+    def spread(value):
+        return "-" if value is None else f"{100 * value:.1f}"
+
+    hard = sum(f["hard"] for f in results.get("hard_shapes", {}).values())
+    lines = [f"| training set | success on held-out shapes (mean over seeds) | spread (std) | where the source demo fails "
+             f"({hard} shapes) | spread (std) |", "|---|---|---|---|---|"]
+    lines += [f"| {k} | {rate(results['held_out'][k])} | {spread(results['spread'][k])} | {rate(results['hard'][k])} | "
+              f"{spread(results['hard_spread'][k])} |" for k in SETS]
     lines += ["", "| shape | " + " | ".join(SETS) + " |", "|---|" + "---|" * len(SETS)]
     lines += [f"| {m} | " + " | ".join(f"{100 * v.get(k, math.nan):.0f} %" for k in SETS) + " |"
               for m, v in results["per_mesh"].items()]

@@ -10,7 +10,7 @@ processes.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import mujoco
 import numpy as np
@@ -77,6 +77,14 @@ def variant_job(demo, canonical: np.ndarray, faces: np.ndarray, parts, variant: 
                transfer.goal[b].detach().numpy(), transfer.contacts[b].detach().numpy(),
                transfer.joints.q[b].detach().numpy(), transfer.fingers[b].detach().numpy(),
                (variant.min(0) + variant.max(0)) / 2, transfer.object_poses[b].detach().numpy(), image_size, friction)
+
+
+def demo_carries_over(demo, job: Job) -> bool:
+    """Whether the source demo's own commands, unchanged, pass the judge on a variant's job (its mapped
+    contacts included): where they do, a policy that only replays the demonstration succeeds too."""
+    q, fingers = demo.targets
+    verdict, _ = run_job(replace(job, q=q, fingers=fingers))
+    return verdict.success
 
 
 def job_arrays(job: Job) -> dict:
