@@ -23,7 +23,8 @@ import trimesh
 from . import se3
 from .atomic import write_npz
 from .errors import SlipdiffError
-from .grasp import REJECTIONS, Grasp, antipodal_grasps, half_turn, opening_for
+from .grasp import (REJECTIONS, TABLE_CLEARANCE, THIN_PART_CLEARANCE, Grasp, antipodal_grasps, half_turn,
+                    opening_for)
 from .ik import solve_path
 from .mesh import Mesh
 from .robot import GRIP_SQUEEZE, MAX_OPENING, load_panda
@@ -267,10 +268,27 @@ def _distinct(grasps: list[Grasp], count: int) -> list[Grasp]:
 
 def record_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), attempts: int = 6,
                 seed: int = 0) -> Demo:
-    """Record one successful pick-and-place of `mesh` (at its real size) with the scripted expert."""
+    """Record one successful pick-and-place of `mesh` (at its real size) with the scripted expert: the
+    fingertips TABLE_CLEARANCE above the table, or THIN_PART_CLEARANCE where no grasp held so (a part
+    thinner than the pads reach); the demo's figures say which (`table_clearance_m`)."""
     if not np.allclose(resting_turn(mesh), np.eye(3)):
         raise SlipdiffError(f"{mesh.name}: the mesh does not rest as it is oriented (it would tip over on the table); "
                             "turn it first with slipdiff.demo.turned_to_rest")
+    failures = []
+    for clearance in (TABLE_CLEARANCE, THIN_PART_CLEARANCE):
+        try:
+            return _record(mesh, fps, layout, attempts, seed, clearance)
+        except SlipdiffError as e:
+            failures.append(str(e))
+    first, lower = failures[0], failures[1].split(": ", 1)[1]
+    same_kind = lower.split("(")[0] == first.split(": ", 1)[1].split("(")[0]
+    thin = f"{THIN_PART_CLEARANCE * 1000:.0f} mm"
+    raise SlipdiffError(f"{first}; " + (f"so too with the fingertips {thin} above it" if same_kind
+                                      else f"with the fingertips {thin} above the table: {lower}"))
+
+
+def _record(mesh: Mesh, fps: float, layout: Layout, attempts: int, seed: int, clearance: float) -> Demo:
+    """`record_demo` with the fingertips `clearance` above the table."""
     points = object_points(mesh)
     faces = mesh.faces.cpu().numpy()
     surface = trimesh.Trimesh(points, faces, process=False)
@@ -278,11 +296,12 @@ def record_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), atte
     goal = rest_pose(points, layout.goal_xy, layout.goal_yaw)
     centre = (points.min(0) + points.max(0)) / 2
     rejected = Counter()
-    grasps = antipodal_grasps(surface, table_height=points[:, 2].min(), seed=seed, rejected=rejected)
+    grasps = antipodal_grasps(surface, table_height=points[:, 2].min(), seed=seed, rejected=rejected,
+                              clearance=clearance)
     if not grasps:
         why = ", ".join(f"{REJECTIONS[k]}: {n}" for k, n in rejected.most_common())
         raise SlipdiffError(f"{mesh.name}: no collision-free antipodal grasp fits the Franka hand "
-                            f"(opening <= {MAX_OPENING * 100:.0f} cm, fingertips above the table); "
+                            f"(opening <= {MAX_OPENING * 100:.0f} cm, fingertips {clearance * 1000:.0f} mm above the table); "
                             f"of the contacts tried: {why or 'no surface faces sideways'}")
     obj = ObjectModel(convex_parts(points, faces))
     panda = load_panda()
@@ -310,7 +329,8 @@ def record_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), atte
         demo = Demo(mesh.name, fps, rollout.object_poses, rollout.tcp_poses, rollout.qpos[:, 7:].sum(1),
                     rollout.qpos, actions_from_targets(q, plan.fingers), plan.phase, plan.phases, grasp.pose, grasp.width, grasp.faces,
                     grasp.barycentric, grasp.contacts, start, goal, centre, metres_per_unit(mesh),
-                    {"grasps_tried": sum(causes.values()) + len(held) + 1, **verdict.figures})
+                    {"grasps_tried": sum(causes.values()) + len(held) + 1, "table_clearance_m": clearance,
+                     **verdict.figures})
         offset = verdict.figures["contact_offset_m"]
         if offset <= DEMO_CONTACT_MARGIN * CONTACT_TOLERANCE:
             return demo

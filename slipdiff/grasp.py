@@ -31,6 +31,9 @@ HAND_BOTTOM = -0.039  # the palm, above the TCP
 HAND_BOX = ((-0.032, 0.032), (-0.104, 0.104), (-0.131, HAND_BOTTOM))
 OPENING_MARGIN = 0.01  # extra opening before closing, m
 TABLE_CLEARANCE = 0.004  # fingertips stay this far above the table, m
+# ... or this far, for a part too thin to be held with TABLE_CLEARANCE (a 5.5 mm gear: the pads would
+# hold its top 1.5 mm); `demo.record_demo` tries it where no grasp held with TABLE_CLEARANCE.
+THIN_PART_CLEARANCE = 0.002
 MAX_NORMAL_ANGLE = np.radians(15)  # between a contact normal and the closing axis
 CLOSING_TURN = np.radians(10)  # closing directions turned from straight in, for faces that are not parallel
 LEVEL_SLOPE = np.sin(np.radians(1))  # a side sloping more than this is also closed on horizontally
@@ -175,11 +178,12 @@ def lowest_hand_point(tcp_in_world: np.ndarray, opening: float) -> float:
     return float((pts @ tcp_in_world[:3, :3].T + tcp_in_world[:3, 3])[:, 2].min())
 
 
-def clear_of_table(pose: np.ndarray, width: float, table_height: float) -> np.ndarray | None:
+def clear_of_table(pose: np.ndarray, width: float, table_height: float,
+                   clearance: float = TABLE_CLEARANCE) -> np.ndarray | None:
     """The grasp `pose` moved back along its approach until the open hand (its lowest state: on a tilted
-    hand closing lifts the lower finger) is TABLE_CLEARANCE above the table, the pads reaching down over
+    hand closing lifts the lower finger) is `clearance` above the table, the pads reaching down over
     low contacts; None when the contacts would end up more than PAD_HALF_LENGTH - 2 mm from the TCP."""
-    deficit = table_height + TABLE_CLEARANCE - lowest_hand_point(pose, opening_for(width))
+    deficit = table_height + clearance - lowest_hand_point(pose, opening_for(width))
     if deficit <= 0:
         return pose
     rise = -pose[2, 2]  # height gained per metre back along the approach
@@ -221,14 +225,14 @@ def surface_samples(mesh: trimesh.Trimesh, count: int, seed: int = 0):
 def antipodal_grasps(mesh: trimesh.Trimesh, *, table_height: float = 0.0, samples: int = GRASP_SAMPLES,
                      candidates: int = 600, seed: int = 0, max_width: float = MAX_OPENING - OPENING_MARGIN,
                      approach: float = 0.1, near: tuple[np.ndarray, float] | None = None,
-                     rejected: Counter | None = None) -> list[Grasp]:
+                     rejected: Counter | None = None, clearance: float = TABLE_CLEARANCE) -> list[Grasp]:
     """Collision-free antipodal grasps on `mesh` (object frame, metres, resting on z = table_height), best first.
 
     Each candidate contact p (normal n, near horizontal) is paired with the first surface point q
     behind it along -n, and along -n turned CLOSING_TURN about the vertical either way (each levelled
     too where the side slopes by less than the cone: `_closing_directions`); the pair is
     kept when both normals lie within MAX_NORMAL_ANGLE of the closing axis p -> q, the width fits the
-    hand, the fingertips clear the table, and neither the grasp nor the descent along
+    hand, the fingertips clear the table by `clearance`, and neither the grasp nor the descent along
     `approach` metres puts the hand into the object. Score: normal misalignment plus the horizontal
     distance of the grasp centre from the object's centre of mass and the tilt (lower is better).
     near: (point, radius) to look only for contacts within radius of a point (a grasp to replace).
@@ -247,7 +251,7 @@ def antipodal_grasps(mesh: trimesh.Trimesh, *, table_height: float = 0.0, sample
         if not pairs:
             rejected["no_opposite"] += 1
         for j in pairs:
-            grasp = _grasp(mesh, points, faces, normals, i, j, com, table_height, max_width, approach)
+            grasp = _grasp(mesh, points, faces, normals, i, j, com, table_height, max_width, approach, clearance)
             if isinstance(grasp, Grasp):
                 grasps.append(grasp)
             else:
@@ -288,7 +292,7 @@ def _opposite_contacts(points: np.ndarray, closing: np.ndarray, i: int) -> set[i
     return {int(ahead[np.argmin(t[ahead])]), int(ahead[np.argmax(t[ahead])])}
 
 
-def _grasp(mesh, points, faces, normals, i, j, com, table_height, max_width, approach) -> Grasp | str:
+def _grasp(mesh, points, faces, normals, i, j, com, table_height, max_width, approach, clearance) -> Grasp | str:
     """The grasp with contacts i (+y finger) and j (-y finger), or why there is none (a REJECTIONS key)."""
     p, q, n = points[i], points[j], normals[i]
     closing = q - p
@@ -300,7 +304,7 @@ def _grasp(mesh, points, faces, normals, i, j, com, table_height, max_width, app
     if angle > MAX_NORMAL_ANGLE:  # each contact's own cone, not the two normals' angle (a tapered part)
         return "outside_cone"
     centre = (p + q) / 2
-    pose = clear_of_table(_tcp_frame(centre, -closing), width, table_height)
+    pose = clear_of_table(_tcp_frame(centre, -closing), width, table_height, clearance)
     if pose is None:
         return "too_low"
     opening = opening_for(width)

@@ -40,8 +40,8 @@ from .correspondence import face_normals, local_frames, map_points, surface_samp
 from .demo import APPROACH, PHASES, Demo, min_jerk
 from .devices import resolve_device
 from .errors import SlipdiffError
-from .grasp import (GRASP_SAMPLES, MAX_NORMAL_ANGLE, antipodal_grasps, clear_of_table, half_turn, hand_boxes, hand_points,
-                    hand_collides, lowest_hand_point, opening_for, pad_misses, points_in_boxes, points_in_fingers)
+from .grasp import (GRASP_SAMPLES, MAX_NORMAL_ANGLE, TABLE_CLEARANCE, antipodal_grasps, clear_of_table, half_turn, hand_boxes,
+                    hand_points, hand_collides, lowest_hand_point, opening_for, pad_misses, points_in_boxes, points_in_fingers)
 from .ik import PathResult, solve_path
 from .mesh import Mesh
 from .robot import GRIP_SQUEEZE, MAX_OPENING, PAD_HALF_LENGTH, Panda, load_panda
@@ -173,12 +173,13 @@ def transfer(demo: Demo, mesh: Mesh, vertices: torch.Tensor, rotations: torch.Te
         grasp, contacts, width = grasp.clone(), contacts.clone(), width.clone()
         pads = surface_samples(mesh, GRASP_SAMPLES)  # the very points the demo's grasp search checked its pads on
         collides = _grasp_collides(mesh, samples, pads, points, grasp, width)
+        clearance = demo.figures.get("table_clearance_m", TABLE_CLEARANCE)  # as the demo's grasp was found
         for b in torch.nonzero(collides & ~curvature)[:, 0].tolist():
-            higher = _raised(mesh, samples, pads, points[b:b + 1], grasp[b], width[b:b + 1], contacts[b])
+            higher = _raised(mesh, samples, pads, points[b:b + 1], grasp[b], width[b:b + 1], contacts[b], clearance)
             if higher is not None:
                 grasp[b], collides[b], raised[b] = higher, False, True
         for b in torch.nonzero(curvature | collides)[:, 0].tolist():
-            found = _nearby_grasp(points[b].detach(), faces, grasp[b].detach())
+            found = _nearby_grasp(points[b].detach(), faces, grasp[b].detach(), clearance)
             if found is not None:
                 grasp[b] = torch.as_tensor(found.pose, dtype=grasp.dtype)
                 contacts[b] = torch.as_tensor(found.contacts, dtype=contacts.dtype)
@@ -256,13 +257,13 @@ def _grasp_collides(mesh, samples, pads, points, grasp, width) -> torch.Tensor:
     return out
 
 
-def _raised(mesh, samples, pads, points, grasp, width, contacts) -> torch.Tensor | None:
+def _raised(mesh, samples, pads, points, grasp, width, contacts, clearance) -> torch.Tensor | None:
     """The colliding `grasp` of one variant moved back along its approach, past the table's clearance
     and then RAISE_STEP at a time, until the open hand meets neither the variant nor the table (a
     narrower variant's fingertips that would land on a wider part below the contacts, or on the
     table); None where clearing the table alone moves it too far (`clear_of_table`) or the steps past it
     would take the mapped contacts further than PAD_HALF_LENGTH - 2 mm from the TCP."""
-    pose = clear_of_table(grasp.detach().numpy(), float(width[0]), float(points[0, :, 2].amin()))
+    pose = clear_of_table(grasp.detach().numpy(), float(width[0]), float(points[0, :, 2].amin()), clearance)
     if pose is None:
         return None
     approach = pose[:3, 2]
@@ -275,12 +276,12 @@ def _raised(mesh, samples, pads, points, grasp, width, contacts) -> torch.Tensor
     return None
 
 
-def _nearby_grasp(points: torch.Tensor, faces: torch.Tensor, mapped: torch.Tensor):
+def _nearby_grasp(points: torch.Tensor, faces: torch.Tensor, mapped: torch.Tensor, clearance: float):
     """The best antipodal grasp on the variant within ADJUST_RADIUS of the mapped one, or None."""
     surface = trimesh.Trimesh(points.numpy(), faces.numpy(), process=False)
     mapped = mapped.numpy()
     for g in antipodal_grasps(surface, table_height=float(points[:, 2].min()), samples=3000, candidates=80,
-                              near=(mapped[:3, 3], ADJUST_RADIUS)):
+                              near=(mapped[:3, 3], ADJUST_RADIUS), clearance=clearance):
         if np.linalg.norm(g.pose[:3, 3] - mapped[:3, 3]) < ADJUST_RADIUS \
                 and abs(g.pose[:3, 1] @ mapped[:3, 1]) > np.cos(np.radians(30)):
             return g if g.pose[:3, 1] @ mapped[:3, 1] > 0 else half_turn(g)

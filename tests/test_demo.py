@@ -13,7 +13,8 @@ from slipdiff.demo import DEMO_CONTACT_MARGIN, Demo, object_points, record_demo,
 from slipdiff.errors import SlipdiffError
 from slipdiff.objects import load_object
 from slipdiff.pipeline import Source, _load
-from slipdiff.grasp import MAX_NORMAL_ANGLE, TABLE_CLEARANCE, antipodal_grasps, clear_of_table, hand_collides, lowest_hand_point
+from slipdiff.grasp import (MAX_NORMAL_ANGLE, TABLE_CLEARANCE, THIN_PART_CLEARANCE, antipodal_grasps, clear_of_table,
+                           hand_collides, lowest_hand_point)
 from slipdiff.sim.criteria import CONTACT_TOLERANCE, LIFT_HEIGHT, PLACEMENT_TOLERANCE
 
 
@@ -68,6 +69,18 @@ def test_the_u_plate_is_pinched_across_both_arms_and_lifted():
     mesh, _ = _load(next(s for s in real_sources(None) if s.name == "bracket_u_plate"))
     demo = record_demo(mesh)  # raises unless the judge passed it
     assert demo.width > 0.05 and abs(demo.grasp[2, 1]) < np.sin(np.radians(1))
+    assert demo.figures["lift_m"] >= LIFT_HEIGHT - 0.005 and demo.figures["placement_error_m"] < PLACEMENT_TOLERANCE
+
+
+def test_a_gear_thinner_than_the_pads_reach_is_held_with_the_fingertips_lower():
+    """SGI's fine gear is 5.5 mm thick: with the fingertips TABLE_CLEARANCE (4 mm) above the table the
+    pads hold its top 1.5 mm and every grasp tried loses it while lifting; the search then tries the
+    fingertips THIN_PART_CLEARANCE (2 mm) above it, where the first grasp holds."""
+    from slipdiff.realmeshes import real_sources
+
+    mesh, _ = _load(next(s for s in real_sources(None) if s.name == "gear_fine_gear"))
+    demo = record_demo(mesh)
+    assert demo.figures["table_clearance_m"] == THIN_PART_CLEARANCE
     assert demo.figures["lift_m"] >= LIFT_HEIGHT - 0.005 and demo.figures["placement_error_m"] < PLACEMENT_TOLERANCE
 
 

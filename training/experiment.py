@@ -164,8 +164,8 @@ def evaluation_jobs(aug: Augmenter, count: int, extra: list, hard_draws: int) ->
         fails = hard < HARD_SHAPES and not demo_carries_over(aug.demo, item[0])
         hard += fails
         if k < count or fails:
-            out.append({"shape": f"{aug.mesh.name} held-out {k}" + (" (demo fails)" if fails else ""), "job": item[0], "points": item[1],
-                        "start": aug.demo.joints[0], "held_out": k < count, "hard": fails})
+            out.append({"shape": f"{aug.mesh.name} held-out {k}" + (" (demo fails)" if fails else ""), "job": item[0],
+                        "points": item[1], "start": aug.demo.joints[0], "held_out": k < count, "hard": fails})
     for source in extra:
         real = Augmenter(source.path, source.category, size=source.size)
         job, points = real.jobs([{"family": CANONICAL}])[0]
