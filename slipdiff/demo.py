@@ -280,8 +280,8 @@ def record_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), atte
             return _record(mesh, fps, layout, attempts, seed, clearance)
         except SlipdiffError as e:
             failures.append(str(e))
-    first, lower = failures[0], failures[1].split(": ", 1)[1]
-    same_kind = lower.split("(")[0] == first.split(": ", 1)[1].split("(")[0]
+    first, lower = failures[0], failures[1].partition(": ")[2] or failures[1]
+    same_kind = lower.split("(")[0] == (first.partition(": ")[2] or first).split("(")[0]
     thin = f"{THIN_PART_CLEARANCE * 1000:.0f} mm"
     raise SlipdiffError(f"{first}; " + (f"so too with the fingertips {thin} above it" if same_kind
                                       else f"with the fingertips {thin} above the table: {lower}"))
