@@ -49,7 +49,7 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def _count(least: int):
+def at_least(least: int):
     """An argparse type: an integer of at least `least`."""
     def parse(value: str) -> int:
         try:
@@ -99,7 +99,7 @@ def _parser() -> argparse.ArgumentParser:
 
     a = sub.add_parser("augment", help="make slippage-preserving shape variants of a mesh")
     a.add_argument("mesh", metavar="MESH_OR_NAME", help="a mesh file or a built-in name")
-    a.add_argument("--variants", type=_count(1), default=24, help="how many of the preset's 24 edit sets (default 24)")
+    a.add_argument("--variants", type=at_least(1), default=24, help="how many of the preset's 24 edit sets (default 24)")
     a.add_argument("--out", required=True, help="output folder")
     a.add_argument("--preset", metavar="CATEGORY", choices=["gear", "fastener", "bracket", "container"],
                    help="the category whose preset to use (default: the built-in's category)")
@@ -107,7 +107,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="one edit, e.g. radial:wall:1.2 or bulge:region=wall,amplitude=0.05; "
                         "all --edit options form one variant (instead of the preset)")
     a.add_argument("--seed", type=int, default=0, help="seed for choosing edit sets (default 0)")
-    a.add_argument("--iterations", type=_count(1), default=ITERATIONS, help=f"solver iterations at most (default {ITERATIONS})")
+    a.add_argument("--iterations", type=at_least(1), default=ITERATIONS, help=f"solver iterations at most (default {ITERATIONS})")
     a.add_argument("--max-edge", type=float, help="split edges longer than this (unit box) before deforming")
     a.add_argument("--remesh", type=_remesh, default="auto", metavar="EDGE|auto|off", help=REMESH_HELP)
     a.add_argument("--compile", action="store_true", help="torch.compile the solver (a one-off compile; faster from a few dozen variants)")
@@ -137,9 +137,9 @@ def _parser() -> argparse.ArgumentParser:
                    "(for a file drawn without a unit)")
     g.add_argument("--up", choices=UP_AXES, default="z", help=UP_HELP)
     g.add_argument("--remesh", type=_remesh, default="auto", metavar="EDGE|auto|off", help=REMESH_HELP)
-    g.add_argument("--variants", type=_count(1), default=24, help="shape variants per object from its preset (default 24)")
+    g.add_argument("--variants", type=at_least(1), default=24, help="shape variants per object from its preset (default 24)")
     g.add_argument("--out", default="out", help="output folder (default: out); a resumed run needs the same options")
-    g.add_argument("--workers", type=_count(1), default=max(1, (os.cpu_count() or 1)), help="simulation processes (default: the cores)")
+    g.add_argument("--workers", type=at_least(1), default=max(1, (os.cpu_count() or 1)), help="simulation processes (default: the cores)")
     g.add_argument("--backend", choices=["local", "ray"], default="local",
                    help="where the rollouts run: local processes (default) or Ray tasks (a local Ray cluster of "
                         "--workers CPUs, or the one at --address)")
@@ -150,7 +150,7 @@ def _parser() -> argparse.ArgumentParser:
                         "relative to the object)")
     g.add_argument("--friction", type=_positive, default=1.0, help="the fingers' friction in simulation and in the judge's "
                    "friction cones (default 1.0)")
-    g.add_argument("--image-size", type=_count(0), default=128, metavar="PIXELS",
+    g.add_argument("--image-size", type=at_least(0), default=128, metavar="PIXELS",
                    help="front and wrist camera images, this many pixels square (default 128; 0: no cameras)")
     g.add_argument("--images", choices=["video", "png"], default="video",
                    help="how the dataset stores the cameras: video (default; MP4, H.264) or png (one file per frame)")
@@ -161,7 +161,7 @@ def _parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("replay", help="replay a generated episode's actions open loop in MuJoCo and judge it again")
     r.add_argument("out", metavar="DIR", help="the --out folder of `slipdiff generate`")
-    r.add_argument("--episode", type=_count(0), default=0, help="the dataset's episode index (default 0)")
+    r.add_argument("--episode", type=at_least(0), default=0, help="the dataset's episode index (default 0)")
     r.set_defaults(run=_replay)
 
     m = sub.add_parser("meshes", help="the real meshes of other makers that tests and benchmarks use (from registry packages)")

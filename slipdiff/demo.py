@@ -24,7 +24,7 @@ from . import se3
 from .atomic import write_npz
 from .errors import SlipdiffError
 from .grasp import (REJECTIONS, TABLE_CLEARANCE, THIN_PART_CLEARANCE, Grasp, antipodal_grasps, half_turn,
-                    opening_for)
+                    lowest_hand_point, opening_for)
 from .ik import solve_path
 from .mesh import Mesh
 from .robot import GRIP_SQUEEZE, MAX_OPENING, load_panda
@@ -269,22 +269,33 @@ def _distinct(grasps: list[Grasp], count: int) -> list[Grasp]:
 def record_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), attempts: int = 6,
                 seed: int = 0) -> Demo:
     """Record one successful pick-and-place of `mesh` (at its real size) with the scripted expert: the
-    fingertips TABLE_CLEARANCE above the table, or THIN_PART_CLEARANCE where no grasp held so (a part
-    thinner than the pads reach); the demo's figures say which (`table_clearance_m`)."""
+    fingertips TABLE_CLEARANCE above the table, or THIN_PART_CLEARANCE where no grasp held so and the
+    table's margin limited the grasps tried (a part thinner than the pads reach); the demo's figures
+    say which (`table_clearance_m`)."""
     if not np.allclose(resting_turn(mesh), np.eye(3)):
         raise SlipdiffError(f"{mesh.name}: the mesh does not rest as it is oriented (it would tip over on the table); "
                             "turn it first with slipdiff.demo.turned_to_rest")
-    failures = []
-    for clearance in (TABLE_CLEARANCE, THIN_PART_CLEARANCE):
+    try:
+        return _record(mesh, fps, layout, attempts, seed, TABLE_CLEARANCE)
+    except _NoDemo as first:
+        if not first.table_limited:  # a lower margin would search the same grasps again
+            raise SlipdiffError(f"{mesh.name}: {first.reason}") from None
         try:
-            return _record(mesh, fps, layout, attempts, seed, clearance)
-        except SlipdiffError as e:
-            failures.append(str(e))
-    first, lower = failures[0], failures[1].partition(": ")[2] or failures[1]
-    same_kind = lower.split("(")[0] == (first.partition(": ")[2] or first).split("(")[0]
-    thin = f"{THIN_PART_CLEARANCE * 1000:.0f} mm"
-    raise SlipdiffError(f"{first}; " + (f"so too with the fingertips {thin} above it" if same_kind
-                                      else f"with the fingertips {thin} above the table: {lower}"))
+            return _record(mesh, fps, layout, attempts, seed, THIN_PART_CLEARANCE)
+        except _NoDemo as lower:
+            thin = f"{THIN_PART_CLEARANCE * 1000:.0f} mm"
+            also = (f"so too with the fingertips {thin} above it" if lower.stage == first.stage
+                    else f"with the fingertips {thin} above the table: {lower.reason}")
+            raise SlipdiffError(f"{mesh.name}: {first.reason}; {also}") from None
+
+
+class _NoDemo(Exception):
+    """Why `_record` found no demo: `reason` (a sentence without the mesh's name), `stage` ("search":
+    no grasp fits; "simulation": none held) and whether the table's margin limited the grasps tried."""
+
+    def __init__(self, reason: str, stage: str, table_limited: bool):
+        super().__init__(reason)
+        self.reason, self.stage, self.table_limited = reason, stage, table_limited
 
 
 def _record(mesh: Mesh, fps: float, layout: Layout, attempts: int, seed: int, clearance: float) -> Demo:
@@ -296,13 +307,14 @@ def _record(mesh: Mesh, fps: float, layout: Layout, attempts: int, seed: int, cl
     goal = rest_pose(points, layout.goal_xy, layout.goal_yaw)
     centre = (points.min(0) + points.max(0)) / 2
     rejected = Counter()
-    grasps = antipodal_grasps(surface, table_height=points[:, 2].min(), seed=seed, rejected=rejected,
+    table = points[:, 2].min()
+    grasps = antipodal_grasps(surface, table_height=table, seed=seed, rejected=rejected,
                               clearance=clearance)
     if not grasps:
         why = ", ".join(f"{REJECTIONS[k]}: {n}" for k, n in rejected.most_common())
-        raise SlipdiffError(f"{mesh.name}: no collision-free antipodal grasp fits the Franka hand "
-                            f"(opening <= {MAX_OPENING * 100:.0f} cm, fingertips {clearance * 1000:.0f} mm above the table); "
-                            f"of the contacts tried: {why or 'no surface faces sideways'}")
+        raise _NoDemo(f"no collision-free antipodal grasp fits the Franka hand (opening <= {MAX_OPENING * 100:.0f} cm, "
+                      f"fingertips {clearance * 1000:.0f} mm above the table); of the contacts tried: "
+                      f"{why or 'no surface faces sideways'}", "search", rejected["too_low"] > 0)
     obj = ObjectModel(convex_parts(points, faces))
     panda = load_panda()
     home_tcp = panda.fk(panda.home).numpy()
@@ -337,8 +349,9 @@ def _record(mesh: Mesh, fps: float, layout: Layout, attempts: int, seed: int, cl
         held.append((offset, demo))  # it held, but its pads touch far from the planned contacts
     if held:
         return min(held, key=lambda h: h[0])[1]
-    raise SlipdiffError(f"{mesh.name}: none of the {sum(causes.values())} best grasps held in simulation "
-                        f"({', '.join(f'{k}: {v}' for k, v in causes.items())})")
+    lifted = any(lowest_hand_point(g.pose, opening_for(g.width)) < table + clearance + 1e-4 for g in grasps)
+    raise _NoDemo(f"none of the {sum(causes.values())} best grasps held in simulation "
+                  f"({', '.join(f'{k}: {v}' for k, v in causes.items())})", "simulation", rejected["too_low"] > 0 or lifted)
 
 
 # Bump when recording changes, so cached demos are recorded again (9: levelled closing on drafted sides).

@@ -92,6 +92,8 @@ def test_object_too_wide_for_the_hand_is_refused_with_a_reason():
         record_demo(mesh)
     # why the contacts tried were no grasps, most common first: here, the cube is wider than the hand
     assert re.search(r"of the contacts tried: wider than the hand opens: \d+, ", str(refused.value))
+    # nothing was refused for the table's sake, so a lower margin is not tried: it would search the same grasps
+    assert "too low" not in str(refused.value) and "2 mm" not in str(refused.value)
 
 
 def test_scripted_demo_of_the_nut_lifts_and_places(nut_demo):

@@ -197,6 +197,22 @@ def test_train_bc_trains_on_a_lerobot_dataset_and_saves_a_checkpoint(tmp_path, n
     assert bad.returncode == 2 and "train_bc: error:" in bad.stderr
 
 
+@pytest.mark.parametrize("script, args", [
+    ("experiment.py", ["--out", "x", "--hard-draws", "-1"]),
+    ("experiment.py", ["--out", "x", "--seeds", "0"]),
+    ("train_bc.py", ["--augment", "mug", "--out", "x", "--steps", "0"]),
+])
+def test_the_training_scripts_refuse_counts_out_of_range_before_any_work(tmp_path, script, args):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "training" / script
+    proc = subprocess.run([sys.executable, str(path), *args], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert proc.returncode == 2 and f"argument {args[-2]}: must be at least" in proc.stderr
+    assert not (tmp_path / "x").exists()
+
+
 def test_the_dataset_cards_are_current():
     import subprocess
     import sys

@@ -37,6 +37,7 @@ import torch
 
 from slipdiff.atomic import write_json, write_text
 from slipdiff.augmenter import CANONICAL, Augmenter
+from slipdiff.cli import at_least
 from slipdiff.correspondence import points_in_world, surface_samples
 from slipdiff.demo import object_points, plan_pick_and_place, planned_object_path
 from slipdiff.devices import resolve_device
@@ -180,20 +181,20 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--quick", action="store_true", help="tiny step counts: that the pieces fit, not the result")
     p.add_argument("--objects", nargs="+", help="built-in objects (default: mug and spur_gear; --quick: hex_nut)")
-    p.add_argument("--seeds", type=int, help="training seeds per set (default 3; --quick 1)")
-    p.add_argument("--steps", type=int, help="gradient steps per policy (default 1500; --quick 20)")
-    p.add_argument("--held-out", type=int, help="held-out variants per object (default 10; --quick 1)")
+    p.add_argument("--seeds", type=at_least(1), help="training seeds per set (default 3; --quick 1)")
+    p.add_argument("--steps", type=at_least(1), help="gradient steps per policy (default 1500; --quick 20)")
+    p.add_argument("--held-out", type=at_least(1), help="held-out variants per object (default 10; --quick 1)")
     p.add_argument("--reach", type=float, default=REACH,
                    help=f"the space (c) trains on and the held-out shapes come from: the span of the preset's 24 "
                         f"points widened this many times about its centre (default {REACH:g}; 1: the span)")
-    p.add_argument("--hard-draws", type=int,
+    p.add_argument("--hard-draws", type=at_least(0),
                    help=f"held-out draws beyond --held-out in which to look for shapes the source demo fails on "
                         f"(default {HARD_DRAWS}; --quick 2)")
     p.add_argument("--eval-mesh", action="append", default=[], help="another held-out real mesh (repeatable)")
     p.add_argument("--eval-category", action="append", default=[], help="its category (one per --eval-mesh)")
     p.add_argument("--evaluate-only", action="store_true",
                    help="judge the policies already in DIR/policies again (after a change to the judge), no training")
-    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--workers", type=at_least(0), default=2)
     p.add_argument("--device", default="auto")
     args = p.parse_args(argv)
     if len(args.eval_mesh) != len(args.eval_category):

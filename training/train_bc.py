@@ -17,6 +17,7 @@ import sys
 
 import torch
 
+from slipdiff.cli import at_least
 from slipdiff.devices import resolve_device
 from slipdiff.errors import SlipdiffError
 from slipdiff.policy import EpisodeWindows, PointCloudPolicy, save_policy, train
@@ -42,13 +43,13 @@ def main(argv=None) -> int:
     source.add_argument("--augment", help="on the fly: a built-in name, a mesh file (with --category) or a source-demo folder")
     p.add_argument("--category", help="the category of an --augment mesh file")
     p.add_argument("--out", required=True, help="where the checkpoint, config.json and losses.json go")
-    p.add_argument("--steps", type=int, default=2000)
-    p.add_argument("--batch", type=int, default=64)
-    p.add_argument("--horizon", type=int, default=10, help="the action chunk's length (frames)")
+    p.add_argument("--steps", type=at_least(1), default=2000)
+    p.add_argument("--batch", type=at_least(1), default=64)
+    p.add_argument("--horizon", type=at_least(1), default=10, help="the action chunk's length (frames)")
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=2, help="DataLoader workers for --augment")
-    p.add_argument("--refresh", type=int, default=512, help="windows between two new augmented episodes per worker")
+    p.add_argument("--workers", type=at_least(0), default=2, help="DataLoader workers for --augment")
+    p.add_argument("--refresh", type=at_least(1), default=512, help="windows between two new augmented episodes per worker")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto")
     args = p.parse_args(argv)
     try:
