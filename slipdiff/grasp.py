@@ -43,7 +43,8 @@ MAX_TILT = np.radians(40)  # of the closing axis from horizontal (a plate's slop
 _CLOSING_TURNS = [trimesh.transformations.rotation_matrix(a, [0, 0, 1])[:3, :3] for a in (CLOSING_TURN, -CLOSING_TURN)]
 # why a contact or a pair of contacts tried by the grasp search is no grasp
 REJECTIONS = {
-    "no_opposite": "no surface opposite the contact, or material in front of its pad",
+    "in_front": "other material in front of the pad at the contact",
+    "no_opposite": "no surface opposite the contact",
     "too_wide": "wider than the hand opens",
     "outside_cone": f"a normal over {np.degrees(MAX_NORMAL_ANGLE):.0f} degrees from the closing axis",
     "too_low": "too low for the fingertips to clear the table",
@@ -247,9 +248,10 @@ def antipodal_grasps(mesh: trimesh.Trimesh, *, table_height: float = 0.0, sample
     starts = rng.permutation(np.flatnonzero(horizontal))[:candidates]
     grasps, rejected = [], Counter() if rejected is None else rejected
     for i in starts:
-        pairs = set().union(*(_opposite_contacts(points, closing, i) for closing in _closing_directions(normals[i])))
-        if not pairs:
-            rejected["no_opposite"] += 1
+        found = [_opposite_contacts(points, closing, i) for closing in _closing_directions(normals[i])]
+        pairs = set().union(*(f for f in found if not isinstance(f, str)))
+        if not pairs:  # material in front only if it was so along every closing direction
+            rejected["in_front" if all(f == "in_front" for f in found) else "no_opposite"] += 1
         for j in pairs:
             grasp = _grasp(mesh, points, faces, normals, i, j, com, table_height, max_width, approach, clearance)
             if isinstance(grasp, Grasp):
@@ -273,8 +275,9 @@ def _closing_directions(normal: np.ndarray) -> list[np.ndarray]:
     return straight + [d / np.linalg.norm(d) for d in level]
 
 
-def _opposite_contacts(points: np.ndarray, closing: np.ndarray, i: int) -> set[int]:
-    """Where the other finger meets the object when closing from p = points[i] along `closing`.
+def _opposite_contacts(points: np.ndarray, closing: np.ndarray, i: int) -> set[int] | str:
+    """Where the other finger meets the object when closing from p = points[i] along `closing`, or why
+    nowhere (a REJECTIONS key).
 
     Two answers: the first surface behind p (a wall held from both sides, one finger in a cavity) and
     the outermost point on the line (the whole object between the fingers); p itself must be the
@@ -285,10 +288,10 @@ def _opposite_contacts(points: np.ndarray, closing: np.ndarray, i: int) -> set[i
     t = rel @ closing  # depth behind p along the closing direction
     off_line = np.linalg.norm(rel - t[:, None] * closing, axis=1)
     if np.any((t < -1e-3) & (off_line < PAD_HALF_WIDTH)):
-        return set()  # material in front of p: the pad would touch that first
+        return "in_front"  # the pad would touch that first
     ahead = np.flatnonzero((t > 1e-3) & (off_line < 1.5e-3))
     if ahead.size == 0:
-        return set()
+        return "no_opposite"
     return {int(ahead[np.argmin(t[ahead])]), int(ahead[np.argmax(t[ahead])])}
 
 

@@ -84,6 +84,17 @@ def test_a_gear_thinner_than_the_pads_reach_is_held_with_the_fingertips_lower():
     assert demo.figures["lift_m"] >= LIFT_HEIGHT - 0.005 and demo.figures["placement_error_m"] < PLACEMENT_TOLERANCE
 
 
+def test_a_bevel_gear_is_refused_for_the_teeth_in_front_of_every_pad():
+    """SGI's side gear lies on a hub under bevelled teeth: at every contact tried another part of the
+    gear stands in front of the pad, which the refusal says as such (not "nothing opposite")."""
+    from slipdiff.realmeshes import real_sources
+
+    mesh, _ = _load(next(s for s in real_sources(None) if s.name == "gear_side_gear"))
+    with pytest.raises(SlipdiffError, match=r"gear_side_gear: no collision-free antipodal grasp") as refused:
+        record_demo(mesh)
+    assert str(refused.value).endswith("of the contacts tried: other material in front of the pad at the contact: 600")
+
+
 def test_object_too_wide_for_the_hand_is_refused_with_a_reason():
     cube = trimesh.creation.box([0.12, 0.12, 0.12])
     mesh = prepare(cube, name="big_cube")
