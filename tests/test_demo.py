@@ -13,6 +13,7 @@ from slipdiff.demo import DEMO_CONTACT_MARGIN, Demo, object_points, record_demo,
 from slipdiff.errors import SlipdiffError
 from slipdiff.objects import load_object
 from slipdiff.pipeline import Source, _load
+from slipdiff.realmeshes import real_sources
 from slipdiff.grasp import (MAX_NORMAL_ANGLE, TABLE_CLEARANCE, THIN_PART_CLEARANCE, antipodal_grasps, clear_of_table,
                            hand_collides, lowest_hand_point)
 from slipdiff.sim.criteria import CONTACT_TOLERANCE, LIFT_HEIGHT, PLACEMENT_TOLERANCE
@@ -60,13 +61,16 @@ def test_a_drafted_slab_is_pinched_level_across_its_sloping_sides():
     assert abs(best.width - 0.04) < 2e-3 and best.normal_angle <= MAX_NORMAL_ANGLE
 
 
+def _real_mesh(name: str):
+    """A real mesh of the fetched collection, prepared as the main job prepares it."""
+    return _load(next(s for s in real_sources(None) if s.name == name))[0]
+
+
 def test_the_u_plate_is_pinched_across_both_arms_and_lifted():
     """CGAL's slotted u-plate: its sides slope 5 degrees, and no grasp across the whole plate was
     tried (the far contact came out below the fingertips' reach); the grasps found were across one
     arm of the U, and the plate pivoted out of them. Now it is held level across both arms."""
-    from slipdiff.realmeshes import real_sources
-
-    mesh, _ = _load(next(s for s in real_sources(None) if s.name == "bracket_u_plate"))
+    mesh = _real_mesh("bracket_u_plate")
     demo = record_demo(mesh)  # raises unless the judge passed it
     assert demo.width > 0.05 and abs(demo.grasp[2, 1]) < np.sin(np.radians(1))
     assert demo.figures["lift_m"] >= LIFT_HEIGHT - 0.005 and demo.figures["placement_error_m"] < PLACEMENT_TOLERANCE
@@ -76,9 +80,7 @@ def test_a_gear_thinner_than_the_pads_reach_is_held_with_the_fingertips_lower():
     """SGI's fine gear is 5.5 mm thick: with the fingertips TABLE_CLEARANCE (4 mm) above the table the
     pads hold its top 1.5 mm and every grasp tried loses it while lifting; the search then tries the
     fingertips THIN_PART_CLEARANCE (2 mm) above it, where the first grasp holds."""
-    from slipdiff.realmeshes import real_sources
-
-    mesh, _ = _load(next(s for s in real_sources(None) if s.name == "gear_fine_gear"))
+    mesh = _real_mesh("gear_fine_gear")
     demo = record_demo(mesh)
     assert demo.figures["table_clearance_m"] == THIN_PART_CLEARANCE
     assert demo.figures["lift_m"] >= LIFT_HEIGHT - 0.005 and demo.figures["placement_error_m"] < PLACEMENT_TOLERANCE
@@ -87,9 +89,7 @@ def test_a_gear_thinner_than_the_pads_reach_is_held_with_the_fingertips_lower():
 def test_a_bevel_gear_is_refused_for_the_teeth_in_front_of_every_pad():
     """SGI's side gear lies on a hub under bevelled teeth: at every contact tried another part of the
     gear stands in front of the pad, which the refusal says as such (not "nothing opposite")."""
-    from slipdiff.realmeshes import real_sources
-
-    mesh, _ = _load(next(s for s in real_sources(None) if s.name == "gear_side_gear"))
+    mesh = _real_mesh("gear_side_gear")
     with pytest.raises(SlipdiffError, match=r"gear_side_gear: no collision-free antipodal grasp") as refused:
         record_demo(mesh)
     assert str(refused.value).endswith("of the contacts tried: other material in front of the pad at the contact: 600")
