@@ -43,20 +43,29 @@ def _assert_bore_scaled(nut, c, vertices, scale, rel=2e-3):
     assert figures["edit_error"] < 5e-4 and figures["inverted_faces"] == 0, figures
 
 
-def test_a_rigid_motion_of_the_handles_moves_the_whole_mesh_rigidly(nut):
-    """Identity targets leave the nut as it is; the handles turned 25 degrees about the vertical and
-    slid along the table (where its bottom face stays) take every vertex with them (the local step must
-    find the turn: identity frames would shear the nut)."""
+def test_a_rigid_motion_of_the_handles_moves_the_solution_rigidly(nut):
+    """Identity targets leave the nut as it is; the enlarged bore's handles turned 25 degrees about the
+    vertical and slid along the table give the enlarged nut turned and slid the same way, its bore still
+    a cylinder of the asked radius (the local step must find the turn: identity frames would shear the
+    nut; the primitives must follow the handles: without the projection the bore sags between its
+    pinned end rings, turned or not). Plain iterations: started from rest, with the handles slid 0.22
+    away, the accelerated iteration settles on another fixed point (8.8 mm from this one on the unit
+    nut, its slippage residual 3 times larger; turned too, 4 cm: measured 2026-12-18)."""
     mesh = nut[0]
     c = _bore(nut, 1.0)
     solver = SlippageSolver(mesh.vertices, mesh.faces, c.constraints)
     still = solver.solve(c.targets)
     assert bool(still.converged[0]) and torch.allclose(still.vertices[0], mesh.vertices, atol=1e-10)
+    c = _bore(nut, 1.15)
+    solver = SlippageSolver(mesh.vertices, mesh.faces, c.constraints)
     turn = torch.tensor(trimesh.transformations.rotation_matrix(0.436, [0, 0, 1])[:3, :3])
-    moved = solver.solve(c.targets @ turn.T + torch.tensor([0.1, -0.2, 0.0], dtype=torch.float64), tol=1e-6)
-    expected = mesh.vertices @ turn.T + torch.tensor([0.1, -0.2, 0.0], dtype=torch.float64)
-    assert bool(moved.converged[0])
-    assert float((moved.vertices[0] - expected).norm(dim=1).max()) < 1e-4
+    shift = torch.tensor([0.1, -0.2, 0.0], dtype=torch.float64)
+    solved = solver.solve(torch.stack([c.targets, c.targets @ turn.T + shift]), iterations=2000, tol=1e-8,
+                          accelerate=False)
+    assert bool(solved.converged.all())
+    edited, moved = solved.vertices
+    assert float((moved - (edited @ turn.T + shift)).norm(dim=1).max()) < 1e-5
+    _assert_bore_scaled(nut, c, (moved - shift) @ turn, 1.15)
 
 
 def test_bore_enlarged_flats_kept(nut):
