@@ -236,7 +236,7 @@ def _augment(args) -> int:
         print("slipdiff: error: this mesh has no category; pass --preset CATEGORY or --edit SPEC", file=sys.stderr)
         return 2
     aug = augment(mesh, edit_sets, category=category, variants=None if args.edit else args.variants, seed=args.seed,
-                  iterations=args.iterations, compile=args.compile, device=args.device, progress=True, handles=args.handles)
+                  iterations=args.iterations, compile=args.compile, device=args.device, progress=_watched(), handles=args.handles)
     if args.edit and aug.dropped:
         raise SlipdiffError(f"{aug.dropped[0]['reason']}; nothing written")
     for c in aug.dropped:
@@ -266,7 +266,7 @@ def _demo(args) -> int:
         return 2
     names = builtin_names() if args.all else [args.mesh]
     print(f"{'object':<12} {'grasp width':>11} {'lift':>7} {'placement':>9} {'tried':>5}")
-    for name in tqdm(names, desc="demos", disable=len(names) == 1, leave=False):
+    for name in tqdm(names, desc="demos", disable=len(names) == 1 or not _watched(), leave=False):
         mesh = load_object(name)
         if mesh.units is None:
             mesh, note = ready_for_the_table(mesh, args.units, args.size, args.up)
@@ -281,6 +281,12 @@ def _demo(args) -> int:
 
             print(f"wrote {save_demo(demo, args.out, mesh=mesh)} (LeRobot dataset, {demo.steps} frames at {demo.fps:g} Hz)")
     return 0
+
+
+def _watched() -> bool:
+    """Progress bars only where someone watches stderr (a terminal), as tqdm's `disable=None` has it:
+    a piped or logged run, bad input included, writes its own lines only."""
+    return sys.stderr.isatty()
 
 
 def _generate(args) -> int:
@@ -298,7 +304,8 @@ def _generate(args) -> int:
     sources += [Source(Path(p).stem, p, args.category, args.units, args.size, args.remesh, args.up) for p in args.mesh or []]
     summary = generate(sources, args.out, variants=args.variants, seed=args.seed, workers=args.workers,
                        keep_failures=args.keep_failures, image_size=args.image_size, images=args.images, stage2=args.stage2,
-                       friction=args.friction, backend=args.backend, address=args.address, device=args.device)
+                       friction=args.friction, backend=args.backend, address=args.address, device=args.device,
+                       progress=_watched())
     failed = []
     for name, o in summary["objects"].items():
         if "error" in o:

@@ -63,6 +63,19 @@ def test_console_script_reports_missing_path_without_traceback(tmp_path):
     assert "no such file" in proc.stderr and "Traceback" not in proc.stderr
 
 
+def test_a_piped_run_that_fails_on_bad_input_writes_one_line_and_no_progress_bars(tmp_path):
+    """As a script or CI job sees it (stderr a pipe): a mesh of random bytes ends `generate` with exit 2
+    and its one line, no progress bar before it (they are drawn on a terminal only), and no dataset."""
+    bad = tmp_path / "scan.stl"
+    bad.write_bytes(bytes(range(256)) * 20)
+    exe = Path(sys.executable).with_name("slipdiff")
+    proc = subprocess.run([str(exe), "generate", "--mesh", str(bad), "--category", "container", "--out", str(tmp_path / "run")],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and proc.stderr.startswith("slipdiff: scan:") and "\r" not in proc.stderr, proc.stderr
+    assert not (tmp_path / "run" / "dataset").exists()
+
+
 def test_demo_of_a_file_takes_units_or_a_size_not_both(capsys, shared_meshes):
     anchor = str(shared_meshes / "bracket_anchor.off")
     code, _, err = _run(capsys, "demo", anchor, "--units", "mm", "--size", "0.1")
