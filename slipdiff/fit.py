@@ -13,6 +13,7 @@ norm is below `tol` (1e-5, as in the paper).
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Callable
 
@@ -56,6 +57,15 @@ class NewtonResult:
     converged: bool
 
 
+def _hessian(energy: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+    """torch.func.hessian of `energy` at x. Its first call in a process loads torch's forward-mode
+    decompositions, which warn that torch.jit.script is deprecated: torch's own use, nothing a user can
+    act on, so it is not let through to their stderr."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="`torch.jit.script` is deprecated", category=FutureWarning)
+        return torch.func.hessian(energy)(x)
+
+
 def newton(
     energy: Callable[[torch.Tensor], torch.Tensor],
     x0: torch.Tensor,
@@ -80,7 +90,7 @@ def newton(
             return NewtonResult(x, it, gnorm, True)
         if it == max_iter:
             break
-        H = torch.func.hessian(energy)(x)
+        H = _hessian(energy, x)
         e0 = float(energy(x))
         eye = torch.eye(len(x), dtype=x.dtype)
         while True:

@@ -63,17 +63,22 @@ def test_console_script_reports_missing_path_without_traceback(tmp_path):
     assert "no such file" in proc.stderr and "Traceback" not in proc.stderr
 
 
-def test_a_piped_run_that_fails_on_bad_input_writes_one_line_and_no_progress_bars(tmp_path):
-    """As a script or CI job sees it (stderr a pipe): a mesh of random bytes ends `generate` with exit 2
-    and its one line, no progress bar before it (they are drawn on a terminal only), and no dataset."""
-    bad = tmp_path / "scan.stl"
-    bad.write_bytes(bytes(range(256)) * 20)
+@pytest.mark.parametrize("case", ["random bytes", "a cup as a gear"])
+def test_a_piped_run_that_fails_on_bad_input_writes_one_line_and_nothing_else(tmp_path, shared_meshes, case):
+    """As a script or CI job sees it (stderr a pipe): exit 2 and the one line, no progress bar before it
+    (they are drawn on a terminal only), no warning of torch's (its forward-mode autodiff, used by the
+    cylinder fits, warns on first use), and no dataset or variant (a failed `generate` writes its report)."""
+    if case == "random bytes":
+        bad = tmp_path / "scan.stl"
+        bad.write_bytes(bytes(range(256)) * 20)
+        args, said = ["generate", "--mesh", str(bad), "--category", "container"], "slipdiff: scan: "
+    else:
+        args, said = ["augment", str(shared_meshes / "container_cup.stl"), "--preset", "gear"], "slipdiff: error: this mesh is not a gear"
     exe = Path(sys.executable).with_name("slipdiff")
-    proc = subprocess.run([str(exe), "generate", "--mesh", str(bad), "--category", "container", "--out", str(tmp_path / "run")],
-                          capture_output=True, text=True)
+    proc = subprocess.run([str(exe), *args, "--out", str(tmp_path / "run")], capture_output=True, text=True)
     assert proc.returncode == 2
-    assert proc.stderr.count("\n") == 1 and proc.stderr.startswith("slipdiff: scan:") and "\r" not in proc.stderr, proc.stderr
-    assert not (tmp_path / "run" / "dataset").exists()
+    assert proc.stderr.count("\n") == 1 and proc.stderr.startswith(said) and "\r" not in proc.stderr, proc.stderr
+    assert not (tmp_path / "run" / "dataset").exists() and not list(tmp_path.glob("run/*.ply"))
 
 
 def test_demo_of_a_file_takes_units_or_a_size_not_both(capsys, shared_meshes):
