@@ -14,10 +14,13 @@ job prepares the next object that way: deformation, transfer and IK while the ro
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import pickle
 import socket
+import sys
+import tempfile
 from concurrent.futures import Future, ProcessPoolExecutor
 
 from .errors import SlipdiffError
@@ -25,6 +28,9 @@ from .errors import SlipdiffError
 BACKENDS = ("local", "ray")
 RAY_TASK_RETRIES = 3
 CONNECT_TIMEOUT = 10.0  # s to reach a Ray cluster's address before giving up
+_GCS_REFUSAL = "Failed to get cluster ID from GCS server: "  # what Ray's C++ client logs of a failed join, and why
+_TOKEN_HINT = ("; a cluster started by `ray start` has token authentication on: set RAY_AUTH_MODE=token "
+               "(the token is in the head's ~/.ray/auth_token)")
 
 
 class LocalBackend:
@@ -69,13 +75,20 @@ class RayBackend:
         if address not in (None, "auto"):
             _reachable(address)
         options = dict(include_dashboard=False, log_to_driver=False, logging_level="ERROR")
-        try:
-            if address is None:
-                ray.init(num_cpus=workers, **options)
-            else:
-                ray.init(address=address, **options)
-        except (ConnectionError, RuntimeError, ValueError) as exc:
-            raise SlipdiffError(f"cannot join the Ray cluster at {address}: {str(exc).splitlines()[0]}") from None
+        if address is None:
+            ray.init(num_cpus=workers, **options)
+        else:
+            # Ray retries its cluster's GCS about once a second, 20 times, and its C++ client logs a
+            # warning each time: the retries bounded by CONNECT_TIMEOUT (for this join only: a local
+            # cluster's start reads the same variable), the log kept for a join that works
+            with _environment(RAY_gcs_server_port_wait_time_s=str(int(CONNECT_TIMEOUT))), _stderr_held() as held:
+                try:
+                    ray.init(address=address, **options)
+                except (ConnectionError, RuntimeError, ValueError) as exc:
+                    held.drop()
+                    why = held.last_line_after(_GCS_REFUSAL) or f"no Ray cluster answered within {CONNECT_TIMEOUT:g} s"
+                    raise SlipdiffError(f"cannot join the Ray cluster at {address}: {str(exc).splitlines()[0]} ({why})"
+                                        + (_TOKEN_HINT if "Authentication token" in why else "")) from None
         self._ray = ray
         self.workers = int(ray.cluster_resources().get("CPU", workers))
         self._remote = {}
@@ -107,16 +120,81 @@ def run_now(fn, *args) -> Future:
     return done
 
 
+@contextlib.contextmanager
+def _environment(**values: str):
+    """Environment variables set inside the block (where not set already) and as they were after it."""
+    added = {k: v for k, v in values.items() if k not in os.environ}
+    os.environ.update(added)
+    try:
+        yield
+    finally:
+        for k in added:
+            os.environ.pop(k, None)
+
+
+class _stderr_held(contextlib.AbstractContextManager):
+    """What the process (its C++ libraries included) writes to file descriptor 2 inside the block is
+    held back and written out at the end, unless `drop()` was called (a failure that says it in one line)."""
+
+    def __enter__(self):
+        sys.stderr.flush()
+        self._saved, self._file, self._keep = os.dup(2), tempfile.TemporaryFile(), True
+        os.dup2(self._file.fileno(), 2)
+        return self
+
+    def drop(self) -> None:
+        self._keep = False
+
+    def last_line_after(self, marker: str) -> str | None:
+        """What follows `marker` on the last line held back that has it."""
+        self._file.seek(0)
+        lines = [line for line in self._file.read().decode(errors="replace").splitlines() if marker in line]
+        return lines[-1].split(marker, 1)[1].strip() if lines else None
+
+    def __exit__(self, *exc):
+        sys.stderr.flush()
+        os.dup2(self._saved, 2)
+        os.close(self._saved)
+        if self._keep:
+            self._file.seek(0)
+            sys.stderr.write(self._file.read().decode(errors="replace"))
+        self._file.close()
+        return False
+
+
+# what an HTTP/2 client sends first (the preface and an empty SETTINGS frame): a Ray cluster's GCS is a
+# gRPC server, which answers with a SETTINGS frame of its own (type 4 in the frame header's fourth byte)
+_HTTP2_HELLO = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
+
+
 def _reachable(address: str) -> None:
-    """A one-line error, within CONNECT_TIMEOUT, when nothing listens at HOST:PORT."""
+    """A one-line error, within CONNECT_TIMEOUT, when nothing listens at HOST:PORT or what listens there
+    is no gRPC server (Ray's own connect would retry it for minutes). A cluster with TLS
+    (RAY_USE_TLS) answers in TLS, so there only the connection is checked."""
     host, _, port = address.rpartition(":")
     if not host or not port.isdigit():
         raise SlipdiffError(f"--address must be HOST:PORT or auto, got {address!r}")
     try:
-        socket.create_connection((host, int(port)), timeout=CONNECT_TIMEOUT).close()
+        connection = socket.create_connection((host, int(port)), timeout=CONNECT_TIMEOUT)
     except OSError as exc:
         raise SlipdiffError(f"cannot reach the Ray cluster at {address} within {CONNECT_TIMEOUT:g} s ({exc}); "
                             "start it with `ray start --head` or check the address") from None
+    with connection:
+        if os.environ.get("RAY_USE_TLS", "0").lower() not in ("0", "false", ""):
+            return
+        answer = b""
+        try:
+            connection.sendall(_HTTP2_HELLO)
+            while len(answer) < 9 and (part := connection.recv(9 - len(answer))):
+                answer += part
+        except TimeoutError:
+            raise SlipdiffError(f"cannot join the Ray cluster at {address}: something accepts connections there but does "
+                                f"not answer within {CONNECT_TIMEOUT:g} s, so it is no Ray cluster; check the address") from None
+        except OSError:
+            pass  # it hung up: no gRPC server either
+    if len(answer) < 9 or answer[3] != 4:
+        raise SlipdiffError(f"cannot join the Ray cluster at {address}: what listens there is no gRPC server "
+                            "(a Ray cluster's address is its head's GCS port, 6379 by default); check the address")
 
 
 def open_backend(name: str, workers: int, address: str | None = None):

@@ -1,9 +1,12 @@
 """The main job on a Ray cluster: the same episodes as the local backend, and clear errors."""
 
+import http.server
 import json
+import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -49,6 +52,36 @@ def test_an_address_where_no_cluster_listens_is_a_one_line_error_in_seconds():
         open_backend("ray", 1, "nowhere")
     with pytest.raises(SlipdiffError, match="--address is for --backend ray"):
         open_backend("local", 1, "auto")
+
+
+class _QuietHandler(http.server.BaseHTTPRequestHandler):
+    def log_message(self, *args):  # the server's own log would land on the test's stderr
+        pass
+
+
+def test_an_address_that_accepts_but_is_no_ray_cluster_is_a_one_line_error_in_seconds(capfd):
+    """Something there accepts connections but is no Ray cluster: silent to a gRPC client's hello, or an
+    HTTP/1 server. Either is a one-line error within CONNECT_TIMEOUT (Ray's own connect retries each
+    for minutes, 41 s an attempt, logging a warning every time)."""
+    with socket.socket() as silent:  # accepts connections (the kernel's backlog) and never speaks
+        silent.bind(("127.0.0.1", 0))
+        silent.listen(8)
+        port = silent.getsockname()[1]
+        t = time.perf_counter()
+        with pytest.raises(SlipdiffError, match=f"at 127.0.0.1:{port}: something accepts connections there but does not answer"):
+            open_backend("ray", 1, f"127.0.0.1:{port}")
+        assert time.perf_counter() - t < 15
+    server = http.server.HTTPServer(("127.0.0.1", 0), _QuietHandler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    port = server.server_address[1]
+    t = time.perf_counter()
+    try:
+        with pytest.raises(SlipdiffError, match=f"at 127.0.0.1:{port}: what listens there is no gRPC server"):
+            open_backend("ray", 1, f"127.0.0.1:{port}")
+    finally:
+        server.shutdown()
+    assert time.perf_counter() - t < 15
+    assert capfd.readouterr().err == ""
 
 
 def test_an_unknown_backend_is_refused_in_one_line(tmp_path):
