@@ -20,6 +20,7 @@ import json
 import logging
 import os
 import shutil
+import threading
 import warnings
 from pathlib import Path
 
@@ -88,7 +89,29 @@ def import_lerobot():
     embed = getattr(lerobot_dataset, "embed_images", None)
     if embed is not None and not getattr(embed, "skips_tables_without_images", False):
         lerobot_dataset.embed_images = _embed_where_needed(embed)
+    _fork_safe_video_decoders()
     return lerobot_dataset.LeRobotDataset
+
+
+def _fork_safe_video_decoders() -> None:
+    """lerobot 0.4.4 keeps one video decoder per file in a process-wide cache, with the file handle it
+    reads. A DataLoader worker forked after the main process read a frame inherits both, and the two
+    processes then move one file offset: "Could not push packet to decoder: Invalid data found" (lerobot
+    issue #2488; PR #4526 proposes the same fix). Here a forked child forgets the decoders it inherited
+    and opens its own. Plain lerobot, without slipdiff imported, still has the fault (the README says
+    how to avoid it there)."""
+    from lerobot.datasets import video_utils
+
+    cache = getattr(video_utils, "_default_decoder_cache", None)
+    if cache is None or getattr(cache, "forgotten_at_fork", False):
+        return
+
+    def forget():
+        cache._lock = threading.Lock()  # a lock some thread held at the fork would stay held in the child
+        cache._cache = {}
+
+    os.register_at_fork(after_in_child=forget)
+    cache.forgotten_at_fork = True
 
 
 def _embed_where_needed(embed):

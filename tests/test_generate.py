@@ -132,6 +132,25 @@ print(torchvision.__version__, len(batches), tuple(batches[0]["observation.image
     assert proc.stdout.split()[1:] == ["3", "(8,", "3,", "64,", "64)"]
 
 
+def test_a_frame_read_before_the_workers_start_does_not_break_their_decoding(small_run):
+    """A user looks at a sample, then trains with DataLoader workers: lerobot's decoder cache, with its
+    open file, is inherited by the forked workers (lerobot issue #2488), which then decode garbage
+    ("Could not push packet to decoder"). With slipdiff's LeRobot import each worker opens its own."""
+    run, _, _ = small_run
+    script = f"""
+import torch
+from slipdiff.lerobot_io import import_lerobot
+ds = import_lerobot()("slipdiff/augmented", root={str(run / "dataset")!r})
+first = ds[0]["observation.images.front"]
+loader = torch.utils.data.DataLoader(ds, batch_size=16, shuffle=True, num_workers=2, generator=torch.Generator().manual_seed(0))
+batches = [b for _, b in zip(range(8), loader)]
+print(len(batches), tuple(first.shape))
+"""
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split() == ["8", "(3,", "64,", "64)"]
+
+
 def test_lerobots_own_trainer_runs_on_a_generated_dataset(small_run, tmp_path):
     run, _, _ = small_run
     exe = str(Path(sys.executable).with_name("lerobot-train"))
