@@ -76,7 +76,10 @@ class RayBackend:
             _reachable(address)
         options = dict(include_dashboard=False, log_to_driver=False, logging_level="ERROR")
         if address is None:
-            ray.init(num_cpus=workers, **options)
+            try:
+                ray.init(num_cpus=workers, **options)
+            except (ConnectionError, RuntimeError, ValueError) as exc:
+                raise SlipdiffError(f"cannot start a local Ray cluster: {str(exc).splitlines()[0]}") from None
         else:
             # Ray retries its cluster's GCS about once a second, 20 times, and its C++ client logs a
             # warning each time: the retries bounded by CONNECT_TIMEOUT (for this join only: a local

@@ -8,6 +8,8 @@ import torch
 
 from slipdiff.cli import main
 
+EXE = str(Path(sys.executable).with_name("slipdiff"))
+
 
 def _run(capsys, *args):
     code = main(list(args))
@@ -57,8 +59,7 @@ def test_bad_input_is_one_line_and_nonzero(capsys, tmp_path, content):
 
 
 def test_console_script_reports_missing_path_without_traceback(tmp_path):
-    exe = Path(sys.executable).with_name("slipdiff")
-    proc = subprocess.run([str(exe), "inspect", str(tmp_path / "missing.obj")], capture_output=True, text=True)
+    proc = subprocess.run([EXE, "inspect", str(tmp_path / "missing.obj")], capture_output=True, text=True)
     assert proc.returncode == 2
     assert "no such file" in proc.stderr and "Traceback" not in proc.stderr
 
@@ -74,8 +75,7 @@ def test_a_piped_run_that_fails_on_bad_input_writes_one_line_and_nothing_else(tm
         args, said = ["generate", "--mesh", str(bad), "--category", "container"], "slipdiff: scan: "
     else:
         args, said = ["augment", str(shared_meshes / "container_cup.stl"), "--preset", "gear"], "slipdiff: error: this mesh is not a gear"
-    exe = Path(sys.executable).with_name("slipdiff")
-    proc = subprocess.run([str(exe), *args, "--out", str(tmp_path / "run")], capture_output=True, text=True)
+    proc = subprocess.run([EXE, *args, "--out", str(tmp_path / "run")], capture_output=True, text=True)
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and proc.stderr.startswith(said) and "\r" not in proc.stderr, proc.stderr
     assert not (tmp_path / "run" / "dataset").exists() and not list(tmp_path.glob("run/*.ply"))
