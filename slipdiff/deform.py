@@ -233,6 +233,11 @@ class SlippageSolver:
               accelerate: bool = True, rotation_steps: int = ROTATION_STEPS) -> DeformResult:
         """Deform to handle targets (B, H, 3) (unit frame); returns positions and local frames.
 
+        The iteration starts from rest: give the targets in the object's own frame (bring a posed
+        target back to it first). Accelerated, which of several fixed points it reaches depends on
+        that start: the unit nut's handles slid 0.22 along the table end 8.8 mm from the slid answer
+        (docs/benchmarks.md; plain iterations reach it).
+
         A variant has converged when an iteration moves no vertex by more than `tol` times the
         largest displacement of any vertex from rest (or by less than 1e-13). accelerate: Anderson
         acceleration of the local/global iteration (Peng et al. 2018): the next iterate mixes the
