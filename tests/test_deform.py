@@ -168,6 +168,34 @@ def test_gradient_of_an_edit_parameter_matches_finite_differences(nut):
     assert abs(float(grad)) > 1e-3
 
 
+def test_an_edit_parameter_is_recovered_from_the_shape_it_makes(nut):
+    """Shape search through the solver: from the nut's shape with its bore at x1.12, L-BFGS on the
+    bore scale (starting at 1), matching only the vertices the solver places (not the handles),
+    finds 1.12 within 1e-6 in a few solves (measured: 5 solves, 1.12 - 4e-10), and the shape it
+    finds is the enlarged nut."""
+    mesh = nut[0]
+    solver = SlippageSolver(mesh.vertices, mesh.faces, _bore(nut, 1.0).constraints)
+
+    def placed(scale):
+        return solver.solve(_bore(nut, scale).targets, iterations=600, tol=1e-8).vertices[0, solver.free]
+
+    target = placed(1.12)
+    scale = torch.tensor(1.0, dtype=torch.float64, requires_grad=True)
+    search = torch.optim.LBFGS([scale], max_iter=12, line_search_fn="strong_wolfe", tolerance_grad=1e-14,
+                               tolerance_change=1e-14)
+
+    def closure():
+        search.zero_grad()
+        loss = (placed(scale) - target).pow(2).sum(dim=1).mean()
+        loss.backward()
+        return loss
+
+    search.step(closure)
+    assert float(scale.detach()) == pytest.approx(1.12, abs=1e-6)
+    found = _bore(nut, float(scale.detach()))
+    _assert_bore_scaled(nut, found, solver.solve(found.targets, iterations=600, tol=1e-8).vertices[0], 1.12)
+
+
 GRADIENT_TOL = 1e-4  # a tolerance that means converged, for gradients of the converged shape
 MUG_EDITS = {"radius": (1.1, lambda s: (Radial("wall", s), Radial("inner_wall", s, shift_of="wall"))),
              "height": (1.15, lambda s: (Height("wall+inner_wall", s),)),
