@@ -157,9 +157,14 @@ def preset(category: str, names: set[str]) -> list[EditSet]:
     return category_preset(category, names).edit_sets()
 
 
-def _n(x: float) -> str:
+def _n(x) -> str:
     """A value as edit-set names show it (0.85, not 0.8500000001)."""
-    return f"{round(x, 4):g}"
+    return f"{_plain(x):g}"
+
+
+def _plain(x) -> float:
+    """A value (a float, or a tensor that a shape search differentiates) rounded for a name."""
+    return round(float(x.detach()) if isinstance(x, torch.Tensor) else float(x), 4)
 
 
 # --- containers -----------------------------------------------------------------------------------
@@ -183,8 +188,8 @@ _CUP = {
         f"radius x{_n(radius)} height x{_n(height)}",
         (Radial("wall", radius), Radial("inner_wall", radius, shift_of="wall"), Height("wall+inner_wall", height))),
     "bulge": lambda names, amplitude: EditSet(
-        f"bulge {round(amplitude, 4):+g}", (Bulge("wall", amplitude), Bulge("inner_wall", amplitude, reference="wall"))),
-    "depth": lambda names, depth: EditSet(f"depth {round(-depth, 4):+g} of height", _depth_edits(names, depth)),
+        f"bulge {_plain(amplitude):+g}", (Bulge("wall", amplitude), Bulge("inner_wall", amplitude, reference="wall"))),
+    "depth": lambda names, depth: EditSet(f"depth {-_plain(depth):+g} of height", _depth_edits(names, depth)),
 }
 _CUP_POINTS = ([{"family": f, "radius": s} for s in (0.85, 0.92, 1.08, 1.15) for f in ("radius, wall kept", "radius, wall scaled")]
                + [{"family": "height", "height": h} for h in (0.8, 0.9, 1.1, 1.2)]
@@ -208,7 +213,7 @@ _CAN = {
     "height": lambda names, height: EditSet(f"height x{_n(height)}", (Height("wall" + _top(names), height),)),
     "radius and height": lambda names, radius, height: EditSet(
         f"radius x{_n(radius)} height x{_n(height)}", (Radial("wall" + _ends(names), radius), Height("wall" + _top(names), height))),
-    "bulge": lambda names, amplitude: EditSet(f"bulge {round(amplitude, 4):+g}", (Bulge("wall", amplitude),)),
+    "bulge": lambda names, amplitude: EditSet(f"bulge {_plain(amplitude):+g}", (Bulge("wall", amplitude),)),
 }
 _CAN_POINTS = ([{"family": "radius", "radius": s} for s in (0.85, 0.9, 0.95, 1.05, 1.1, 1.15)]
                + [{"family": "height", "height": h} for h in (0.8, 0.9, 0.95, 1.05, 1.1, 1.2)]
@@ -284,7 +289,7 @@ _SCREW = {
                                                                                        Preserve("head"))),
     "thread, shank kept": lambda names, scale: EditSet(f"thread x{_n(scale)}, shank kept (countersunk)",
                                                        (Radial("thread", scale), Preserve("shank"), Preserve("head"))),
-    "length": lambda names, length: EditSet(f"length {round(length, 4):+g} of height, pitch kept",
+    "length": lambda names, length: EditSet(f"length {_plain(length):+g} of height, pitch kept",
                                             (Offset("head", length), Preserve("thread"))),
 }
 _SCREW_POINTS = ([{"family": "head", "scale": s} for s in (0.85, 0.9, 0.95, 1.05, 1.1, 1.2)]
@@ -320,7 +325,7 @@ _RING_POINTS = ([{"family": "outside, bore kept", "scale": s} for s in (0.85, 0.
 _BOLT = {
     "head": lambda names, scale: EditSet(f"head x{_n(scale)}", (Radial("head", scale, keep_radius="shank"), Preserve("shank"))),
     "shank, head kept": lambda names, scale: EditSet(f"shank x{_n(scale)}, head kept", (Radial("shank", scale), Preserve("head"))),
-    "length": lambda names, length: EditSet(f"length {round(length, 4):+g} of height", (Offset("head", length),)),
+    "length": lambda names, length: EditSet(f"length {_plain(length):+g} of height", (Offset("head", length),)),
     "head and shank": lambda names, head, shank: EditSet(f"head x{_n(head)} shank x{_n(shank)}",
                                                          (Radial("head", head, keep_radius="shank"), Radial("shank", shank))),
 }
