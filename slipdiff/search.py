@@ -3,7 +3,7 @@ target, found by L-BFGS through the solver (its gradients are those of the conve
 
     aug = Augmenter("hex_nut")
     fit = fit_shape(aug, target)        # target: (M, 3) surface points in the object's frame, metres
-    fit.params                          # {"family": ..., **values}: aug.variants([fit.params]) remakes it
+    fit.params                          # {"family": ..., **values}: aug.variants([fit.params]) makes it for training
 
 Each family of the object's preset is fitted from the middle of its ranges, its values kept inside
 them (a sigmoid of free numbers), to the mean squared distance of the target points to the variant's
@@ -24,6 +24,7 @@ from .deform import SlippageSolver
 from .demo import metres_per_unit
 from .edits import compile_edits
 from .errors import SlipdiffError
+from .quality import inverted_faces
 
 ITERATIONS, TOL = 600, 1e-6  # converged well past the default (1e-5): the line search needs consistent values and slopes
 
@@ -33,6 +34,7 @@ class ShapeFit:
     params: dict  # {"family": name, **values}
     distance: float  # root-mean-square distance between the fitted shape and the target (`_distance`), metres
     vertices: torch.Tensor  # (N, 3) the fitted variant (unit frame, the canonical's vertex order)
+    inverted_faces: int  # of the fitted variant: 0 for a sound shape
     history: list[float] = field(default_factory=list)  # the distance at each evaluation
     by_family: dict = field(default_factory=dict)  # {family: distance}: how well each family fitted
 
@@ -93,7 +95,7 @@ def _fit_family(aug: Augmenter, name: str, target: torch.Tensor, steps: int, sol
         vertices = shape(values)
         distance = float(_distance(aug, vertices, target)) ** 0.5
     params = {"family": name, **{k: round(float(v), 6) for k, v in zip(ranges, values)}}
-    return ShapeFit(params, distance, vertices, history)
+    return ShapeFit(params, distance, vertices, inverted_faces(aug.mesh, vertices), history)
 
 
 def _distance(aug: Augmenter, vertices: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -36,7 +36,7 @@ def test_a_shape_made_by_the_space_is_fitted_by_the_family_and_values_that_made_
     assert fit.params["height"] == pytest.approx(1.17, abs=1e-4)
     assert fit.distance < 1e-6 and fit.history[0] > 1e-4  # it moved from the range's middle (1.0)
     assert min(d for f, d in fit.by_family.items() if f != "height") > 5e-4
-    assert fit.vertices.shape == nut.mesh.vertices.shape
+    assert fit.vertices.shape == nut.mesh.vertices.shape and fit.inverted_faces == 0
 
 
 def test_bad_input_to_the_shape_search_is_a_clear_error(nut):
