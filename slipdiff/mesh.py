@@ -303,7 +303,8 @@ def _close(tm: trimesh.Trimesh, repairs: list[str], max_hole: float) -> trimesh.
         repairs.append(f"joined {len(filled)} parts by boolean union")
     else:
         merged = filled[0]
-    trimesh.repair.fix_normals(merged)
+    with np.errstate(invalid="ignore", divide="ignore"):  # trimesh divides by the volume for the centre of mass
+        trimesh.repair.fix_normals(merged)
     if not merged.is_watertight:
         raise MeshError("repair did not give a closed mesh; remesh the model (e.g. in MeshLab) and try again")
     if merged.volume <= 1e-12 * diag**3:

@@ -127,6 +127,7 @@ def _open_cup():
     ],
     ids=["empty", "garbage", "nan", "single-triangle", "open-cup"],
 )
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # the one line is all a user sees, no numpy warning before it
 def test_bad_files_raise_a_clear_error(tmp_path, make, message):
     path = tmp_path / "bad.obj"
     make(path)
