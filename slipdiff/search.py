@@ -39,11 +39,12 @@ class ShapeFit:
     by_family: dict = field(default_factory=dict)  # {family: distance}: how well each family fitted
 
 
-def fit_shape(aug: Augmenter, target, *, families: list[str] | None = None, steps: int = 20,
+def fit_shape(aug: Augmenter, target, *, families: list[str] | None = None, steps: int = 40,
               progress: bool = False) -> ShapeFit:
     """The parameters of `aug`'s space whose shape is nearest the target points (M, 3), object frame,
-    metres. families: the ones to try (default all); steps: L-BFGS evaluations at most per family
-    (each a solve and its adjoint); progress: a progress bar over the families."""
+    metres. families: the ones to try (default all); steps: evaluations at most per family (each a
+    solve and its adjoint; the nut's bore scale took 27, 20 stopped it 1e-3 short); progress: a
+    progress bar over the families."""
     target = torch.as_tensor(target, dtype=torch.float64)
     if target.ndim != 2 or target.shape[1] != 3 or len(target) == 0:
         raise SlipdiffError(f"the target must be surface points (M, 3), not of shape {tuple(target.shape)}")
@@ -79,7 +80,7 @@ def _fit_family(aug: Augmenter, name: str, target: torch.Tensor, steps: int, sol
         return _distance(aug, vertices, target)
 
     if len(ranges):
-        search = torch.optim.LBFGS([free], max_iter=steps, line_search_fn="strong_wolfe",
+        search = torch.optim.LBFGS([free], max_iter=steps, max_eval=steps, line_search_fn="strong_wolfe",
                                    tolerance_grad=1e-12, tolerance_change=1e-14)
 
         def closure():
