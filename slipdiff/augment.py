@@ -150,7 +150,7 @@ def solve_edit_sets(mesh: Mesh, regions: list[Region], groups: dict, frame, edit
 
 def _copy_reason(mesh: Mesh, compiled: Compiled, vertices: torch.Tensor) -> str | None:
     """Why a solved shape is the canonical one over again (no vertex moved COPY_TOLERANCE), or None."""
-    largest = float((vertices - mesh.vertices).norm(dim=1).max())
+    largest = float((vertices.detach() - mesh.vertices).norm(dim=1).max())
     if largest >= COPY_TOLERANCE:
         return None
     idle = [f"{edit} ({count} vertices) moves them at most {move:.2%} of the object's size"

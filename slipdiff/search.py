@@ -19,10 +19,9 @@ import torch
 import trimesh
 from tqdm import tqdm
 
+from .augment import solve_edit_sets
 from .augmenter import Augmenter
-from .deform import SlippageSolver
 from .demo import metres_per_unit
-from .edits import compile_edits
 from .errors import SlipdiffError
 from .quality import inverted_faces
 
@@ -68,12 +67,9 @@ def _fit_family(aug: Augmenter, name: str, target: torch.Tensor, steps: int, sol
     history: list[float] = []
 
     def shape(values: torch.Tensor) -> torch.Tensor:
-        point = {"family": name, **dict(zip(ranges, values.unbind()))}
-        c = compile_edits(aug.mesh, aug.regions, aug.groups, aug.frame, aug.space.edit_set(point))
-        key = c.constraints.key()
-        if key not in solvers:
-            solvers[key] = SlippageSolver(aug.mesh.vertices, aug.mesh.faces, c.constraints)
-        return solvers[key].solve(c.targets, iterations=ITERATIONS, tol=TOL).vertices[0]
+        edit_set = aug.space.edit_set({"family": name, **dict(zip(ranges, values.unbind()))})
+        return solve_edit_sets(aug.mesh, aug.regions, aug.groups, aug.frame, [edit_set], iterations=ITERATIONS,
+                               tol=TOL, score=False, solvers=solvers)[0].vertices
 
     def loss() -> torch.Tensor:
         vertices = shape(lo + (hi - lo) * torch.sigmoid(free))
