@@ -17,10 +17,8 @@ without its dependencies, beside the torch / torchvision pair that imports (see 
 from __future__ import annotations
 
 import json
-import logging
 import os
 import shutil
-import threading
 import warnings
 from pathlib import Path
 
@@ -28,8 +26,9 @@ import numpy as np
 import roma
 import torch
 
-from .demo import PHASES, Demo, demo_from_trajectory
+from . import lerobot_fixes
 from .atomic import new_folder
+from .demo import PHASES, Demo, demo_from_trajectory
 from .errors import SlipdiffError
 from .sim.criteria import Phases
 
@@ -56,77 +55,15 @@ FORMAT = 2
 ACTION_CONVENTION = "action[t] is commanded after observing frame t: the joint and finger targets reached at frame t + 1"
 
 
-class _QuietVideoBackend(logging.Filter):
-    """lerobot warns at import that torchcodec is missing and pyav decodes videos; that is the plan here."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        return "torchcodec" not in str(record.msg)
-
-
-def _quiet_encoder() -> None:
-    """FFmpeg's own log threshold at errors: lerobot's encoder hands logging back to FFmpeg's default
-    callback after each video, which would print x264's statistics (about 25 lines a video) at INFO.
-    PyAV does not expose av_log_set_level, so it is called in the libavutil that PyAV loaded."""
-    import ctypes
-    import glob
-
-    import av
-
-    for lib in glob.glob(str(Path(av.__file__).resolve().parents[1] / "av.libs" / "libavutil*.so*")):
-        ctypes.CDLL(lib).av_log_set_level(av.logging.ERROR)
-
-
 def import_lerobot():
-    """The `LeRobotDataset` class, or a one-line error saying how to install lerobot."""
-    logging.getLogger().addFilter(_QuietVideoBackend())
+    """The `LeRobotDataset` class, with slipdiff's fixes of lerobot 0.4.4 in place (`lerobot_fixes`), or
+    a one-line error saying how to install lerobot."""
     try:
-        import datasets
-
-        datasets.disable_progress_bars()
+        lerobot_fixes.apply()
         from lerobot.datasets import lerobot_dataset
     except (ImportError, RuntimeError) as exc:
         raise SlipdiffError(f"LeRobot datasets need the 'lerobot' package ({exc}); run `make setup`") from None
-    embed = getattr(lerobot_dataset, "embed_images", None)
-    if embed is not None and not getattr(embed, "skips_tables_without_images", False):
-        lerobot_dataset.embed_images = _embed_where_needed(embed)
-    _fork_safe_video_decoders()
     return lerobot_dataset.LeRobotDataset
-
-
-def _fork_safe_video_decoders() -> None:
-    """lerobot 0.4.4 keeps one video decoder per file in a process-wide cache, with the file handle it
-    reads. A DataLoader worker forked after the main process read a frame inherits both, and the two
-    processes then move one file offset: "Could not push packet to decoder: Invalid data found" (lerobot
-    issue #2488; PR #4526 proposes the same fix). Here a forked child forgets the decoders it inherited
-    and opens its own. Plain lerobot, without slipdiff imported, still has the fault (the README says
-    how to avoid it there)."""
-    from lerobot.datasets import video_utils
-
-    cache = getattr(video_utils, "_default_decoder_cache", None)
-    if cache is None or getattr(cache, "forgotten_at_fork", False):
-        return
-
-    def forget():
-        cache._lock = threading.Lock()  # a lock some thread held at the fork would stay held in the child
-        cache._cache = {}
-
-    os.register_at_fork(after_in_child=forget)
-    cache.forgotten_at_fork = True
-
-
-def _embed_where_needed(embed):
-    """lerobot's `embed_images`, skipped for an episode table that has no image (or other embedded)
-    feature: lerobot 0.4.4 runs it row by row on every episode, where it returns the table unchanged
-    (1.2 s of the 2.7 s it takes to save a 300-frame episode whose cameras are videos)."""
-    from datasets.features.features import require_storage_embed
-
-    def embed_images(dataset):
-        if not any(require_storage_embed(feature) for feature in dataset.features.values()):
-            return dataset
-        return embed(dataset)
-
-    embed_images.skips_tables_without_images, embed_images.original = True, embed
-    return embed_images
 
 
 def open_dataset(root, repo_id: str = "slipdiff/dataset"):
@@ -336,7 +273,7 @@ class EpisodeWriter:
         LeRobotDataset = import_lerobot()
         video = self.images == "video" and self.image_size > 0
         if video:
-            _quiet_encoder()
+            lerobot_fixes.quiet_encoder()
         self._target = new_folder(self.root.parent, f".{self.root.name}-") / "lerobot"
         # lerobot's streaming encoder drops a frame that finds its queue full: 0 is a queue without a
         # bound (it holds what the encoder has not taken yet)

@@ -119,3 +119,39 @@ def test_skipping_lerobots_empty_embedding_pass_writes_the_same_data(tmp_path, i
         return pq.read_table(path).to_pydict()
 
     assert table(tmp_path / "patched") == table(tmp_path / "lerobot")
+
+
+def test_image_statistics_by_value_counts_equal_lerobots_own_on_float_pixels():
+    from lerobot.datasets import compute_stats
+
+    import_lerobot()
+    fixed = compute_stats.RunningQuantileStats
+    assert fixed.exact_for_uint8
+    lerobots = fixed.__mro__[1]
+    frames = np.random.default_rng(1).integers(20, 200, (30, 12, 12, 3), dtype=np.uint8)
+    frames[3, :2] = 255  # the range grows after the first frame, as a camera's does
+    streamed = fixed()
+    for frame in frames:  # lerobot's video encoder feeds one frame at a time
+        streamed.update(frame.reshape(-1, 3))
+    reference = lerobots()
+    reference.update(frames.reshape(-1, 3).astype(np.float64))
+    got, want = streamed.get_statistics(), reference.get_statistics()
+    assert set(got) == set(want)
+    for key in want:
+        assert np.allclose(got[key], want[key], rtol=1e-12, atol=1e-9), key
+    assert np.allclose(got["std"], frames.reshape(-1, 3).std(0), rtol=1e-12)
+    int_batch = fixed()
+    int_batch.update(np.array([[0], [200], [250]], dtype=np.int16))  # other integers: promoted, not squared in place
+    assert np.isclose(int_batch.get_statistics()["std"][0], np.std([0, 200, 250]))
+
+
+@pytest.mark.parametrize("images", ["video", "png"])
+def test_a_datasets_camera_statistics_are_those_of_its_frames(tmp_path, images):
+    from slipdiff.lerobot_io import IMAGE_KEY, write_episodes
+
+    episodes = _synthetic_episodes()  # 12 frames: lerobot's PNG path samples every one of them
+    root = write_episodes(tmp_path / "ds", episodes, fps=20, image_size=16, repo_id="t/t", images=images)
+    stats = json.loads((root / "meta" / "stats.json").read_text())[IMAGE_KEY]
+    pixels = np.concatenate([ep["images"]["front"].reshape(-1, 3) for ep in episodes]) / 255.0
+    assert np.allclose(np.ravel(stats["mean"]), pixels.mean(0), atol=1e-6)
+    assert np.allclose(np.ravel(stats["std"]), pixels.std(0), atol=1e-6)  # lerobot 0.4.4 alone: about 0.0005

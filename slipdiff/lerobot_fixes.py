@@ -1,0 +1,156 @@
+"""What slipdiff changes in lerobot 0.4.4 at run time, and why (`apply`, called by
+`lerobot_io.import_lerobot`).
+
+lerobot 0.4.4 is the last release for Python 3.11, so faults fixed upstream after it are mended here,
+each by replacing one lerobot name with a wrapper that keeps lerobot's behaviour elsewhere:
+- image statistics (`ImageStats`): lerobot squares uint8 pixels in uint8, so every camera's `std` in
+  `meta/stats.json` came out about 1000 times too small (lerobot issue #3682, fixed by PR #3697);
+- its per-row image-embedding pass, which returns tables without images unchanged (skipped for them);
+- its process-wide video decoder cache, which a forked DataLoader worker shared (issue #2488);
+- its log lines about the video backend, and FFmpeg's x264 statistics after every video.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import glob
+import logging
+import os
+import threading
+from pathlib import Path
+
+import numpy as np
+
+
+def apply() -> None:
+    """Import lerobot's dataset modules with every fix installed (once; later calls change nothing)."""
+    logging.getLogger().addFilter(_QUIET_VIDEO_BACKEND)  # before the import, which logs it
+    import datasets
+
+    datasets.disable_progress_bars()
+    from lerobot.datasets import compute_stats, lerobot_dataset
+
+    if not getattr(compute_stats.RunningQuantileStats, "exact_for_uint8", False):
+        compute_stats.RunningQuantileStats = image_stats_class(compute_stats.RunningQuantileStats)
+    embed = getattr(lerobot_dataset, "embed_images", None)
+    if embed is not None and not getattr(embed, "skips_tables_without_images", False):
+        lerobot_dataset.embed_images = _embed_where_needed(embed)
+    _fork_safe_video_decoders()
+
+
+def image_stats_class(running_stats: type) -> type:
+    """`ImageStats`: lerobot's running statistics class `running_stats`, mended for integer data."""
+
+    class ImageStats(running_stats):
+        """lerobot's running statistics (mean, std, min, max, histogram quantiles), with integer batches
+        promoted to float64 before they are squared (lerobot PR #3697), and uint8 batches (camera frames)
+        counted by value, 256 bins a channel. lerobot's streaming video encoder feeds one frame at a time,
+        and its 5000-bin histograms, re-binned whenever the range grows, cost 0.8 core-seconds for a
+        camera's 300 frames; the value counts give the same figures (lerobot's histogram is filled from
+        them when the statistics are asked for) for a fraction of that."""
+
+        exact_for_uint8 = True
+
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self._value_counts = None  # (channels, 256) while only uint8 batches have come
+
+        def update(self, batch: np.ndarray) -> None:
+            batch = np.asarray(batch)
+            if batch.dtype == np.uint8 and self._count == 0:
+                flat = batch.reshape(-1, batch.shape[-1])
+                channels = flat.shape[1]
+                offsets = np.arange(channels, dtype=np.intp) * 256
+                counts = np.bincount((flat + offsets).ravel(), minlength=256 * channels).reshape(channels, 256)
+                if self._value_counts is not None and self._value_counts.shape[0] != channels:
+                    raise ValueError("The length of new vectors does not match the initialized vector length.")
+                self._value_counts = counts if self._value_counts is None else self._value_counts + counts
+                return
+            self._fold_value_counts()
+            if np.issubdtype(batch.dtype, np.integer) or batch.dtype == np.bool_:
+                batch = batch.astype(np.float64)
+            super().update(batch)
+
+        def get_statistics(self) -> dict[str, np.ndarray]:
+            self._fold_value_counts()
+            return super().get_statistics()
+
+        def _fold_value_counts(self) -> None:
+            """Turn the value counts into lerobot's own state: moments, range and histograms over
+            [min, max] as a first update with all those values would have made them."""
+            counts, self._value_counts = self._value_counts, None
+            if counts is None:
+                return
+            values = np.arange(256, dtype=np.float64)
+            total = counts.sum(1).astype(np.float64)
+            self._count = int(total[0])
+            self._mean = counts @ values / total
+            self._mean_of_squares = counts @ values**2 / total
+            seen = counts > 0
+            self._min = np.array([values[row].min() for row in seen])
+            self._max = np.array([values[row].max() for row in seen])
+            self._bin_edges = [np.linspace(lo - 1e-10, hi + 1e-10, self._num_quantile_bins + 1)
+                               for lo, hi in zip(self._min, self._max)]
+            self._histograms = []
+            for row, edges in zip(counts, self._bin_edges):
+                bins = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, self._num_quantile_bins - 1)
+                self._histograms.append(np.bincount(bins, weights=row, minlength=self._num_quantile_bins).astype(np.float64))
+
+    ImageStats.__qualname__ = ImageStats.__name__
+    return ImageStats
+
+
+class _QuietVideoBackend(logging.Filter):
+    """lerobot warns at import that torchcodec is missing and pyav decodes videos; that is the plan here."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "torchcodec" not in str(record.msg)
+
+
+_QUIET_VIDEO_BACKEND = _QuietVideoBackend()  # one filter, however often `apply` runs
+
+
+def quiet_encoder() -> None:
+    """FFmpeg's own log threshold at errors: lerobot's encoder hands logging back to FFmpeg's default
+    callback after each video, which would print x264's statistics (about 25 lines a video) at INFO.
+    PyAV does not expose av_log_set_level, so it is called in the libavutil that PyAV loaded."""
+    import av
+
+    for lib in glob.glob(str(Path(av.__file__).resolve().parents[1] / "av.libs" / "libavutil*.so*")):
+        ctypes.CDLL(lib).av_log_set_level(av.logging.ERROR)
+
+
+def _fork_safe_video_decoders() -> None:
+    """lerobot 0.4.4 keeps one video decoder per file in a process-wide cache, with the file handle it
+    reads. A DataLoader worker forked after the main process read a frame inherits both, and the two
+    processes then move one file offset: "Could not push packet to decoder: Invalid data found" (lerobot
+    issue #2488; PR #4526 proposes the same fix). Here a forked child forgets the decoders it inherited
+    and opens its own. Plain lerobot, without slipdiff imported, still has the fault (the README says
+    how to avoid it there)."""
+    from lerobot.datasets import video_utils
+
+    cache = getattr(video_utils, "_default_decoder_cache", None)
+    if cache is None or getattr(cache, "forgotten_at_fork", False):
+        return
+
+    def forget():
+        cache._lock = threading.Lock()  # a lock some thread held at the fork would stay held in the child
+        cache._cache = {}
+
+    os.register_at_fork(after_in_child=forget)
+    cache.forgotten_at_fork = True
+
+
+def _embed_where_needed(embed):
+    """lerobot's `embed_images`, skipped for an episode table that has no image (or other embedded)
+    feature: lerobot 0.4.4 runs it row by row on every episode, where it returns the table unchanged
+    (1.2 s of the 2.7 s it takes to save a 300-frame episode whose cameras are videos)."""
+    from datasets.features.features import require_storage_embed
+
+    def embed_images(dataset):
+        if not any(require_storage_embed(feature) for feature in dataset.features.values()):
+            return dataset
+        return embed(dataset)
+
+    embed_images.skips_tables_without_images, embed_images.original = True, embed
+    return embed_images
