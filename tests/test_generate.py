@@ -232,3 +232,18 @@ def test_an_object_whose_edit_sets_all_fold_it_is_named_in_the_run_not_a_crash(t
     assert prepared.result.error == ("hex_nut: no edit set of the fastener preset makes a valid variant of this mesh "
                                      "(1 tried; the first: edit set 'bore x1.1' folds the surface over)")
     assert prepared.todo == []
+
+
+def test_a_compressed_work_file_reads_back_as_written_and_is_smaller(tmp_path):
+    from slipdiff.atomic import write_npz
+
+    frames = np.zeros((20, 32, 32, 3), np.uint8)
+    frames[:, 8:24, 8:24] = np.arange(20, dtype=np.uint8)[:, None, None, None]  # a rendered frame: flat areas
+    arrays = {"images_front": frames, "state": np.linspace(0, 1, 27).reshape(3, 9), "record": np.array('{"success": true}')}
+    packed, plain = write_npz(tmp_path / "packed.npz", True, **arrays), write_npz(tmp_path / "plain.npz", **arrays)
+    with np.load(packed) as back:
+        assert sorted(back.files) == sorted(arrays)
+        for name, value in arrays.items():
+            assert back[name].dtype == value.dtype and np.array_equal(back[name], value)
+    assert packed.stat().st_size < plain.stat().st_size / 5
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary file left

@@ -1,7 +1,9 @@
 """MuJoCo simulation: the scene built in code, convex collision parts, and replay of joint trajectories.
 
 Offscreen rendering uses EGL (Mesa's software renderer on machines without a GPU) unless MUJOCO_GL
-says otherwise; it must be chosen before mujoco is imported.
+says otherwise; it must be chosen before mujoco is imported. Mesa's software rasteriser draws in the
+calling thread (LP_NUM_THREADS=0) unless that is set: a 128-pixel frame is too little work to share,
+and its threads cost 20 % more CPU time for the same pixels (`benchmarks/episode_cost.py`).
 """
 
 import os
@@ -14,6 +16,7 @@ import torch._dynamo  # noqa: F401
 
 if sys.platform.startswith("linux"):
     os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("LP_NUM_THREADS", "0")
 
 from .collision import convex_parts  # noqa: E402
 from .replay import Rollout, replay  # noqa: E402

@@ -44,22 +44,22 @@ def _set_initial(scene: Scene, q0: np.ndarray, opening0: float) -> None:
 
 
 def _finger_contacts(scene: Scene):
-    d = scene.data
+    """Per finger: whether a pad touches the object, the mean contact point and the mean contact
+    normal (pointing into the finger), from MuJoCo's contact arrays."""
+    contacts = scene.data.contact
+    geom1, geom2 = contacts.geom1, contacts.geom2
+    on_object1, on_object2 = np.isin(geom1, list(scene.object_geoms)), np.isin(geom2, list(scene.object_geoms))
     touching = np.zeros(2, bool)
     points = np.full((2, 3), np.nan)
     normals = np.full((2, 3), np.nan)
-    sums = [[], []]
-    for c in d.contact[:d.ncon]:
-        for k, fingers in enumerate(scene.finger_geoms):
-            pair = (c.geom1, c.geom2)
-            if (pair[0] in fingers and pair[1] in scene.object_geoms) or (pair[1] in fingers and pair[0] in scene.object_geoms):
-                sign = 1.0 if pair[1] in fingers else -1.0  # the frame's normal points from geom1 to geom2
-                sums[k].append((c.pos.copy(), sign * c.frame[:3].copy()))
-    for k in range(2):
-        if sums[k]:
+    for k, fingers in enumerate(map(list, scene.finger_geoms)):
+        finger2 = np.isin(geom2, fingers)
+        pairs = (np.isin(geom1, fingers) & on_object2) | (finger2 & on_object1)
+        if pairs.any():
+            sign = np.where(finger2[pairs], 1.0, -1.0)[:, None]  # the frame's normal points from geom1 to geom2
             touching[k] = True
-            points[k] = np.mean([p for p, _ in sums[k]], 0)
-            n = np.sum([v for _, v in sums[k]], 0)
+            points[k] = contacts.pos[pairs].mean(0)
+            n = (sign * contacts.frame[pairs, :3]).sum(0)
             normals[k] = n / max(np.linalg.norm(n), 1e-12)
     return touching, points, normals
 
