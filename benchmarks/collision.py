@@ -20,7 +20,7 @@ import trimesh
 from slipdiff import builtin_names, load_builtin
 from slipdiff.augment import augment
 from slipdiff.demo import object_points
-from slipdiff.sim.collision import carry_parts, convex_parts
+from slipdiff.sim.collision import convex_parts, embed_parts
 
 
 def fidelity(parts, points: np.ndarray, faces: np.ndarray, samples: int = 3000) -> dict:
@@ -52,7 +52,7 @@ def main():
     for name in args.objects:
         mesh = load_builtin(name)
         canonical, faces = object_points(mesh), mesh.faces.numpy()
-        parts = convex_parts(canonical, faces)  # cached: the set-up paid for it
+        parts = embed_parts(convex_parts(canonical, faces), canonical, faces)  # cached: the set-up paid for it
         aug = augment(mesh, category=mesh.category, variants=args.variants, seed=3, score=False)
         rows[name] = {"coacd": [], "carried": []}
         for v in aug.variants:
@@ -61,7 +61,7 @@ def main():
             own = convex_parts(points, faces, cache=False)
             t_own = time.perf_counter() - t
             t = time.perf_counter()
-            moved = carry_parts(parts, canonical, faces, points)
+            moved = parts.carry(points)
             t_carry = time.perf_counter() - t
             rows[name]["coacd"].append({"seconds": t_own, **fidelity(own, points, faces)})
             rows[name]["carried"].append({"seconds": t_carry, **fidelity(moved, points, faces)})

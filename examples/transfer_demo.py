@@ -16,7 +16,7 @@ from slipdiff import load_builtin
 from slipdiff.augment import augment
 from slipdiff.demo import cached_demo, object_points
 from slipdiff.render import filmstrip
-from slipdiff.sim import convex_parts
+from slipdiff.sim import convex_parts, embed_parts
 from slipdiff.sim.validate import validate_variant
 from slipdiff.transfer import check_collisions, solve_joints, transfer
 
@@ -34,13 +34,12 @@ out = transfer(demo, mesh, vertices, frames)
 out.collision = check_collisions(demo, mesh, vertices, out)
 solve_joints(demo, out)
 canonical, faces = object_points(mesh), mesh.faces.numpy()
-parts = convex_parts(canonical, faces)
+parts = embed_parts(convex_parts(canonical, faces), canonical, faces)
 moments = {"approach": demo.phases.closed - 30, "grasp": demo.phases.closed, "lift": demo.phases.lifted,
            "carry": (demo.phases.lifted + demo.phases.lowered) // 2, "place": demo.phases.end}
 rows = []
 for b, label in enumerate(labels):
-    verdict, rollout = validate_variant(demo, canonical, faces, parts, object_points(mesh, vertices[b]), out, b,
-                                        image_size=160)
+    verdict, rollout = validate_variant(demo, parts, object_points(mesh, vertices[b]), out, b, image_size=160)
     print(f"{label:<32} {'success' if verdict.success else 'failed: ' + verdict.cause}")
     if rollout is not None:
         rows.append((f"{label}\n{'ok' if verdict.success else verdict.cause}", rollout.images["front"][list(moments.values())]))

@@ -14,6 +14,7 @@ and rebuilt in each worker when first needed.
 
 from __future__ import annotations
 
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +33,8 @@ from .objects import CATEGORIES, builtin_names, load_object
 from .presets import category_preset
 from .quality import inverted_faces
 from .regions import detect_regions
-from .sim import convex_parts
+from .sim import convex_parts, embed_parts
+from .sim.collision import PartEmbedding
 from .sim.replay import actions_from_targets
 from .sim.validate import gripping_frames, variant_job
 from .transfer import check_collisions, solve_joints, transfer
@@ -116,6 +118,12 @@ class Augmenter:
         metric = [object_points(self.mesh, v) for v in V]
         return variants, moved, metric
 
+    @cached_property
+    def collision_parts(self) -> PartEmbedding:
+        """The object's convex parts embedded on its surface, for every variant's MuJoCo model."""
+        canonical, faces = object_points(self.mesh), self.mesh.faces.numpy()
+        return embed_parts(convex_parts(canonical, faces), canonical, faces)
+
     def local_points(self, metric: np.ndarray) -> np.ndarray:
         """(P, 3) the object's surface samples on a shape with vertices `metric` (object frame, m)."""
         return map_points(torch.as_tensor(metric)[None], self.mesh.faces, self.sample_faces,
@@ -159,14 +167,12 @@ class Augmenter:
         it to validate the episode, or give its object to a policy) and the object's surface samples
         in the object frame (P, 3), or None where the pre-simulation checks failed."""
         variants, moved, metric = self._transferred(params)
-        canonical, faces = object_points(self.mesh), self.mesh.faces.numpy()
-        parts = convex_parts(canonical, faces)
         out = []
         for b, (v, cause) in enumerate(zip(variants, moved.causes())):
             if cause is not None or v.figures["inverted_faces"]:
                 out.append(None)
                 continue
-            out.append((variant_job(self.demo, canonical, faces, parts, metric[b], moved, b), self.local_points(metric[b])))
+            out.append((variant_job(self.demo, self.collision_parts, metric[b], moved, b), self.local_points(metric[b])))
         return out
 
 

@@ -39,7 +39,7 @@ from .mesh import turned_upright
 from .objects import builtin_names, load_object
 from .render import regions_picture
 from .report import write_report
-from .sim import convex_parts
+from .sim import convex_parts, embed_parts
 from .sim.replay import actions_from_targets, targets_from_actions
 from .sim.scene import CAMERAS, FRICTION
 from .sim.validate import job_arrays, job_from_arrays, run_job, variant_job
@@ -296,7 +296,7 @@ def prepare_object(source: Source, out: Path, config: Config, device: str = "cpu
     seconds["ik"] += time.perf_counter() - t
     canonical, prepared.faces = object_points(mesh), mesh.faces.numpy()
     prepared.samples = surface_samples(mesh, POINTS)
-    parts = convex_parts(canonical, prepared.faces)
+    parts = embed_parts(convex_parts(canonical, prepared.faces), canonical, prepared.faces)
     causes = moved.causes()
     prepared.names = ["canonical"] + [v.edit_set.name for v in aug.variants]
     prepared.edits = [{"name": "canonical", "edits": []}] + [v.edit_set.to_dict() for v in aug.variants]
@@ -311,7 +311,7 @@ def prepare_object(source: Source, out: Path, config: Config, device: str = "cpu
             prepared.refused.append((path, prepared.records[b]))
         else:
             points = object_points(mesh, vertices[b])
-            job = variant_job(demo, canonical, prepared.faces, parts, points, moved, b, config.image_size, config.friction)
+            job = variant_job(demo, parts, points, moved, b, config.image_size, config.friction)
             prepared.todo.append((b, path, job, points, moved.grasp_changes[b]))
     p = demo.phases
     prepared.moments = np.array([p.closed - 30, p.closed, p.lifted, (p.lifted + p.lowered) // 2, p.end])

@@ -1,11 +1,14 @@
-"""MuJoCo validation of transferred demos: a good transfer passes, broken ones fail with their cause."""
+"""MuJoCo validation of transferred demos: a good transfer passes, broken ones fail with their cause;
+a variant's collision parts are the canonical ones carried through the correspondence."""
 
+import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 
 from conftest import scaled
-from slipdiff import se3
+from slipdiff import load_builtin, se3
 from slipdiff.demo import object_points
-from slipdiff.sim import convex_parts
+from slipdiff.sim import convex_parts, embed_parts
 from slipdiff.sim.validate import validate_variant
 from slipdiff.transfer import check_collisions, solve_joints, transfer
 
@@ -20,7 +23,7 @@ def _transferred(mesh, demo, vertices, frames):
 def _simulate(mesh, demo, out, vertices):
     canonical = object_points(mesh)
     faces = mesh.faces.numpy()
-    verdict, _ = validate_variant(demo, canonical, faces, convex_parts(canonical, faces),
+    verdict, _ = validate_variant(demo, embed_parts(convex_parts(canonical, faces), canonical, faces),
                                   object_points(mesh, vertices[0]), out, 0)
     return verdict
 
@@ -52,3 +55,33 @@ def test_the_wrong_variants_trajectory_fails(nut_demo):
     canonical, _ = scaled(mesh, 1.0, 1.0, 1.0)
     verdict = _simulate(mesh, demo, out, canonical)  # ... replayed on the real nut
     assert not verdict.success and verdict.cause == "no_force_closure"
+
+
+def _bracket_parts():
+    mesh = load_builtin("l_bracket")
+    canonical, faces = object_points(mesh), mesh.faces.numpy()
+    parts = convex_parts(canonical, faces)
+    return mesh, canonical, parts, embed_parts(parts, canonical, faces)
+
+
+def test_parts_carried_onto_the_canonical_shape_are_its_own_parts():
+    _, canonical, parts, embedding = _bracket_parts()
+    carried = embedding.carry(canonical)
+    assert [len(v) for v, _ in carried] == [len(v) for v, _ in parts]
+    assert all((f == f0).all() for (_, f), (_, f0) in zip(carried, parts))
+    assert max(np.abs(v - v0).max() for (v, _), (v0, _) in zip(carried, parts)) < 1e-4  # m
+
+
+def test_parts_follow_a_rigid_motion_and_a_stretch_of_the_shape():
+    mesh, canonical, _, embedding = _bracket_parts()
+    rotation = Rotation.from_rotvec([0.3, -0.5, 0.8]).as_matrix()
+    shift = np.array([0.1, -0.2, 0.05])
+    moved = embedding.carry(canonical @ rotation.T + shift)
+    for (v, _), (v0, _) in zip(moved, embedding.carry(canonical)):
+        np.testing.assert_allclose(v, v0 @ rotation.T + shift, atol=1e-12)
+    stretch = np.array([1.3, 1.0, 1.0])  # 30 % longer along x about the centre
+    centre = canonical.mean(0)
+    carried = np.concatenate([v for v, _ in embedding.carry((canonical - centre) * stretch + centre)])
+    original = np.concatenate([v for v, _ in embedding.carry(canonical)])
+    extent = np.ptp(carried, 0) / np.ptp(original, 0)
+    np.testing.assert_allclose(extent, stretch, atol=0.02)

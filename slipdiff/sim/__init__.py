@@ -18,8 +18,8 @@ if sys.platform.startswith("linux"):
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("LP_NUM_THREADS", "0")
 
-from .collision import convex_parts  # noqa: E402
+from .collision import convex_parts, embed_parts  # noqa: E402
 from .replay import Rollout, replay  # noqa: E402
 from .scene import ObjectModel, Scene, build_scene  # noqa: E402
 
-__all__ = ["convex_parts", "ObjectModel", "Scene", "build_scene", "Rollout", "replay"]
+__all__ = ["convex_parts", "embed_parts", "ObjectModel", "Scene", "build_scene", "Rollout", "replay"]

@@ -1,13 +1,16 @@
 """Convex collision parts of an object for MuJoCo (which collides every mesh as its convex hull).
 
 coacd decomposes the object once; the parts are cached on disk by a hash of the geometry and the
-settings, so the set-up pays for it once per object (8-20 s for a built-in on 2 cores).
+settings, so the set-up pays for it once per object (8-20 s for a built-in on 2 cores). A variant's
+parts are the canonical ones carried through the correspondence (`embed_parts`, once per object, then
+`PartEmbedding.carry` per variant), so no decomposition runs per variant.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -51,30 +54,47 @@ def convex_parts(vertices: np.ndarray, faces: np.ndarray, *, threshold: float = 
     return parts
 
 
-def carry_parts(parts: list[tuple[np.ndarray, np.ndarray]], canonical: np.ndarray, faces: np.ndarray,
-                variant: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The canonical mesh's convex parts moved onto a variant through the correspondence.
+@dataclass(frozen=True)
+class PartEmbedding:
+    """An object's convex parts written on its surface, once per object, so that carrying them onto a
+    variant through the correspondence is a gather (`carry`).
 
-    Each part vertex is written as its closest point on the canonical surface (face, barycentric) plus
-    an offset along that face's normal; on the variant the same face and weights give the new point
-    and the variant's face normal carries the offset. MuJoCo takes each part's convex hull again.
+    Each part vertex is its closest point on the canonical surface (face, barycentric weights) plus an
+    offset along that face's normal; on a variant the same face and weights give the new point and
+    the variant's face normal carries the offset. MuJoCo takes each part's convex hull again.
     """
+
+    mesh_faces: np.ndarray  # (F, 3) of the canonical mesh, and so of every variant
+    part_faces: tuple  # each part's faces (into its own vertices)
+    sizes: tuple  # each part's vertex count
+    face: np.ndarray  # (P,) the closest face of every part vertex, all parts in a row
+    bary: np.ndarray  # (P, 3) barycentric weights of the closest point on that face
+    offset: np.ndarray  # (P, 1) signed distance along the face's normal
+
+    def carry(self, variant: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The parts (vertices, faces) on a variant (V, 3), vertex i of which corresponds to the
+        canonical mesh's vertex i."""
+        corners = variant[self.mesh_faces[self.face]]  # (P, 3, 3)
+        moved = (self.bary[:, :, None] * corners).sum(1) + self.offset * _face_normals(variant, self.mesh_faces)[self.face]
+        return list(zip(np.split(moved, np.cumsum(self.sizes)[:-1]), self.part_faces))
+
+
+def embed_parts(parts: list[tuple[np.ndarray, np.ndarray]], canonical: np.ndarray, faces: np.ndarray) -> PartEmbedding:
+    """The `PartEmbedding` of `parts` (vertices, faces) on the canonical mesh (canonical (V, 3), faces (F, 3))."""
     import igl
 
-    def normals(v):
-        n = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
-        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-18)
+    faces = np.ascontiguousarray(faces, dtype=np.int64)
+    points = np.concatenate([v for v, _ in parts])
+    _, face, closest = igl.point_mesh_squared_distance(points, canonical, faces)  # one AABB tree for all
+    a, b, c = (canonical[faces[face, k]] for k in range(3))
+    offset = ((points - closest) * _face_normals(canonical, faces)[face]).sum(1, keepdims=True)
+    return PartEmbedding(faces, tuple(f for _, f in parts), tuple(len(v) for v, _ in parts), face,
+                         _barycentric(closest, a, b, c), offset)
 
-    n0, n1 = normals(canonical), normals(variant)
-    out = []
-    for v, f in parts:
-        _, face, closest = igl.point_mesh_squared_distance(v, canonical, faces)
-        a, b, c = (canonical[faces[face, k]] for k in range(3))
-        bary = _barycentric(closest, a, b, c)
-        offset = ((v - closest) * n0[face]).sum(1, keepdims=True)
-        moved = sum(bary[:, k:k + 1] * variant[faces[face, k]] for k in range(3)) + offset * n1[face]
-        out.append((moved, f))
-    return out
+
+def _face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    n = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-18)
 
 
 def _barycentric(p, a, b, c) -> np.ndarray:

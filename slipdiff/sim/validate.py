@@ -1,7 +1,7 @@
 """Validate transferred demonstrations in MuJoCo: one rollout per variant, judged by the paper's criteria.
 
 The variant's collision model is the canonical object's convex parts carried through the
-correspondence (`carry_parts`), so no decomposition runs per variant. Before the rollout, the planned
+correspondence (`collision.PartEmbedding`), so no decomposition runs per variant. Before the rollout, the planned
 path is checked for collisions of every robot link with the object and the table (`clearance`); a
 path that collides is not simulated. A `Job` holds plain arrays, so rollouts can run in worker
 processes.
@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 
 from .clearance import robot_collision
-from .collision import carry_parts
+from .collision import PartEmbedding
 from .criteria import PHASE_NAMES, Phases, Verdict, judge
 from .replay import Rollout, replay
 from .scene import CAMERAS, FRICTION, ObjectModel, build_scene
@@ -69,10 +69,11 @@ def run_job(job: Job) -> tuple[Verdict, Rollout | None]:
     return judge(rollout, job.phases, job.contacts, job.goal, job.centre, job.friction), rollout
 
 
-def variant_job(demo, canonical: np.ndarray, faces: np.ndarray, parts, variant: np.ndarray, transfer, b: int,
-                image_size: int = 0, friction: float = FRICTION) -> Job:
-    """The job for variant b of `transfer` (points of the canonical and the variant in metres)."""
-    return Job(demo.fps, demo.phase, demo.phases, carry_parts(parts, canonical, faces, variant),
+def variant_job(demo, parts: PartEmbedding, variant: np.ndarray, transfer, b: int, image_size: int = 0,
+                friction: float = FRICTION) -> Job:
+    """The job for variant b of `transfer` (the variant's points in metres; `parts`: the canonical
+    object's convex parts embedded on its surface, `collision.embed_parts`)."""
+    return Job(demo.fps, demo.phase, demo.phases, parts.carry(variant),
                transfer.start[b].detach().numpy(),
                transfer.goal[b].detach().numpy(), transfer.contacts[b].detach().numpy(),
                transfer.joints.q[b].detach().numpy(), transfer.fingers[b].detach().numpy(),
@@ -107,11 +108,11 @@ def job_from_arrays(arrays, q: np.ndarray, fingers: np.ndarray, image_size: int 
                image_size, float(arrays["friction"]))
 
 
-def validate_variant(demo, canonical: np.ndarray, faces: np.ndarray, parts, variant: np.ndarray, transfer, b: int,
-                     *, image_size: int = 0, friction: float = FRICTION) -> tuple[Verdict, Rollout | None]:
+def validate_variant(demo, parts: PartEmbedding, variant: np.ndarray, transfer, b: int, *, image_size: int = 0,
+                     friction: float = FRICTION) -> tuple[Verdict, Rollout | None]:
     """Simulate variant b of `transfer` and judge it; variants whose transfer already failed (IK,
     collision) are not simulated and keep their cause."""
     cause = transfer.causes()[b]
     if cause is not None:
         return Verdict(False, cause, {}), None
-    return run_job(variant_job(demo, canonical, faces, parts, variant, transfer, b, image_size, friction))
+    return run_job(variant_job(demo, parts, variant, transfer, b, image_size, friction))
