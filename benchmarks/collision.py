@@ -1,7 +1,8 @@
 """Collision models of variants: coacd on every variant against the canonical parts carried through Phi.
 
 For each built-in object and `--variants` of its preset: the time to make the variant's collision
-parts both ways, and their fidelity against the variant's own surface: how far the parts' hulls
+parts both ways (carried: per variant, after the parts are embedded on the canonical surface once per
+object, `embed_seconds`), and their fidelity against the variant's own surface: how far the parts' hulls
 reach outside it (`excess_mm`, the 99th percentile of hull surface samples outside the mesh) and how
 much of its surface they leave uncovered (`uncovered`, share of surface samples more than 1 mm outside
 every hull). Last line: one JSON object. Run: python benchmarks/collision.py [--variants 4]
@@ -52,7 +53,10 @@ def main():
     for name in args.objects:
         mesh = load_builtin(name)
         canonical, faces = object_points(mesh), mesh.faces.numpy()
-        parts = embed_parts(convex_parts(canonical, faces), canonical, faces)  # cached: the set-up paid for it
+        own_parts = convex_parts(canonical, faces)  # cached: the set-up paid for it
+        t = time.perf_counter()
+        parts = embed_parts(own_parts, canonical, faces)  # once per object
+        t_embed = time.perf_counter() - t
         aug = augment(mesh, category=mesh.category, variants=args.variants, seed=3, score=False)
         rows[name] = {"coacd": [], "carried": []}
         for v in aug.variants:
@@ -67,10 +71,11 @@ def main():
             rows[name]["carried"].append({"seconds": t_carry, **fidelity(moved, points, faces)})
         summary = {m: {k: round(float(np.mean([r[k] for r in rows[name][m]])), 4) for k in ("seconds", "excess_mm", "uncovered")}
                    for m in ("coacd", "carried")}
-        rows[name] = summary
+        rows[name] = {**summary, "embed_seconds": round(t_embed, 4)}
         print(name, json.dumps(summary), flush=True)
     mean = {m: {k: round(float(np.mean([r[m][k] for r in rows.values()])), 4) for k in ("seconds", "excess_mm", "uncovered")}
             for m in ("coacd", "carried")}
+    mean["embed_seconds"] = round(float(np.mean([r["embed_seconds"] for r in rows.values()])), 4)
     print(json.dumps({"variants_per_object": args.variants, "mean": mean, "objects": rows}))
 
 
