@@ -74,8 +74,8 @@ class PartEmbedding:
     def carry(self, variant: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """The parts (vertices, faces) on a variant (V, 3), vertex i of which corresponds to the
         canonical mesh's vertex i."""
-        corners = variant[self.mesh_faces[self.face]]  # (P, 3, 3)
-        moved = (self.bary[:, :, None] * corners).sum(1) + self.offset * _face_normals(variant, self.mesh_faces)[self.face]
+        corners = variant[self.mesh_faces[self.face]]  # (P, 3, 3): only the faces the parts sit on
+        moved = (self.bary[:, :, None] * corners).sum(1) + self.offset * _unit_normals(corners)
         return list(zip(np.split(moved, np.cumsum(self.sizes)[:-1]), self.part_faces))
 
 
@@ -86,14 +86,15 @@ def embed_parts(parts: list[tuple[np.ndarray, np.ndarray]], canonical: np.ndarra
     faces = np.ascontiguousarray(faces, dtype=np.int64)
     points = np.concatenate([v for v, _ in parts])
     _, face, closest = igl.point_mesh_squared_distance(points, canonical, faces)  # one AABB tree for all
-    a, b, c = (canonical[faces[face, k]] for k in range(3))
-    offset = ((points - closest) * _face_normals(canonical, faces)[face]).sum(1, keepdims=True)
+    corners = canonical[faces[face]]  # (P, 3, 3)
+    offset = ((points - closest) * _unit_normals(corners)).sum(1, keepdims=True)
     return PartEmbedding(faces, tuple(f for _, f in parts), tuple(len(v) for v, _ in parts), face,
-                         _barycentric(closest, a, b, c), offset)
+                         _barycentric(closest, *corners.transpose(1, 0, 2)), offset)
 
 
-def _face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    n = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+def _unit_normals(corners: np.ndarray) -> np.ndarray:
+    """(P, 3) unit normals of triangles given by their corners (P, 3, 3)."""
+    n = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-18)
 
 
