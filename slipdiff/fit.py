@@ -13,7 +13,6 @@ norm is below `tol` (1e-5, as in the paper).
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 from typing import Callable
 
@@ -57,40 +56,36 @@ class NewtonResult:
     converged: bool
 
 
-def _hessian(energy: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> torch.Tensor:
-    """torch.func.hessian of `energy` at x. Its first call in a process loads torch's forward-mode
-    decompositions, which warn that torch.jit.script is deprecated: torch's own use, nothing a user can
-    act on, so it is not let through to their stderr."""
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="`torch.jit.script` is deprecated", category=FutureWarning)
-        return torch.func.hessian(energy)(x)
+Derivatives = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 
 
 def newton(
     energy: Callable[[torch.Tensor], torch.Tensor],
+    derivatives: Derivatives,
     x0: torch.Tensor,
     *,
     tol: float = 1e-5,
     max_iter: int = 100,
-    retract: Callable[[torch.Tensor], tuple[Callable, torch.Tensor]] | None = None,
+    retract: Callable[[torch.Tensor], tuple[Callable, Derivatives, torch.Tensor]] | None = None,
 ) -> NewtonResult:
-    """Damped Newton's method with exact autograd Hessians; stops when |grad| < tol.
+    """Damped Newton's method with exact Hessians; stops when |grad| < tol.
 
-    retract, if given, re-parameterises after each accepted step: it takes the new x and returns a
-    new (energy, x) pair (used to keep the cylinder axis on the unit sphere).
+    derivatives(x) gives the gradient and Hessian of `energy` at x (in closed form: autograd's
+    Hessians cost milliseconds each on these few parameters, most of a variant's scoring and of the
+    region detection). retract, if given, re-parameterises after each accepted step: it takes the new
+    x and returns a new (energy, derivatives, x) (used to keep the cylinder axis on the unit sphere).
     """
     x = x0.detach().clone()
     if max_iter == 0:  # closed-form start only
         return NewtonResult(x, 0, float("nan"), False)
     damping = 1e-8
-    g = torch.func.grad(energy)(x)
+    g, H = derivatives(x)
     for it in range(max_iter + 1):
         gnorm = float(g.norm())
         if gnorm < tol:
             return NewtonResult(x, it, gnorm, True)
         if it == max_iter:
             break
-        H = _hessian(energy, x)
         e0 = float(energy(x))
         eye = torch.eye(len(x), dtype=x.dtype)
         while True:
@@ -106,8 +101,8 @@ def newton(
                 return NewtonResult(x, it, gnorm, False)
         x = x - step
         if retract is not None:
-            energy, x = retract(x)
-        g = torch.func.grad(energy)(x)
+            energy, derivatives, x = retract(x)
+        g, H = derivatives(x)
     return NewtonResult(x, max_iter, float(g.norm()), False)
 
 
@@ -129,10 +124,27 @@ def fit_sphere(points: torch.Tensor, *, tol: float = 1e-5, max_iter: int = 50) -
     def energy(x):
         return ((points - x[:3]).norm(dim=1) - x[3]).pow(2).sum()
 
-    res = newton(energy, torch.cat([c0, r0[None]]), tol=tol, max_iter=max_iter)
+    res = newton(energy, _sphere_derivatives(points), torch.cat([c0, r0[None]]), tol=tol, max_iter=max_iter)
     c, r = res.x[:3], float(res.x[3])
     rms = float(((points - c).norm(dim=1) - r).pow(2).mean().sqrt())
     return SphereFit(c, abs(r), rms, res.iterations, res.converged)
+
+
+def _sphere_derivatives(points: torch.Tensor) -> Derivatives:
+    """Gradient and Hessian of the sphere energy sum (|p - c| - r)^2 at x = (c, r)."""
+    eye = torch.eye(3, dtype=points.dtype)
+
+    def derivatives(x):
+        d = points - x[:3]
+        rho = d.norm(dim=1).clamp_min(1e-300)
+        n, e = d / rho[:, None], rho - x[3]
+        jac = torch.cat([-n, -torch.ones_like(rho)[:, None]], 1)  # d(rho - r) / d(c, r)
+        hessian = 2 * jac.T @ jac
+        bend = e / rho  # the curvature of |p - c| in c, weighted by each point's residual
+        hessian[:3, :3] += 2 * (bend.sum() * eye - (n * bend[:, None]).T @ n)
+        return 2 * jac.T @ e, hessian
+
+    return derivatives
 
 
 def fit_cylinder(
@@ -181,20 +193,20 @@ def _newton_cylinder(points, axis0, c_m, lam, lam_h, tol, max_iter):
             caps = torch.relu(z.abs() - x[6] / 2).pow(2).sum()
             return side + caps + lam * (c - c_m).pow(2).sum() + lam_h * x[6].pow(2)
 
-        return energy, basis
+        return energy, _cylinder_derivatives(points, a0, basis, c_m, lam, lam_h), basis
 
-    energy, basis = make(axis0)
+    energy, derivatives, basis = make(axis0)
     state = {"a0": axis0, "basis": basis}
 
     def retract(x):
         a = state["a0"] + state["basis"] @ x[3:5]
         a = a / a.norm()
-        new_energy, state["basis"] = make(a)
+        new_energy, new_derivatives, state["basis"] = make(a)
         state["a0"] = a
-        return new_energy, torch.cat([x[:3], x.new_zeros(2), x[5:]])
+        return new_energy, new_derivatives, torch.cat([x[:3], x.new_zeros(2), x[5:]])
 
     x0 = torch.cat([centre0, points.new_zeros(2), radius0[None], height0[None]])
-    res = newton(energy, x0, tol=tol, max_iter=max_iter, retract=retract)
+    res = newton(energy, derivatives, x0, tol=tol, max_iter=max_iter, retract=retract)
     energy_value = lambda: float(make(state["a0"])[0](res.x))  # noqa: E731 (only needed to rank starts)
     a = state["a0"]
     c = res.x[:3]
@@ -207,6 +219,60 @@ def _newton_cylinder(points, axis0, c_m, lam, lam_h, tol, max_iter):
     lo, hi = float(z.min()), float(z.max())
     fit = CylinderFit(c + a * (lo + hi) / 2, a, abs(r), hi - lo, rms, res.iterations, res.converged)
     return fit, energy_value
+
+
+def _cylinder_derivatives(points, a0, basis, c_m, lam, lam_h) -> Derivatives:
+    """Gradient and Hessian of the cylinder energy at x = (c, t, r, h) with t = 0, the axis a0 itself,
+    where Newton evaluates them (`retract` moves a0 and sets t back to 0 after each step). With d = p - c,
+    z = d . a and rho = |d - z a| = sqrt(q), q = |d|^2 - z^2, over u = (c, t): dz = (-a, B^T d),
+    d2z = -B in the (c, t) blocks and -z I in (t, t) (a(t) = (a0 + B t) / sqrt(1 + |t|^2)), and rho's
+    derivatives follow from q's by the chain rule."""
+    n = len(points)
+    cross = torch.zeros(5, 5, dtype=points.dtype)  # d2z without its -z I in the (t, t) block
+    cross[:3, 3:], cross[3:, :3] = -basis, -basis.T
+    tt = torch.diag(torch.tensor([0.0, 0, 0, 1, 1], dtype=points.dtype))
+    cc = torch.diag(torch.tensor([2.0, 2, 2, 0, 0], dtype=points.dtype))  # d2 |d|^2
+
+    def second_z(w, z):
+        """The sum over points of w d2z."""
+        return w.sum() * cross - (w * z).sum() * tt
+
+    def derivatives(x):
+        if x[3:5].any():
+            raise ValueError("the cylinder's derivatives are those at t = 0")
+        c, r, h = x[:3], x[5], x[6]
+        d = points - c
+        z = d @ a0
+        rho = (d - z[:, None] * a0).norm(dim=1).clamp_min(1e-300)
+        dz = torch.cat([-a0.expand(n, 3), d @ basis], 1)
+        dq = torch.cat([-2 * d, d.new_zeros(n, 2)], 1) - 2 * z[:, None] * dz
+        drho = dq / (2 * rho[:, None])
+        e = rho - r
+        g, H = x.new_zeros(7), x.new_zeros(7, 7)
+        # the side: sum (rho - r)^2, with sum e d2rho = sum b d2q - sum e / (4 rho^3) dq dq^T, b = e / (2 rho)
+        b = e / (2 * rho)
+        g[:5], g[5] = 2 * drho.T @ e, -2 * e.sum()
+        H[:5, :5] = 2 * drho.T @ drho + 2 * (b.sum() * cc - 2 * (dz * b[:, None]).T @ dz - 2 * second_z(b * z, z)
+                                            - (dq * (e / (4 * rho**3))[:, None]).T @ dq)
+        H[:5, 5] = H[5, :5] = -2 * drho.sum(0)
+        H[5, 5] = 2 * n
+        # the caps: sum relu(|z| - h/2)^2 over the points beyond them
+        k = z.abs() - h / 2
+        out = k > 0
+        sign, k, dzo = torch.sign(z[out]), k[out], dz[out]
+        g[:5] += 2 * (dzo * (sign * k)[:, None]).sum(0)
+        g[6] = -k.sum()
+        H[:5, :5] += 2 * dzo.T @ dzo + 2 * second_z(sign * k, z[out])
+        H[:5, 6] = H[6, :5] = -(dzo * sign[:, None]).sum(0)
+        H[6, 6] = out.sum() / 2
+        # the priors
+        g[:3] += 2 * lam * (c - c_m)
+        H[:3, :3] += 2 * lam * torch.eye(3, dtype=x.dtype)
+        g[6] += 2 * lam_h * h
+        H[6, 6] += 2 * lam_h
+        return g, H
+
+    return derivatives
 
 
 def algebraic_sphere(points: torch.Tensor, *, robust: bool = False,
