@@ -4,16 +4,17 @@
 cores; this prints what each stage costs in core-seconds (process CPU time, all threads and child
 processes counted) per episode of the built-in mug (300 frames, cameras at --image-size), so that a
 user can size a cluster and see where the time goes:
-- prepare: deformation, transfer, collision checks and IK of --variants variants in one batch
-  (`Augmenter.jobs`), per variant;
+- prepare: what the main job does for an object before its rollouts (`pipeline.prepare_object`: the
+  region detection, the deformation of --variants variants in float64 with their quality scores,
+  transfer, collision checks, IK and the rollouts' jobs), per variant;
 - simulate: the whole-robot collision check and the MuJoCo rollout without cameras;
 - cameras: what rendering the front and wrist cameras at every frame adds;
-- store: the resumable work file of a finished episode (`write_npz`, compressed, as the main job
-  keeps it);
+- store: the object's surface samples placed frame by frame and the resumable work file of a finished
+  episode (`write_npz`, compressed), as the main job keeps it;
 - write: the LeRobot dataset writer (`EpisodeWriter`), H.264 videos and PNG frames.
 Last line: one JSON object, with the episodes per hour that 2 cores would make were the stages all
 that ran (no start-up, no report pictures).
-Run: python benchmarks/episode_cost.py [--variants 8] [--image-size 128]
+Run: python benchmarks/episode_cost.py [--variants 24] [--image-size 128]
 """
 
 from __future__ import annotations
@@ -27,12 +28,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from slipdiff.atomic import write_npz
-from slipdiff.augmenter import Augmenter
-from slipdiff.correspondence import placed
+from slipdiff.correspondence import points_in_world
 from slipdiff.lerobot_io import EpisodeWriter, pose_to_vector
+from slipdiff.pipeline import Config, Source, prepare_object
 from slipdiff.sim.replay import actions_from_targets
 from slipdiff.sim.validate import run_job
 
@@ -49,11 +49,10 @@ def timed(fn, *args, **kwargs):
     return out, cpu_seconds() - start
 
 
-def episode_of(job, points: np.ndarray, rollout) -> dict:
-    """The episode the main job writes for a rollout (its object points placed frame by frame)."""
-    poses = rollout.object_poses
+def episode_of(job, object_points: np.ndarray, rollout) -> dict:
+    """The episode the main job writes for a rollout (object_points: its surface samples frame by frame)."""
     return {"state": rollout.qpos, "action": actions_from_targets(job.q, job.fingers),
-            "object_pose": pose_to_vector(poses), "object_points": placed(points, poses), "images": rollout.images,
+            "object_pose": pose_to_vector(rollout.object_poses), "object_points": object_points, "images": rollout.images,
             "edit_set": json.dumps({"name": "benchmark"}), "task": "pick up the mug and place it at the goal",
             "success": True, "object": "mug", "variant": 0}
 
@@ -73,14 +72,14 @@ def writer_cost(episodes: list[dict], image_size: int, images: str) -> float:
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--variants", type=int, default=8)
+    parser.add_argument("--variants", type=int, default=24)
     parser.add_argument("--image-size", type=int, default=128)
     args = parser.parse_args()
-    aug = Augmenter("mug")
-    params = aug.get_params(torch.Generator().manual_seed(0), args.variants)
-    aug.jobs(params[:2])  # warm: factorisations, convex parts, the demo
-    made, prepare = timed(aug.jobs, params)
-    jobs = [m for m in made if m is not None]
+    with tempfile.TemporaryDirectory() as tmp:
+        config = Config([{"name": "mug"}], variants=args.variants, image_size=args.image_size)
+        prepare_object(Source("mug"), Path(tmp), config)  # warm: the demo and the convex parts in their caches
+        prepared, prepare = timed(prepare_object, Source("mug"), Path(tmp), config)
+    jobs = [(job, points) for b, _, job, points, _ in prepared.todo if b > 0]  # the variants, not the canonical
     simulate, cameras, store, episodes = [], [], [], []
     for job, points in jobs:
         (_, rollout), plain = timed(run_job, dataclasses.replace(job, image_size=0))
@@ -89,13 +88,15 @@ def main():
         simulate.append(plain)
         cameras.append(seen - plain if args.image_size else 0.0)
         if rollout is not None:
-            episodes.append(episode_of(job, points, rollout))
+            seen, placing = timed(points_in_world, points, prepared.faces, prepared.samples, rollout.object_poses)
+            episodes.append(episode_of(job, seen, rollout))
+            store.append(placing)
     with tempfile.TemporaryDirectory() as tmp:
         for k, ep in enumerate(episodes):
             arrays = {key: v for key, v in ep.items() if isinstance(v, np.ndarray)}
             images = {f"images_{c}": v for c, v in ep["images"].items()}
-            store.append(timed(write_npz, Path(tmp) / f"{k}.npz", True, **arrays, **images)[1])
-    figures = {"prepare": prepare / len(params), "simulate": float(np.mean(simulate)), "cameras": float(np.mean(cameras)),
+            store[k] += timed(write_npz, Path(tmp) / f"{k}.npz", True, **arrays, **images)[1]
+    figures = {"prepare": prepare / args.variants, "simulate": float(np.mean(simulate)), "cameras": float(np.mean(cameras)),
                "store": float(np.mean(store)), "write_video": writer_cost(episodes, args.image_size, "video"),
                "write_png": writer_cost(episodes, args.image_size, "png")}
     per_episode = sum(v for k, v in figures.items() if k != "write_png")
@@ -103,7 +104,7 @@ def main():
     for name, value in figures.items():
         print(f"{name:<12} {value:>18.3f}")
     print(f"{'total':<12} {per_episode:>18.3f}   (with video; 2 cores: {7200 / per_episode:.0f} episodes per hour)")
-    print(json.dumps({"object": "mug", "episodes": len(episodes), "variants": len(params), "image_size": args.image_size,
+    print(json.dumps({"object": "mug", "episodes": len(episodes), "variants": args.variants, "image_size": args.image_size,
                       "core_seconds_per_episode": {k: round(v, 4) for k, v in figures.items()},
                       "total_core_seconds": round(per_episode, 4),
                       "episodes_per_hour_on_2_cores": round(7200 / per_episode, 1)}))

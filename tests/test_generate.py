@@ -168,7 +168,7 @@ def test_lerobots_own_trainer_runs_on_a_generated_dataset(small_run, tmp_path):
 def test_kill_minus_nine_leaves_a_loadable_dataset_and_the_rerun_completes(tmp_path, backend):
     run = tmp_path / "run"
     cmd = [EXE, "generate", "--objects", "hex_nut", "hex_screw", "--variants", "2", "--workers", "1", "--out", str(run),
-           "--backend", backend]
+           "--backend", backend, "--image-size", "32"]
     env = {**os.environ, "SLIPDIFF_REBUILD_SECONDS": "0"}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 240

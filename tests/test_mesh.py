@@ -94,8 +94,8 @@ def test_real_can_with_lid_and_cracks_prepares(shared_meshes):
 
 
 def test_decimates_scans_above_the_face_limit():
-    scan = trimesh.creation.icosphere(subdivisions=8)  # 1.3M faces
-    assert len(scan.faces) > 1_000_000
+    scan = trimesh.creation.icosphere(subdivisions=7)  # 328k faces
+    assert len(scan.faces) > 300_000
     mesh = prepare(scan)
     assert mesh.num_faces <= 200_000 and mesh.watertight
     assert any("decimated" in r for r in mesh.repairs)
