@@ -121,13 +121,15 @@ def fit_sphere(points: torch.Tensor, *, tol: float = 1e-5, max_iter: int = 50) -
     _check(points, 4, "sphere")
     c0, r0 = algebraic_sphere(points, robust=True)
 
-    def energy(x):
-        return ((points - x[:3]).norm(dim=1) - x[3]).pow(2).sum()
-
-    res = newton(energy, _sphere_derivatives(points), torch.cat([c0, r0[None]]), tol=tol, max_iter=max_iter)
+    res = newton(_sphere_energy(points), _sphere_derivatives(points), torch.cat([c0, r0[None]]), tol=tol, max_iter=max_iter)
     c, r = res.x[:3], float(res.x[3])
     rms = float(((points - c).norm(dim=1) - r).pow(2).mean().sqrt())
     return SphereFit(c, abs(r), rms, res.iterations, res.converged)
+
+
+def _sphere_energy(points: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The sum of squared distances (|p - c| - r)^2 at x = (c, r)."""
+    return lambda x: ((points - x[:3]).norm(dim=1) - x[3]).pow(2).sum()
 
 
 def _sphere_derivatives(points: torch.Tensor) -> Derivatives:
@@ -182,18 +184,8 @@ def _newton_cylinder(points, axis0, c_m, lam, lam_h, tol, max_iter):
 
     def make(a0):
         basis = tangent_basis(a0)
-
-        def energy(x):
-            c, a = x[:3], a0 + basis @ x[3:5]
-            a = a / a.norm()
-            d = points - c
-            z = d @ a
-            rho = (d - z[:, None] * a).norm(dim=1)
-            side = (rho - x[5]).pow(2).sum()
-            caps = torch.relu(z.abs() - x[6] / 2).pow(2).sum()
-            return side + caps + lam * (c - c_m).pow(2).sum() + lam_h * x[6].pow(2)
-
-        return energy, _cylinder_derivatives(points, a0, basis, c_m, lam, lam_h), basis
+        return (_cylinder_energy(points, a0, basis, c_m, lam, lam_h), _cylinder_derivatives(points, a0, basis, c_m, lam, lam_h),
+                basis)
 
     energy, derivatives, basis = make(axis0)
     state = {"a0": axis0, "basis": basis}
@@ -219,6 +211,22 @@ def _newton_cylinder(points, axis0, c_m, lam, lam_h, tol, max_iter):
     lo, hi = float(z.min()), float(z.max())
     fit = CylinderFit(c + a * (lo + hi) / 2, a, abs(r), hi - lo, rms, res.iterations, res.converged)
     return fit, energy_value
+
+
+def _cylinder_energy(points, a0, basis, c_m, lam, lam_h) -> Callable[[torch.Tensor], torch.Tensor]:
+    """Eq. 1 at x = (c, t, r, h), the axis a0 + B t normalised (B: the tangent basis at a0)."""
+
+    def energy(x):
+        c, a = x[:3], a0 + basis @ x[3:5]
+        a = a / a.norm()
+        d = points - c
+        z = d @ a
+        rho = (d - z[:, None] * a).norm(dim=1)
+        side = (rho - x[5]).pow(2).sum()
+        caps = torch.relu(z.abs() - x[6] / 2).pow(2).sum()
+        return side + caps + lam * (c - c_m).pow(2).sum() + lam_h * x[6].pow(2)
+
+    return energy
 
 
 def _cylinder_derivatives(points, a0, basis, c_m, lam, lam_h) -> Derivatives:

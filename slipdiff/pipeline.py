@@ -5,8 +5,8 @@ scripted expert records it first), the category preset's variants, the demo tran
 variant and solved for joints, every variant replayed in MuJoCo with the camera on and judged. Each
 finished episode is written at once to ``OUT/work/OBJECT/variant_NNN.npz`` (atomically); after every
 object the report is rewritten, and the dataset ``OUT/dataset`` is written in a thread while the
-rollouts run (`DatasetStream`) and swapped in atomically at the end and whenever REBUILD_SECONDS
-have passed since the last swap. So a killed run leaves a dataset that loads (the last one swapped
+rollouts run, episode by episode as they finish (`DatasetStream`), and swapped in atomically at the
+end and, after an object, whenever REBUILD_SECONDS have passed since the last swap. So a killed run leaves a dataset that loads (the last one swapped
 in), and the same command resumes where it stopped, without duplicating or losing episodes. An
 ``OUT`` made with another configuration is refused.
 """
@@ -19,7 +19,7 @@ import os
 import queue
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -53,6 +53,7 @@ REBUILD_SECONDS = float(os.environ.get("SLIPDIFF_REBUILD_SECONDS", 600))
 # per-variant records
 FORMAT = 2
 POINTS = 256  # surface points of the object per frame in observation.object_points
+PREPARED_AHEAD = 2  # objects whose deformation, transfer and IK run ahead of the rollouts
 
 
 @dataclass
@@ -216,15 +217,15 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
     started = time.perf_counter()
     stream = DatasetStream(out, config, images)
     try:
-        # each object is prepared on the backend one object ahead of the rollouts (on the device, by
-        # the driver itself, where the device is a GPU)
+        # objects are prepared on the backend PREPARED_AHEAD objects ahead of the rollouts, so that no
+        # worker waits for the first (on the device, by the driver itself, where the device is a GPU)
         prepare = pool.submit if device.type == "cpu" else run_now
-        ahead = prepare(prepare_object, sources[0], out, config, str(device))
-        for k, source in enumerate(tqdm(sources, desc="objects", disable=not progress)):
-            prepared = ahead.result()
-            if k + 1 < len(sources):
-                ahead = prepare(prepare_object, sources[k + 1], out, config, str(device))
-            results.append(_simulate_object(prepared, out / "report", seconds, pool, progress))
+        ahead = deque(prepare(prepare_object, s, out, config, str(device)) for s in sources[:PREPARED_AHEAD])
+        for k in tqdm(range(len(sources)), desc="objects", disable=not progress):
+            prepared = ahead.popleft().result()
+            if k + PREPARED_AHEAD < len(sources):
+                ahead.append(prepare(prepare_object, sources[k + PREPARED_AHEAD], out, config, str(device)))
+            results.append(_simulate_object(prepared, out / "report", seconds, pool, stream, progress))
             last = k == len(sources) - 1
             stream.add(results[-1], last)
             if last:
@@ -318,12 +319,16 @@ def prepare_object(source: Source, out: Path, config: Config, device: str = "cpu
     return prepared
 
 
-def _simulate_object(prepared: Prepared, pictures: Path, seconds: Counter, pool, progress: bool) -> ObjectResult:
-    """Run the prepared object's rollouts on the backend and store each finished episode as it comes."""
+def _simulate_object(prepared: Prepared, pictures: Path, seconds: Counter, pool, stream: DatasetStream,
+                     progress: bool) -> ObjectResult:
+    """Run the prepared object's rollouts on the backend, store each finished episode as it comes and
+    hand it to the dataset writer, in variant order (with those an earlier run finished)."""
     seconds.update(prepared.seconds)
     result, records = prepared.result, prepared.records
     if result.error is not None:
         return result
+    # the rollouts go to the backend first, so that its workers run them while the driver draws
+    runs = pool.map(run_job, [job for _, _, job, _, _ in prepared.todo])
     t = time.perf_counter()
     aug = prepared.augmentation
     write_variants(aug, pictures / "variants" / result.name)
@@ -332,13 +337,21 @@ def _simulate_object(prepared: Prepared, pictures: Path, seconds: Counter, pool,
         write_npz(path, record=np.array(json.dumps(record)))
     seconds["pictures"] += time.perf_counter() - t
     t = time.perf_counter()
-    runs = pool.map(run_job, [job for _, _, job, _, _ in prepared.todo])
+    streamed = 1  # the next variant index b to hand to the writer (0, the canonical, is no episode)
+
+    def stream_through(b: int) -> None:
+        nonlocal streamed
+        for k in range(streamed, b + 1):
+            stream.add_episode(result.name, k - 1)
+        streamed = max(streamed, b + 1)
+
     for (b, path, job, points, grasp), (verdict, rollout) in tqdm(zip(prepared.todo, runs), total=len(prepared.todo),
                                                                  desc=f"simulate {result.name} ({pool.name})",
                                                                  disable=not progress, leave=False):
         records[b] = _record(b - 1, prepared.names[b], verdict.cause, grasp, verdict.figures)
         if rollout is None:  # the path collided: not simulated
             write_npz(path, record=np.array(json.dumps(records[b])))
+            stream_through(b)
             continue
         images = {f"images_{c}": v for c, v in rollout.images.items()}
         write_npz(path, True, record=np.array(json.dumps(records[b])), state=rollout.qpos,
@@ -346,6 +359,8 @@ def _simulate_object(prepared: Prepared, pictures: Path, seconds: Counter, pool,
                   object_points=points_in_world(points, prepared.faces, prepared.samples, rollout.object_poses),
                   edit_set=np.array(json.dumps(prepared.edits[b])), task=np.array(_task(result.name)),
                   moments=prepared.moments, **images, **{f"job_{k}": v for k, v in job_arrays(job).items()})
+        stream_through(b)
+    stream_through(len(prepared.names) - 1)
     seconds["simulate"] += time.perf_counter() - t
     result.records = [records[b] for b in range(1, len(records))]
     return result
@@ -355,35 +370,31 @@ def _task(name: str) -> str:
     return f"pick up the {name.replace('_', ' ')} and place it at the goal"
 
 
-def _finished_episodes(out: Path, config: Config, result: ObjectResult):
-    """The episodes of `result` that go into the dataset (validated, or all simulated ones with
-    keep_failures), read back from their npz files, in variant order."""
-    for k in range(result.variants):
-        path = out / "work" / result.name / f"variant_{k:03d}.npz"
-        if not path.exists():
-            continue
-        with np.load(path) as e:
-            record = json.loads(str(e["record"]))
-            if "state" not in e.files or not (record["success"] or config.keep_failures):
-                continue
-            yield {"state": e["state"], "action": e["action"], "object_pose": e["object_pose"],
-                   "object_points": e["object_points"],
-                   "images": {c: e[f"images_{c}"] for c in CAMERAS if f"images_{c}" in e.files},
-                   "edit_set": str(e["edit_set"]), "task": str(e["task"]), "object": result.name,
-                   **{k: record[k] for k in ("variant", "success", "cause", "grasp", "figures")}}
+def _episode(out: Path, config: Config, name: str, k: int) -> dict | None:
+    """Variant k of object `name` as the dataset has it, read back from its npz file; None where it
+    is no episode of the dataset (not simulated, or failed without keep_failures)."""
+    with np.load(out / "work" / name / f"variant_{k:03d}.npz") as e:
+        record = json.loads(str(e["record"]))
+        if "state" not in e.files or not (record["success"] or config.keep_failures):
+            return None
+        return {"state": e["state"], "action": e["action"], "object_pose": e["object_pose"],
+                "object_points": e["object_points"],
+                "images": {c: e[f"images_{c}"] for c in CAMERAS if f"images_{c}" in e.files},
+                "edit_set": str(e["edit_set"]), "task": str(e["task"]), "object": name,
+                **{key: record[key] for key in ("variant", "success", "cause", "grasp", "figures")}}
 
 
 class DatasetStream:
-    """OUT/dataset written in a thread while the rollouts run: each object's episodes are added as the
-    object is done, and the dataset is swapped in at the end and, on a long run, whenever
-    REBUILD_SECONDS have passed (then the next build starts over with every episode so far), so a
-    killed run leaves the last complete dataset."""
+    """OUT/dataset written in a thread while the rollouts run: each finished episode is added as it
+    comes (`add_episode`), and after an object (`add`) the dataset is swapped in, at the end and, on a
+    long run, whenever REBUILD_SECONDS have passed (then the next build starts over with every episode
+    so far), so a killed run leaves the last complete dataset."""
 
     def __init__(self, out: Path, config: Config, images: str):
         self.out, self.config, self.images = out, config, images
         self.dataset: Path | None = None  # the last dataset swapped in
         self.seconds = 0.0  # spent writing, in the thread
-        self._done: list[ObjectResult] = []
+        self._added: list[tuple[str, int]] = []  # (object, variant) of every episode written so far
         self._queue: queue.Queue = queue.Queue()
         self._error: BaseException | None = None
         self._writer = self._new_writer()
@@ -395,32 +406,42 @@ class DatasetStream:
                              repo_id="slipdiff/augmented",
                              extra_meta={"stage2": self.config.stage2, "friction": self.config.friction})
 
+    def add_episode(self, name: str, k: int) -> None:
+        """Queue variant k of object `name`, its work file written: it joins the dataset if it validated
+        (or, with keep_failures, if it was simulated)."""
+        self._queue.put((name, k))
+
     def add(self, result: ObjectResult, last: bool) -> None:
-        """Queue a finished object's episodes; after the last one the dataset is swapped in."""
+        """Say that an object is done, all its episodes queued; after the last one the dataset is swapped in."""
         self._queue.put((result, last))
 
     def _run(self) -> None:
         swapped, last = time.perf_counter(), False
         try:
             while not last:
-                result, last = self._queue.get()
+                item = self._queue.get()
                 t = time.perf_counter()
-                self._done.append(result)
-                self._add(result)
-                if last or t - swapped >= REBUILD_SECONDS:
-                    self.dataset = self._writer.finish() or self.dataset
-                    swapped = time.perf_counter()
-                    if not last:  # the next build starts over with every episode so far
-                        self._writer = self._new_writer()
-                        for done in self._done:
-                            self._add(done)
+                if isinstance(item[0], str):  # an episode
+                    if self._write(*item):
+                        self._added.append(item)
+                else:  # an object done
+                    last = item[1]
+                    if last or t - swapped >= REBUILD_SECONDS:
+                        self.dataset = self._writer.finish() or self.dataset
+                        swapped = time.perf_counter()
+                        if not last:  # the next build starts over with every episode so far
+                            self._writer = self._new_writer()
+                            for name, k in self._added:
+                                self._write(name, k)
                 self.seconds += time.perf_counter() - t
         except BaseException as exc:  # raised in the driver by `finish`
             self._error = exc
 
-    def _add(self, result: ObjectResult) -> None:
-        for episode in _finished_episodes(self.out, self.config, result):
+    def _write(self, name: str, k: int) -> bool:
+        episode = _episode(self.out, self.config, name, k)
+        if episode is not None:
             self._writer.add(episode)
+        return episode is not None
 
     def finish(self) -> Path | None:
         """Wait for the writer; the dataset's path (None when no episode validated)."""

@@ -73,29 +73,18 @@ def test_fits_refuse_too_few_or_bad_points():
 def test_the_closed_form_derivatives_are_autograds():
     """Newton runs on closed-form gradients and Hessians: they must be autograd's (float64), for the
     cylinder with points beyond both caps and an axis off the points' own, and for the sphere."""
-    from slipdiff.fit import _cylinder_derivatives, _sphere_derivatives, tangent_basis
+    from slipdiff.fit import _cylinder_derivatives, _cylinder_energy, _sphere_derivatives, _sphere_energy, tangent_basis
 
     points, _, axis, centre = _cylinder_points(300, height=2.0, noise=0.05, seed=5)
     a0 = torch.nn.functional.normalize(axis + torch.tensor([0.05, -0.08, 0.02], dtype=torch.float64), dim=0)
-    basis, prior = tangent_basis(a0), points.mean(dim=0)
-    lam, lam_h = 1e-4, 1e-6
-
-    def cylinder(x):
-        c, a = x[:3], a0 + basis @ x[3:5]
-        a = a / a.norm()
-        d = points - c
-        z = d @ a
-        rho = (d - z[:, None] * a).norm(dim=1)
-        return ((rho - x[5]).pow(2).sum() + torch.relu(z.abs() - x[6] / 2).pow(2).sum()
-                + lam * (c - prior).pow(2).sum() + lam_h * x[6].pow(2))
-
-    def sphere(x):
-        return ((points - x[:3]).norm(dim=1) - x[3]).pow(2).sum()
-
+    cylinder = (points, a0, tangent_basis(a0), points.mean(dim=0), 1e-4, 1e-6)
     x = torch.cat([centre + 0.02, torch.zeros(2, dtype=torch.float64), torch.tensor([0.28, 1.6], dtype=torch.float64)])
     assert int(((points - x[:3]) @ a0).abs().gt(0.8).sum()) > 10  # the caps' term is in play
-    for energy, closed, at in [(cylinder, _cylinder_derivatives(points, a0, basis, prior, lam, lam_h), x),
-                               (sphere, _sphere_derivatives(points), torch.cat([centre, torch.tensor([0.5], dtype=torch.float64)]))]:
+    for energy, closed, at in [(_cylinder_energy(*cylinder), _cylinder_derivatives(*cylinder), x),
+                               (_sphere_energy(points), _sphere_derivatives(points),
+                                torch.cat([centre, torch.tensor([0.5], dtype=torch.float64)]))]:
         g, H = closed(at)
         torch.testing.assert_close(g, torch.func.grad(energy)(at), rtol=1e-10, atol=1e-10)
-        torch.testing.assert_close(H, torch.func.hessian(energy)(at), rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(H, torch.func.jacrev(torch.func.grad(energy))(at), rtol=1e-10, atol=1e-10)
+    with pytest.raises(ValueError, match="t = 0"):  # they are the derivatives at the axis a0 itself
+        _cylinder_derivatives(*cylinder)(x + torch.tensor([0, 0, 0, 0.1, 0, 0, 0], dtype=torch.float64))

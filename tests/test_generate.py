@@ -185,6 +185,21 @@ def test_kill_minus_nine_leaves_a_loadable_dataset_and_the_rerun_completes(tmp_p
     assert len(keys) == len(set(keys)) == 4
     assert LeRobotDataset("slipdiff/augmented", root=run / "dataset").num_episodes == 4
     assert len(list(run.glob(".dataset-*"))) == 1  # the killed run's unfinished build was cleared away
+    assert keys == sorted(keys, key=lambda key: (["hex_nut", "hex_screw"].index(key[0]), key[1]))
+
+
+def test_episodes_finished_by_an_earlier_run_take_their_place_in_variant_order(tmp_path):
+    """The writer gets each episode as its rollout finishes, and those an earlier run finished where they
+    belong: a rerun that has only the middle variant to redo writes the variants in order."""
+    from slipdiff.pipeline import Source, generate
+
+    run = tmp_path / "run"
+    generate([Source("hex_nut")], run, variants=3, image_size=0, progress=False)
+    (run / "work" / "hex_nut" / "variant_001.npz").unlink()
+    summary = generate([Source("hex_nut")], run, variants=3, image_size=0, progress=False)
+    assert summary["episodes"] == 3 and (run / "work" / "hex_nut" / "variant_001.npz").exists()
+    assert [e["variant"] for e in _episodes(run)] == [0, 1, 2]
+    assert import_lerobot()("slipdiff/augmented", root=run / "dataset").num_episodes == 3
 
 
 @pytest.mark.parametrize("extent,category,unit", [(95.0, "container", "mm"), (9.5, "container", "cm"),
