@@ -5,7 +5,8 @@ writer, the driver, stores each finished episode as it comes (resumable: a kille
 finished episode, and a rerun redoes only what is missing); `submit` runs one call as a task (the main
 job prepares the next object that way: deformation, transfer and IK while the rollouts run).
 
-- `local`: the driver itself with one worker, else that many spawned processes.
+- `local`: the driver itself with one worker, else that many spawned processes, each running torch
+  in one thread.
 - `ray`: one Ray task per job. With no address a local Ray cluster is started for the run, `workers`
   CPUs, no dashboard, no usage statistics, nothing reached outside the machine; with an address
   (HOST:PORT or "auto") the run joins that cluster. A task whose worker dies is retried by Ray
@@ -40,7 +41,8 @@ class LocalBackend:
 
     def __init__(self, workers: int):
         self.workers = workers
-        self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) if workers > 1 else None
+        self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                         initializer=_one_torch_thread) if workers > 1 else None
 
     def map(self, fn, jobs: list):
         return self._pool.map(fn, jobs) if self._pool is not None else map(fn, jobs)
@@ -110,6 +112,15 @@ class RayBackend:
 
     def shutdown(self) -> None:
         self._ray.shutdown()
+
+
+def _one_torch_thread() -> None:
+    """A worker's torch runs its ops in one thread, as Ray's workers do (OMP_NUM_THREADS=1): the
+    workers are the parallelism, and torch's own threads beside them oversubscribe the cores (two
+    objects prepared at once, each deformation on as many threads as there are cores)."""
+    import torch
+
+    torch.set_num_threads(1)
 
 
 def _pickled(fn, *args) -> bytes:
