@@ -6,9 +6,10 @@ variant and solved for joints, every variant replayed in MuJoCo with the camera 
 finished episode is written at once to ``OUT/work/OBJECT/variant_NNN.npz`` (atomically); after every
 object the report is rewritten, and the dataset ``OUT/dataset`` is written in a thread while the
 rollouts run, episode by episode as they finish (`DatasetStream`), and swapped in atomically at the
-end and, after an object, whenever REBUILD_SECONDS have passed since the last swap. So a killed run leaves a dataset that loads (the last one swapped
-in), and the same command resumes where it stopped, without duplicating or losing episodes. An
-``OUT`` made with another configuration is refused.
+end and, after an object, whenever REBUILD_SECONDS have passed since the last swap. So a killed run
+leaves a dataset that loads (the last one swapped in), and the same command resumes where it
+stopped, without duplicating or losing episodes. An ``OUT`` made with another configuration is
+refused.
 """
 
 from __future__ import annotations
