@@ -88,8 +88,8 @@ def main():
         simulate.append(plain)
         cameras.append(seen - plain if args.image_size else 0.0)
         if rollout is not None:
-            seen, placing = timed(points_in_world, points, prepared.faces, prepared.samples, rollout.object_poses)
-            episodes.append(episode_of(job, seen, rollout))
+            object_points, placing = timed(points_in_world, points, prepared.faces, prepared.samples, rollout.object_poses)
+            episodes.append(episode_of(job, object_points, rollout))
             store.append(placing)
     with tempfile.TemporaryDirectory() as tmp:
         for k, ep in enumerate(episodes):
