@@ -172,7 +172,8 @@ def write_variants(aug: Augmentation, out) -> dict:
     from pathlib import Path
 
     from .atomic import write_atomic as atomic
-    from .render import save_panels
+    from .mesh import fewer_faces
+    from .render import PICTURE_FACES, save_panels
 
     out = Path(out)
 
@@ -184,8 +185,9 @@ def write_variants(aug: Augmentation, out) -> dict:
         atomic(out / name, lambda p, v=v: mesh.to_trimesh(v.vertices, input_units=True).export(p, file_type="ply"))
         entries.append({"file": name, **v.summary()})
     atomic(out / "variants.json", lambda p: Path(p).write_text(json.dumps(entries, indent=2)))
-    panels = [{"vertices": mesh.vertices.numpy(), "faces": mesh.faces.numpy(), "colours": "#b0b0b0", "title": "canonical"}]
-    panels += [{"vertices": v.vertices.detach().numpy(), "faces": mesh.faces.numpy(), "colours": "#4c72b0",
+    faces = fewer_faces(mesh.vertices.numpy(), mesh.faces.numpy(), PICTURE_FACES)  # the variants share them
+    panels = [{"vertices": mesh.vertices.numpy(), "faces": faces, "colours": "#b0b0b0", "title": "canonical"}]
+    panels += [{"vertices": v.vertices.detach().numpy(), "faces": faces, "colours": "#4c72b0",
                 "title": v.edit_set.name[:34]} for v in aug.variants]
     atomic(out / "variants.png", lambda p: save_panels(panels, p, columns=5, title=f"{mesh.name}: {len(aug.variants)} variants"))
     return {"canonical": str(out / "canonical.ply"), "variants": len(entries), "json": str(out / "variants.json")}

@@ -220,6 +220,9 @@ CAMERA_KEYS = {"front": IMAGE_KEY, "wrist": WRIST_KEY}
 # decodes with on Debian 12 reads it back (lerobot's default, SVT-AV1, it does not).
 IMAGE_FORMATS = ("video", "png")
 VIDEO_CODEC = "h264"
+# x264 on one thread a camera: a 128-pixel frame is too little to share, and x264's own threads (1.5 a
+# core by default) cost about 10 % more CPU time for the same video (`benchmarks/episode_cost.py`)
+ENCODER_THREADS = 1
 
 
 def episode_features(image_size: int, points: int, images: str = "video") -> dict:
@@ -280,7 +283,8 @@ class EpisodeWriter:
         self._ds = LeRobotDataset.create(self.repo_id, fps=int(round(self.fps)),
                                          features=episode_features(self.image_size, points, self.images),
                                          root=self._target, robot_type=ROBOT_TYPE, use_videos=video, vcodec=VIDEO_CODEC,
-                                         streaming_encoding=video, encoder_queue_maxsize=0)
+                                         streaming_encoding=video, encoder_queue_maxsize=0,
+                                         encoder_threads=ENCODER_THREADS)
 
     def add(self, ep: dict) -> None:
         """Append one episode (see the class notes)."""

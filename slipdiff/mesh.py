@@ -451,6 +451,28 @@ def _refine(tm: trimesh.Trimesh, max_edge: float, repairs: list[str]) -> trimesh
     return refined
 
 
+def fewer_faces(vertices: np.ndarray, faces: np.ndarray, limit: int) -> np.ndarray:
+    """At most `limit` triangles over the same `vertices` that look the same: MeshLab's quadric edge
+    collapse (pymeshlab) with every kept vertex one of the input's, so the result also draws every
+    variant of the mesh (deformed vertices, the same vertex order) without decimating it again. For
+    pictures and cameras, which show no more detail than this."""
+    if len(faces) <= limit:
+        return np.asarray(faces)
+    import pymeshlab
+    from scipy.spatial import cKDTree
+
+    meshes = pymeshlab.MeshSet()
+    meshes.add_mesh(pymeshlab.Mesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int32)))
+    # every option given (see `remesh`); optimalplacement=False keeps the input's vertices
+    meshes.meshing_decimation_quadric_edge_collapse(
+        targetfacenum=int(limit), targetperc=0.0, qualitythr=0.3, preserveboundary=False, boundaryweight=1.0,
+        preservenormal=True, preservetopology=True, optimalplacement=False, planarquadric=True, planarweight=0.001,
+        qualityweight=False, autoclean=True, selected=False)
+    kept = meshes.current_mesh()
+    _, index = cKDTree(vertices).query(kept.vertex_matrix())
+    return index[kept.face_matrix()]
+
+
 def remesh(tm: trimesh.Trimesh, edge: float) -> trimesh.Trimesh:
     """Isotropic remeshing (MeshLab's explicit remeshing, pymeshlab) to `edge`, keeping creases sharper
     than 30 degrees; the vertices stay on the input surface, the triangles come out near equilateral."""

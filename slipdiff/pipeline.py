@@ -36,13 +36,13 @@ from .demo import FPS, METRES_PER_UNIT, cached_demo, object_points, turned_to_re
 from .devices import resolve_device
 from .errors import SlipdiffError
 from .lerobot_io import IMAGE_FORMATS, EpisodeWriter, pose_to_vector
-from .mesh import turned_upright
+from .mesh import fewer_faces, turned_upright
 from .objects import builtin_names, load_object
 from .render import regions_picture
 from .report import write_report
 from .sim import convex_parts, embed_parts
 from .sim.replay import actions_from_targets, targets_from_actions
-from .sim.scene import CAMERAS, FRICTION
+from .sim.scene import CAMERA_FACES, CAMERAS, FRICTION
 from .sim.validate import job_arrays, job_from_arrays, run_job, variant_job
 from .transfer import STAGE2, check_collisions, solve_joints, transfer
 
@@ -51,8 +51,9 @@ TYPICAL_SIZE = {"gear": 0.06, "fastener": 0.04, "bracket": 0.08, "container": 0.
 UNITLESS_RATIO = 5.0  # beyond this from the typical size with every unit, a file has no length unit
 REBUILD_SECONDS = float(os.environ.get("SLIPDIFF_REBUILD_SECONDS", 600))
 # 2: action[t] is the command after frame t (the next targets), a wrist camera, the object's points,
-# per-variant records
-FORMAT = 2
+# per-variant records; 3: the cameras see the object's surface (before: its convex parts), so a run
+# of format 2 is not resumed into one dataset with format 3's episodes
+FORMAT = 3
 POINTS = 256  # surface points of the object per frame in observation.object_points
 PREPARED_AHEAD = 2  # objects whose deformation, transfer and IK run ahead of the rollouts
 
@@ -299,6 +300,7 @@ def prepare_object(source: Source, out: Path, config: Config, device: str = "cpu
     canonical, prepared.faces = object_points(mesh), mesh.faces.numpy()
     prepared.samples = surface_samples(mesh, POINTS)
     parts = embed_parts(convex_parts(canonical, prepared.faces), canonical, prepared.faces)
+    surface_faces = fewer_faces(canonical, prepared.faces, CAMERA_FACES) if config.image_size else None
     causes = moved.causes()
     prepared.names = ["canonical"] + [v.edit_set.name for v in aug.variants]
     prepared.edits = [{"name": "canonical", "edits": []}] + [v.edit_set.to_dict() for v in aug.variants]
@@ -313,7 +315,7 @@ def prepare_object(source: Source, out: Path, config: Config, device: str = "cpu
             prepared.refused.append((path, prepared.records[b]))
         else:
             points = object_points(mesh, vertices[b])
-            job = variant_job(demo, parts, points, moved, b, config.image_size, config.friction)
+            job = variant_job(demo, parts, points, moved, b, config.image_size, config.friction, surface_faces)
             prepared.todo.append((b, path, job, points, moved.grasp_changes[b]))
     p = demo.phases
     prepared.moments = np.array([p.closed - 30, p.closed, p.lifted, (p.lifted + p.lowered) // 2, p.end])

@@ -15,6 +15,9 @@ from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
 from .atomic import write_atomic  # noqa: E402
 
 KIND_COLOURS = {"plane": "#4c72b0", "cylinder": "#dd8452", "sphere": "#55a868", "other": "#b0b0b0"}
+# A panel is about 350 pixels wide: more triangles than this draw no differently, only slower
+# (matplotlib draws a path per triangle: a 20k-face mug's 25 panels took 6 s, 4000 faces each 1.5 s).
+PICTURE_FACES = 4000
 
 
 def draw(ax, vertices: np.ndarray, faces: np.ndarray, colours, title: str = "", view=(25, -60), limits=None) -> None:

@@ -48,3 +48,26 @@ def test_the_front_camera_sees_the_object_at_every_moment(views):
 def test_the_wrist_camera_sees_the_held_object_large(views):
     held = views["wrist"][1:3]
     assert min(s for s, _ in held) > 0.04 and min(w for _, w in held) >= 30  # a mug: 36-41 %
+
+
+def test_the_cameras_draw_the_objects_surface_and_the_physics_keeps_its_parts(nut_demo):
+    mesh, demo = nut_demo
+    points, faces = object_points(mesh), mesh.faces.numpy()
+    parts = convex_parts(points, faces)
+    plain = build_scene(ObjectModel(parts), demo.start_pose, image_size=128)
+    seen = build_scene(ObjectModel(parts, visual=(points, faces)), demo.start_pose, image_size=128)
+    surface = seen.model.geom("object_surface").id
+    assert seen.model.body_mass[seen.object_body] == plain.model.body_mass[plain.object_body]  # massless surface
+    assert (seen.model.geom_contype[surface], seen.model.geom_conaffinity[surface]) == (0, 0)
+    drawn, shares = {}, {}
+    for name, scene in (("parts", plain), ("surface", seen)):
+        mujoco.mj_forward(scene.model, scene.data)
+        renderer = mujoco.Renderer(scene.model, 128, 128)
+        renderer.enable_segmentation_rendering()
+        renderer.update_scene(scene.data, camera="front")
+        ids = renderer.render()[..., 0]
+        renderer.close()
+        drawn[name] = set(np.unique(ids).tolist()) & scene.object_geoms
+        shares[name] = np.isin(ids, list(scene.object_geoms)).mean()
+    assert len(drawn["parts"]) > 1 and drawn["surface"] == {surface}  # no convex part drawn beside the surface
+    assert shares["surface"] == pytest.approx(shares["parts"], rel=0.2)  # the parts' hulls cover the same nut

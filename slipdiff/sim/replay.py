@@ -21,6 +21,7 @@ import numpy as np
 from .scene import Scene
 
 SETTLE = 0.3  # s of physics before the first step, so the object rests on the table
+OBJECT = 2  # the object's role in `_geom_roles` (0 and 1: the fingers')
 
 
 @dataclass
@@ -43,18 +44,17 @@ def _set_initial(scene: Scene, q0: np.ndarray, opening0: float) -> None:
     mujoco.mj_forward(m, d)
 
 
-def _finger_contacts(scene: Scene):
+def _finger_contacts(scene: Scene, role: np.ndarray):
     """Per finger: whether a pad touches the object, the mean contact point and the mean contact
-    normal (pointing into the finger), from MuJoCo's contact arrays."""
+    normal (pointing into the finger), from MuJoCo's contact arrays; role: `_geom_roles`."""
     contacts = scene.data.contact
-    geom1, geom2 = contacts.geom1, contacts.geom2
-    on_object1, on_object2 = np.isin(geom1, list(scene.object_geoms)), np.isin(geom2, list(scene.object_geoms))
+    role1, role2 = role[contacts.geom1], role[contacts.geom2]
     touching = np.zeros(2, bool)
     points = np.full((2, 3), np.nan)
     normals = np.full((2, 3), np.nan)
-    for k, fingers in enumerate(map(list, scene.finger_geoms)):
-        finger2 = np.isin(geom2, fingers)
-        pairs = (np.isin(geom1, fingers) & on_object2) | (finger2 & on_object1)
+    for k in range(2):
+        finger2 = role2 == k
+        pairs = ((role1 == k) & (role2 == OBJECT)) | (finger2 & (role1 == OBJECT))
         if pairs.any():
             sign = np.where(finger2[pairs], 1.0, -1.0)[:, None]  # the frame's normal points from geom1 to geom2
             touching[k] = True
@@ -62,6 +62,15 @@ def _finger_contacts(scene: Scene):
             n = (sign * contacts.frame[pairs, :3]).sum(0)
             normals[k] = n / max(np.linalg.norm(n), 1e-12)
     return touching, points, normals
+
+
+def _geom_roles(scene: Scene) -> np.ndarray:
+    """Per geom: 0 or 1 for the left or right finger's, OBJECT for the object's, -1 for any other."""
+    role = np.full(scene.model.ngeom, -1)
+    role[list(scene.object_geoms)] = OBJECT
+    for k, fingers in enumerate(scene.finger_geoms):
+        role[list(fingers)] = k
+    return role
 
 
 def actions_from_targets(q: np.ndarray, finger_targets: np.ndarray) -> np.ndarray:
@@ -95,6 +104,7 @@ def run(scene: Scene, q0: np.ndarray, finger0: float, steps: int, command, *, fp
                   np.zeros((steps, 2, 3)), np.zeros((steps, 2, 3)))
     frames = {c: [] for c in cameras} if renderer is not None else {}
     previous = np.asarray(q0, np.float64)
+    role = _geom_roles(scene)
     for t in range(steps):
         if t:  # the command issued after frame t - 1
             target, finger = command(t, out)
@@ -109,7 +119,7 @@ def run(scene: Scene, q0: np.ndarray, finger0: float, steps: int, command, *, fp
         out.tcp_poses[t] = scene.tcp_pose()
         out.qpos[t, :7] = d.qpos[scene.arm_qpos]
         out.qpos[t, 7:] = d.qpos[scene.finger_qpos]
-        out.touching[t], out.contact_points[t], out.contact_normals[t] = _finger_contacts(scene)
+        out.touching[t], out.contact_points[t], out.contact_normals[t] = _finger_contacts(scene, role)
         for camera, images in frames.items():
             renderer.update_scene(d, camera=camera)
             images.append(renderer.render().copy())

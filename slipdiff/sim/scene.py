@@ -30,6 +30,14 @@ TIMESTEP = 0.002  # s
 # about 0.5 mm deep instead of 3 mm and cannot pivot on the soft contact.
 CONTACT_SOLREF = [0.005, 1.0]
 CAMERAS = ("front", "wrist")
+# Geom groups: a camera draws groups 0-2 (MuJoCo's default); an object's convex parts go in COLLISION_GROUP
+# when it has a surface to be seen, which is drawn instead (massless, touching nothing): the cameras then
+# see the mug's rim and bore, not the hulls that stand in for them in the physics
+OBJECT_COLOUR = [0.2, 0.5, 0.8, 1]
+COLLISION_GROUP = 3
+# Triangles of the object's surface the cameras draw (`mesh.fewer_faces`): at 128 pixels the wrist
+# camera's close view of a mug's rim shows no more, and Mesa's software renderer pays per triangle
+CAMERA_FACES = 4000
 ROBOT_PRIORITY, TABLE_PRIORITY = 2, 1
 # The front camera: 0.75 m from the middle of the workspace (the start and goal at y = -+0.15, the lift
 # above them), 20 degrees down, a 38 degree field of view (about 52 cm across there).
@@ -42,10 +50,12 @@ WRIST_POSITION, WRIST_TARGET, WRIST_FOVY = np.array([0.06, 0.0, 0.07]), np.array
 
 @dataclass
 class ObjectModel:
-    """An object for simulation: convex parts in its own frame (metres)."""
+    """An object for simulation: convex parts in its own frame (metres), and optionally the surface the
+    cameras see (vertices, faces; same frame): without it they see the convex parts."""
 
     parts: list[tuple[np.ndarray, np.ndarray]]
     density: float = DENSITY
+    visual: tuple[np.ndarray, np.ndarray] | None = None
 
 
 @dataclass
@@ -86,6 +96,7 @@ def build_scene(obj: ObjectModel, start_pose: np.ndarray, *, image_size: int = 1
                 finger_friction: float = FRICTION) -> Scene:
     """Compile the scene with the object at `start_pose` (4, 4) and return it ready to step."""
     spec = panda_spec()
+    spec.compiler.discardvisual = False  # the URDF's visual meshes are gone already; keep the object's surface
     spec.option.timestep = TIMESTEP
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     spec.option.impratio = 10.0
@@ -117,8 +128,14 @@ def build_scene(obj: ObjectModel, start_pose: np.ndarray, *, image_size: int = 1
                       userface=f.astype(np.int32).ravel().tolist())
         body.add_geom(name=f"object_part{i}", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"object_part{i}",
                       density=obj.density, friction=[FRICTION, TORSIONAL_FRICTION, 0.0001], condim=4,
-                      solref=CONTACT_SOLREF,
-                      contype=1, conaffinity=1, rgba=[0.2, 0.5, 0.8, 1])
+                      solref=CONTACT_SOLREF, contype=1, conaffinity=1, rgba=OBJECT_COLOUR,
+                      group=COLLISION_GROUP if obj.visual is not None else 0)
+    if obj.visual is not None:
+        v, f = obj.visual
+        spec.add_mesh(name="object_surface", uservert=np.asarray(v, np.float64).ravel().tolist(),
+                      userface=np.asarray(f, np.int32).ravel().tolist())
+        body.add_geom(name="object_surface", type=mujoco.mjtGeom.mjGEOM_MESH, meshname="object_surface", density=0.0,
+                      contype=0, conaffinity=0, rgba=OBJECT_COLOUR)
     model = spec.compile()
     data = mujoco.MjData(model)
     body_id = model.body("object").id

@@ -44,6 +44,7 @@ class Job:
     image_size: int = 0  # > 0: render every camera at every frame, this many pixels square
     friction: float = FRICTION  # the fingers'
     cameras: tuple = field(default=CAMERAS)
+    surface: tuple | None = None  # (vertices, faces) the cameras see (object frame, m); None: the parts
 
 
 def gripping_frames(phase: np.ndarray) -> np.ndarray:
@@ -54,7 +55,8 @@ def gripping_frames(phase: np.ndarray) -> np.ndarray:
 def run_job(job: Job) -> tuple[Verdict, Rollout | None]:
     """Check the path for robot collisions, then simulate and judge it; image_size > 0 renders the
     cameras at every frame. A colliding path is not simulated (no rollout)."""
-    scene = build_scene(ObjectModel(job.parts), job.start, image_size=max(job.image_size, 64),
+    visual = job.surface if job.image_size else None
+    scene = build_scene(ObjectModel(job.parts, visual=visual), job.start, image_size=max(job.image_size, 64),
                         finger_friction=job.friction)
     hit = robot_collision(scene, job.q, job.fingers, job.object_path, gripping_frames(job.phase))
     if hit is not None:
@@ -70,14 +72,21 @@ def run_job(job: Job) -> tuple[Verdict, Rollout | None]:
 
 
 def variant_job(demo, parts: PartEmbedding, variant: np.ndarray, transfer, b: int, image_size: int = 0,
-                friction: float = FRICTION) -> Job:
+                friction: float = FRICTION, surface_faces: np.ndarray | None = None) -> Job:
     """The job for variant b of `transfer` (the variant's points in metres; `parts`: the canonical
-    object's convex parts embedded on its surface, `collision.embed_parts`)."""
+    object's convex parts embedded on its surface, `collision.embed_parts`). With image_size > 0 and
+    `surface_faces` (triangles over the canonical's vertices, `mesh.fewer_faces`), the cameras see the
+    variant's surface through them."""
+    surface = None
+    if image_size and surface_faces is not None:
+        kept, faces = np.unique(surface_faces, return_inverse=True)
+        surface = (variant[kept], faces.reshape(-1, 3))
     return Job(demo.fps, demo.phase, demo.phases, parts.carry(variant),
                transfer.start[b].detach().numpy(),
                transfer.goal[b].detach().numpy(), transfer.contacts[b].detach().numpy(),
                transfer.joints.q[b].detach().numpy(), transfer.fingers[b].detach().numpy(),
-               (variant.min(0) + variant.max(0)) / 2, transfer.object_poses[b].detach().numpy(), image_size, friction)
+               (variant.min(0) + variant.max(0)) / 2, transfer.object_poses[b].detach().numpy(), image_size, friction,
+               surface=surface)
 
 
 def demo_carries_over(demo, job: Job) -> bool:
