@@ -12,6 +12,8 @@ user can size a cluster and see where the time goes:
 - store: the object's surface samples placed frame by frame and the resumable work file of a finished
   episode (`write_npz`, compressed), as the main job keeps it;
 - write: the LeRobot dataset writer (`EpisodeWriter`), H.264 videos and PNG frames.
+Torch runs on one thread, as in the main job's worker processes (two workers on two cores), so
+torch's threading adds no CPU time the main job does not spend.
 Last line: one JSON object, with the episodes per hour that 2 cores would make were the stages all
 that ran (no start-up, no report pictures).
 Run: python benchmarks/episode_cost.py [--variants 24] [--image-size 128]
@@ -28,6 +30,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from slipdiff.atomic import write_npz
 from slipdiff.correspondence import points_in_world
@@ -75,6 +78,7 @@ def main():
     parser.add_argument("--variants", type=int, default=24)
     parser.add_argument("--image-size", type=int, default=128)
     args = parser.parse_args()
+    torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
         config = Config([{"name": "mug"}], variants=args.variants, image_size=args.image_size)
         prepare_object(Source("mug"), Path(tmp), config)  # warm: the demo and the convex parts in their caches

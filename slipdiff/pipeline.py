@@ -56,6 +56,9 @@ REBUILD_SECONDS = float(os.environ.get("SLIPDIFF_REBUILD_SECONDS", 600))
 FORMAT = 3
 POINTS = 256  # surface points of the object per frame in observation.object_points
 PREPARED_AHEAD = 2  # objects whose deformation, transfer and IK run ahead of the rollouts
+# Episodes handed to the dataset writer in memory while it is behind (about 30 MB each with cameras);
+# beyond these it reads them back from their work files
+EPISODES_IN_MEMORY = 16
 
 
 @dataclass
@@ -341,11 +344,12 @@ def _simulate_object(prepared: Prepared, pictures: Path, seconds: Counter, pool,
     seconds["pictures"] += time.perf_counter() - t
     t = time.perf_counter()
     streamed = 1  # the next variant index b to hand to the writer (0, the canonical, is no episode)
+    finished: dict[int, dict] = {}  # b -> the arrays of an episode this run stored, until handed over
 
     def stream_through(b: int) -> None:
         nonlocal streamed
         for k in range(streamed, b + 1):
-            stream.add_episode(result.name, k - 1)
+            stream.add_episode(result.name, k - 1, finished.pop(k, None))
         streamed = max(streamed, b + 1)
 
     for (b, path, job, points, grasp), (verdict, rollout) in tqdm(zip(prepared.todo, runs), total=len(prepared.todo),
@@ -357,11 +361,12 @@ def _simulate_object(prepared: Prepared, pictures: Path, seconds: Counter, pool,
             stream_through(b)
             continue
         images = {f"images_{c}": v for c, v in rollout.images.items()}
-        write_npz(path, True, record=np.array(json.dumps(records[b])), state=rollout.qpos,
-                  action=actions_from_targets(job.q, job.fingers), object_pose=pose_to_vector(rollout.object_poses),
-                  object_points=points_in_world(points, prepared.faces, prepared.samples, rollout.object_poses),
-                  edit_set=np.array(json.dumps(prepared.edits[b])), task=np.array(_task(result.name)),
-                  moments=prepared.moments, **images, **{f"job_{k}": v for k, v in job_arrays(job).items()})
+        finished[b] = {"record": np.array(json.dumps(records[b])), "state": rollout.qpos,
+                       "action": actions_from_targets(job.q, job.fingers), "object_pose": pose_to_vector(rollout.object_poses),
+                       "object_points": points_in_world(points, prepared.faces, prepared.samples, rollout.object_poses),
+                       "edit_set": np.array(json.dumps(prepared.edits[b])), "task": np.array(_task(result.name)),
+                       "moments": prepared.moments, **images}
+        write_npz(path, True, **finished[b], **{f"job_{k}": v for k, v in job_arrays(job).items()})
         stream_through(b)
     stream_through(len(prepared.names) - 1)
     seconds["simulate"] += time.perf_counter() - t
@@ -373,18 +378,17 @@ def _task(name: str) -> str:
     return f"pick up the {name.replace('_', ' ')} and place it at the goal"
 
 
-def _episode(out: Path, config: Config, name: str, k: int) -> dict | None:
-    """Variant k of object `name` as the dataset has it, read back from its npz file; None where it
-    is no episode of the dataset (not simulated, or failed without keep_failures)."""
-    with np.load(out / "work" / name / f"variant_{k:03d}.npz") as e:
-        record = json.loads(str(e["record"]))
-        if "state" not in e.files or not (record["success"] or config.keep_failures):
-            return None
-        return {"state": e["state"], "action": e["action"], "object_pose": e["object_pose"],
-                "object_points": e["object_points"],
-                "images": {c: e[f"images_{c}"] for c in CAMERAS if f"images_{c}" in e.files},
-                "edit_set": str(e["edit_set"]), "task": str(e["task"]), "object": name,
-                **{key: record[key] for key in ("variant", "success", "cause", "grasp", "figures")}}
+def _episode(arrays, config: Config, name: str) -> dict | None:
+    """The episode the dataset has of a variant's stored arrays (its work file, or what was written to
+    it); None where it is no episode of the dataset (not simulated, or failed without keep_failures)."""
+    record = json.loads(str(arrays["record"]))
+    if "state" not in arrays or not (record["success"] or config.keep_failures):
+        return None
+    return {"state": arrays["state"], "action": arrays["action"], "object_pose": arrays["object_pose"],
+            "object_points": arrays["object_points"],
+            "images": {c: arrays[f"images_{c}"] for c in CAMERAS if f"images_{c}" in arrays},
+            "edit_set": str(arrays["edit_set"]), "task": str(arrays["task"]), "object": name,
+            **{key: record[key] for key in ("variant", "success", "cause", "grasp", "figures")}}
 
 
 class DatasetStream:
@@ -399,6 +403,7 @@ class DatasetStream:
         self.seconds = 0.0  # spent writing, in the thread
         self._added: list[tuple[str, int]] = []  # (object, variant) of every episode written so far
         self._queue: queue.Queue = queue.Queue()
+        self._room = threading.BoundedSemaphore(EPISODES_IN_MEMORY)  # for queued episodes' arrays
         self._error: BaseException | None = None
         self._writer = self._new_writer()
         self._thread = threading.Thread(target=self._run, name="dataset writer", daemon=True)
@@ -409,24 +414,30 @@ class DatasetStream:
                              repo_id="slipdiff/augmented",
                              extra_meta={"stage2": self.config.stage2, "friction": self.config.friction})
 
-    def add_episode(self, name: str, k: int) -> None:
+    def add_episode(self, name: str, k: int, arrays: dict | None = None) -> None:
         """Queue variant k of object `name`, its work file written: it joins the dataset if it validated
-        (or, with keep_failures, if it was simulated)."""
-        self._queue.put((name, k))
+        (or, with keep_failures, if it was simulated). `arrays`, what was written to the work file, saves
+        reading it back while fewer than EPISODES_IN_MEMORY queued episodes hold theirs."""
+        if arrays is not None and not self._room.acquire(blocking=False):
+            arrays = None
+        self._queue.put(("episode", name, k, arrays))
 
     def add(self, result: ObjectResult, last: bool) -> None:
         """Say that an object is done, all its episodes queued; after the last one the dataset is swapped in."""
-        self._queue.put((result, last))
+        self._queue.put(("object", result, last))
 
     def _run(self) -> None:
         swapped, last = time.perf_counter(), False
         try:
             while not last:
-                item = self._queue.get()
+                kind, *item = self._queue.get()
                 t = time.perf_counter()
-                if isinstance(item[0], str):  # an episode
-                    if self._write(*item):
-                        self._added.append(item)
+                if kind == "episode":
+                    name, k, arrays = item
+                    if arrays is not None:
+                        self._room.release()
+                    if self._write(name, k, arrays):
+                        self._added.append((name, k))
                 else:  # an object done
                     last = item[1]
                     if last or t - swapped >= REBUILD_SECONDS:
@@ -440,8 +451,12 @@ class DatasetStream:
         except BaseException as exc:  # raised in the driver by `finish`
             self._error = exc
 
-    def _write(self, name: str, k: int) -> bool:
-        episode = _episode(self.out, self.config, name, k)
+    def _write(self, name: str, k: int, arrays: dict | None = None) -> bool:
+        if arrays is None:
+            with np.load(self.out / "work" / name / f"variant_{k:03d}.npz") as stored:
+                episode = _episode(stored, self.config, name)
+        else:
+            episode = _episode(arrays, self.config, name)
         if episode is not None:
             self._writer.add(episode)
         return episode is not None

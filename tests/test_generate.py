@@ -202,6 +202,31 @@ def test_episodes_finished_by_an_earlier_run_take_their_place_in_variant_order(t
     assert import_lerobot()("slipdiff/augmented", root=run / "dataset").num_episodes == 3
 
 
+def test_episodes_handed_to_the_writer_in_memory_make_the_dataset_their_work_files_make(tmp_path, monkeypatch):
+    """The writer takes a finished episode's arrays as they were stored, and reads the work file back
+    once EPISODES_IN_MEMORY queued episodes hold theirs (0 here): both ways give the same dataset."""
+    import torch
+
+    from slipdiff import pipeline
+
+    read, episode = [], pipeline._episode
+    monkeypatch.setattr(pipeline, "_episode", lambda arrays, *rest: read.append(type(arrays)) or episode(arrays, *rest))
+    pipeline.generate([pipeline.Source("hex_nut")], tmp_path / "memory", variants=2, image_size=32, progress=False)
+    assert read == [dict, dict]
+    read.clear()
+    monkeypatch.setattr(pipeline, "EPISODES_IN_MEMORY", 0)
+    pipeline.generate([pipeline.Source("hex_nut")], tmp_path / "files", variants=2, image_size=32, progress=False)
+    assert read == [np.lib.npyio.NpzFile] * 2
+    LeRobotDataset = import_lerobot()
+    memory, files = (LeRobotDataset("slipdiff/augmented", root=tmp_path / run / "dataset") for run in ("memory", "files"))
+    assert memory.num_frames == files.num_frames == 600
+    for i in (0, 299, 300, 599):
+        a, b = memory[i], files[i]
+        assert a.keys() == b.keys()
+        for key, value in a.items():
+            assert torch.equal(value, b[key]) if isinstance(value, torch.Tensor) else value == b[key], key
+
+
 @pytest.mark.parametrize("extent,category,unit", [(95.0, "container", "mm"), (9.5, "container", "cm"),
                                                   (0.06, "gear", "m"), (24.0, "fastener", "mm"),
                                                   (1.0, "bracket", 0.08)])
