@@ -39,7 +39,7 @@ from .lerobot_io import IMAGE_FORMATS, EpisodeWriter, pose_to_vector
 from .mesh import fewer_faces, turned_upright
 from .objects import builtin_names, load_object
 from .render import regions_picture
-from .report import write_report
+from .report import rollout_frames, write_report
 from .sim import convex_parts, embed_parts
 from .sim.replay import actions_from_targets, targets_from_actions
 from .sim.scene import CAMERA_FACES, CAMERAS, FRICTION
@@ -170,6 +170,7 @@ class ObjectResult:
     error: str | None = None
     note: str | None = None
     dropped: list = field(default_factory=list)  # edit sets that made no variant (`Augmentation.dropped`)
+    filmstrip: str | None = None  # the report's frames of its rollouts, relative to OUT/report
 
     @property
     def variants(self) -> int:
@@ -230,7 +231,7 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
             prepared = ahead.popleft().result()
             if k + PREPARED_AHEAD < len(sources):
                 ahead.append(prepare(prepare_object, sources[k + PREPARED_AHEAD], out, config, str(device)))
-            results.append(_simulate_object(prepared, out / "report", seconds, pool, stream, progress))
+            results.append(_simulate_object(prepared, out, seconds, pool, stream, progress))
             last = k == len(sources) - 1
             stream.add(results[-1], last)
             if last:
@@ -325,10 +326,12 @@ def prepare_object(source: Source, out: Path, config: Config, device: str = "cpu
     return prepared
 
 
-def _simulate_object(prepared: Prepared, pictures: Path, seconds: Counter, pool, stream: DatasetStream,
+def _simulate_object(prepared: Prepared, out: Path, seconds: Counter, pool, stream: DatasetStream,
                      progress: bool) -> ObjectResult:
     """Run the prepared object's rollouts on the backend, store each finished episode as it comes and
-    hand it to the dataset writer, in variant order (with those an earlier run finished)."""
+    hand it to the dataset writer, in variant order (with those an earlier run finished); then draw the
+    report's frames of its rollouts, once (the report is rewritten after every object)."""
+    pictures = out / "report"
     seconds.update(prepared.seconds)
     result, records = prepared.result, prepared.records
     if result.error is not None:
@@ -371,6 +374,9 @@ def _simulate_object(prepared: Prepared, pictures: Path, seconds: Counter, pool,
     stream_through(len(prepared.names) - 1)
     seconds["simulate"] += time.perf_counter() - t
     result.records = [records[b] for b in range(1, len(records))]
+    t = time.perf_counter()
+    result.filmstrip = rollout_frames(out, result.name, result.records)
+    seconds["pictures"] += time.perf_counter() - t
     return result
 
 

@@ -96,9 +96,10 @@ def dataset_info(root: Path | None) -> dict | None:
             "features": {k: {"dtype": v["dtype"], "shape": list(v["shape"])} for k, v in info["features"].items()}}
 
 
-def _filmstrip(out: Path, name: str, records: list) -> str | None:
-    """Frames of the canonical rollout, the first successful variant and the first simulated failure,
-    each from the front and the wrist camera."""
+def rollout_frames(out: Path, name: str, records: list) -> str | None:
+    """Draw frames of object `name`'s canonical rollout, its first successful variant and its first
+    simulated failure, each from the front and the wrist camera (from OUT/work); the picture's path
+    relative to OUT/report, None without cameras."""
     work = out / "work" / name
     picks = [("canonical", work / "canonical.npz")]
     ok = next((r["variant"] for r in records if r["success"]), None)
@@ -139,7 +140,7 @@ def write_report(out: Path, results: list, seconds: dict, wall: float, config: d
                "paper_table_i": PAPER_TABLE_I, "stage2": config["stage2"], "friction": config["friction"],
                "dataset": dataset_info(dataset), "backend": backend}
     write_json(out / "report" / "summary.json", summary)
-    pictures = {r.name: _filmstrip(out, r.name, r.records) for r in results if not r.error}
+    pictures = {r.name: r.filmstrip for r in results if not r.error}
     records = {r.name: r.records for r in results if not r.error}
     write_text(out / "report" / "index.html", _page(summary, pictures, records, config))
     return summary

@@ -227,6 +227,19 @@ def test_episodes_handed_to_the_writer_in_memory_make_the_dataset_their_work_fil
             assert torch.equal(value, b[key]) if isinstance(value, torch.Tensor) else value == b[key], key
 
 
+def test_each_objects_report_frames_are_drawn_once_though_the_report_is_rewritten_after_every_object(tmp_path,
+                                                                                                     monkeypatch):
+    from slipdiff import pipeline, report
+
+    drawn, draw = [], report.filmstrip
+    monkeypatch.setattr(report, "filmstrip", lambda rows, path, **kw: drawn.append(Path(path).stem) or draw(rows, path, **kw))
+    pipeline.generate([pipeline.Source("hex_nut"), pipeline.Source("l_bracket")], tmp_path / "run", variants=1,
+                      image_size=16, progress=False)
+    assert drawn == ["hex_nut", "l_bracket"]
+    page = (tmp_path / "run" / "report" / "index.html").read_text()
+    assert "frames/hex_nut.png" in page and "frames/l_bracket.png" in page
+
+
 @pytest.mark.parametrize("extent,category,unit", [(95.0, "container", "mm"), (9.5, "container", "cm"),
                                                   (0.06, "gear", "m"), (24.0, "fastener", "mm"),
                                                   (1.0, "bracket", 0.08)])
