@@ -6,7 +6,8 @@ variant and solved for joints, every variant replayed in MuJoCo with the camera 
 finished episode is written at once to ``OUT/work/OBJECT/variant_NNN.npz`` (atomically); after every
 object the report is rewritten, and the dataset ``OUT/dataset`` is written in a thread while the
 rollouts run, episode by episode as they finish (`DatasetStream`), and swapped in atomically at the
-end and, after an object, whenever REBUILD_SECONDS have passed since the last swap. So a killed run
+end and, after an object, whenever REBUILD_SECONDS have passed since the last swap and the episodes
+have doubled since (each swap's next build writes every episode again). So a killed run
 leaves a dataset that loads (the last one swapped in), and the same command resumes where it
 stopped, without duplicating or losing episodes. An ``OUT`` made with another configuration is
 refused.
@@ -400,8 +401,10 @@ def _episode(arrays, config: Config, name: str) -> dict | None:
 class DatasetStream:
     """OUT/dataset written in a thread while the rollouts run: each finished episode is added as it
     comes (`add_episode`), and after an object (`add`) the dataset is swapped in, at the end and, on a
-    long run, whenever REBUILD_SECONDS have passed (then the next build starts over with every episode
-    so far), so a killed run leaves the last complete dataset."""
+    long run, whenever REBUILD_SECONDS have passed and the episodes have doubled since the last swap
+    (then the next build starts over with every episode so far), so a killed run leaves the last
+    complete dataset. Doubling keeps the episodes written again under the number in the dataset: a
+    swap every REBUILD_SECONDS alone rewrote them all every time, quadratic in a long run's length."""
 
     def __init__(self, out: Path, config: Config, images: str):
         self.out, self.config, self.images = out, config, images
@@ -433,7 +436,7 @@ class DatasetStream:
         self._queue.put(("object", result, last))
 
     def _run(self) -> None:
-        swapped, last = time.perf_counter(), False
+        swapped, last, in_swapped = time.perf_counter(), False, 0  # in_swapped: episodes at the last swap
         try:
             while not last:
                 kind, *item = self._queue.get()
@@ -446,9 +449,9 @@ class DatasetStream:
                         self._added.append((name, k))
                 else:  # an object done
                     last = item[1]
-                    if last or t - swapped >= REBUILD_SECONDS:
+                    if last or (t - swapped >= REBUILD_SECONDS and len(self._added) >= 2 * in_swapped):
                         self.dataset = self._writer.finish() or self.dataset
-                        swapped = time.perf_counter()
+                        swapped, in_swapped = time.perf_counter(), len(self._added)
                         if not last:  # the next build starts over with every episode so far
                             self._writer = self._new_writer()
                             for name, k in self._added:

@@ -240,6 +240,23 @@ def test_each_objects_report_frames_are_drawn_once_though_the_report_is_rewritte
     assert "frames/hex_nut.png" in page and "frames/l_bracket.png" in page
 
 
+def test_a_long_run_writes_its_episodes_again_fewer_times_than_it_has_episodes(tmp_path, monkeypatch):
+    """Swapped in after every object (REBUILD_SECONDS 0) only once the episodes have doubled, so the
+    builds after the swaps write fewer episodes again than the dataset has (4 objects, 1 episode each:
+    swaps after 1 and 2 episodes, 3 written again; a swap after every object wrote 6 again)."""
+    from slipdiff import lerobot_io, pipeline
+
+    added, add = [], lerobot_io.EpisodeWriter.add
+    monkeypatch.setattr(lerobot_io.EpisodeWriter, "add", lambda writer, ep: added.append(ep["object"]) or add(writer, ep))
+    monkeypatch.setattr(pipeline, "REBUILD_SECONDS", 0.0)
+    names = ["hex_nut", "hex_screw", "l_bracket", "plate"]
+    summary = pipeline.generate([pipeline.Source(n) for n in names], tmp_path / "run", variants=1, image_size=0,
+                                progress=False)
+    assert summary["episodes"] == 4
+    assert added == ["hex_nut", "hex_nut", "hex_screw", "hex_nut", "hex_screw", "l_bracket", "plate"]
+    assert [e["object"] for e in _episodes(tmp_path / "run")] == names
+
+
 @pytest.mark.parametrize("extent,category,unit", [(95.0, "container", "mm"), (9.5, "container", "cm"),
                                                   (0.06, "gear", "m"), (24.0, "fastener", "mm"),
                                                   (1.0, "bracket", 0.08)])
