@@ -6,7 +6,7 @@ finished episode, and a rerun redoes only what is missing); `submit` runs one ca
 job prepares the next object that way: deformation, transfer and IK while the rollouts run).
 
 - `local`: the driver itself with one worker, else that many spawned processes, each running torch
-  in one thread.
+  in one thread, at a lower priority than the driver (WORKER_NICENESS).
 - `ray`: one Ray task per job. With no address a local Ray cluster is started for the run, `workers`
   CPUs, no dashboard, no usage statistics, nothing reached outside the machine; with an address
   (HOST:PORT or "auto") the run joins that cluster. A task whose worker dies is retried by Ray
@@ -29,6 +29,9 @@ from .errors import SlipdiffError
 BACKENDS = ("local", "ray")
 RAY_TASK_RETRIES = 3
 CONNECT_TIMEOUT = 10.0  # s to reach a Ray cluster's address before giving up
+# Local workers share the cores with the driver, the one writer, whose backlog is the run's tail (the
+# rollouts done, the writer still at work): niced, they take what the driver leaves
+WORKER_NICENESS = 5
 _GCS_REFUSAL = "Failed to get cluster ID from GCS server: "  # what Ray's C++ client logs of a failed join, and why
 _TOKEN_HINT = ("; a cluster started by `ray start` has token authentication on: set RAY_AUTH_MODE=token "
                "(the token is in the head's ~/.ray/auth_token)")
@@ -42,7 +45,7 @@ class LocalBackend:
     def __init__(self, workers: int):
         self.workers = workers
         self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                         initializer=_one_torch_thread) if workers > 1 else None
+                                         initializer=_worker_setup) if workers > 1 else None
 
     def map(self, fn, jobs: list):
         return self._pool.map(fn, jobs) if self._pool is not None else map(fn, jobs)
@@ -114,13 +117,15 @@ class RayBackend:
         self._ray.shutdown()
 
 
-def _one_torch_thread() -> None:
-    """A worker's torch runs its ops in one thread, as Ray's workers do (OMP_NUM_THREADS=1): the
+def _worker_setup() -> None:
+    """A local worker's torch runs its ops in one thread, as Ray's workers do (OMP_NUM_THREADS=1): the
     workers are the parallelism, and torch's own threads beside them oversubscribe the cores (two
-    objects prepared at once, each deformation on as many threads as there are cores)."""
+    objects prepared at once, each deformation on as many threads as there are cores). The worker
+    runs WORKER_NICENESS below the driver."""
     import torch
 
     torch.set_num_threads(1)
+    os.nice(WORKER_NICENESS)
 
 
 def _pickled(fn, *args) -> bytes:

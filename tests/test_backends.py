@@ -84,6 +84,23 @@ def test_an_address_that_accepts_but_is_no_ray_cluster_is_a_one_line_error_in_se
     assert capfd.readouterr().err == ""
 
 
+def test_local_workers_run_below_the_driver_on_one_torch_thread():
+    from slipdiff.backends import WORKER_NICENESS, LocalBackend
+
+    backend = LocalBackend(2)
+    try:
+        assert list(backend.map(os.nice, [0, 0])) == [os.nice(0) + WORKER_NICENESS] * 2
+        assert list(backend.map(_torch_threads, [None])) == [1]
+    finally:
+        backend.shutdown()
+
+
+def _torch_threads(_) -> int:
+    import torch
+
+    return torch.get_num_threads()
+
+
 def test_an_unknown_backend_is_refused_in_one_line(tmp_path):
     proc = subprocess.run([EXE, "generate", "--objects", "hex_nut", "--backend", "spark", "--out", str(tmp_path / "o")],
                           capture_output=True, text=True)
