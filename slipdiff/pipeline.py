@@ -365,12 +365,14 @@ def _simulate_object(prepared: Prepared, out: Path, seconds: Counter, pool, stre
             stream_through(b)
             continue
         images = {f"images_{c}": v for c, v in rollout.images.items()}
-        finished[b] = {"record": np.array(json.dumps(records[b])), "state": rollout.qpos,
-                       "action": actions_from_targets(job.q, job.fingers), "object_pose": pose_to_vector(rollout.object_poses),
-                       "object_points": points_in_world(points, prepared.faces, prepared.samples, rollout.object_poses),
-                       "edit_set": np.array(json.dumps(prepared.edits[b])), "task": np.array(_task(result.name)),
-                       "moments": prepared.moments, **images}
-        write_npz(path, True, **finished[b], **{f"job_{k}": v for k, v in job_arrays(job).items()})
+        arrays = {"record": np.array(json.dumps(records[b])), "state": rollout.qpos,
+                  "action": actions_from_targets(job.q, job.fingers), "object_pose": pose_to_vector(rollout.object_poses),
+                  "object_points": points_in_world(points, prepared.faces, prepared.samples, rollout.object_poses),
+                  "edit_set": np.array(json.dumps(prepared.edits[b])), "task": np.array(_task(result.name)),
+                  "moments": prepared.moments, **images}
+        write_npz(path, True, **arrays, **{f"job_{k}": v for k, v in job_arrays(job).items()})
+        if b:  # the canonical (b = 0) is no episode of the dataset
+            finished[b] = arrays
         stream_through(b)
     stream_through(len(prepared.names) - 1)
     seconds["simulate"] += time.perf_counter() - t

@@ -55,7 +55,7 @@ def test_the_cameras_draw_the_objects_surface_and_the_physics_keeps_its_parts(nu
     points, faces = object_points(mesh), mesh.faces.numpy()
     parts = convex_parts(points, faces)
     plain = build_scene(ObjectModel(parts), demo.start_pose, image_size=128)
-    seen = build_scene(ObjectModel(parts, visual=(points, faces)), demo.start_pose, image_size=128)
+    seen = build_scene(ObjectModel(parts, surface=(points, faces)), demo.start_pose, image_size=128)
     surface = seen.model.geom("object_surface").id
     assert seen.model.body_mass[seen.object_body] == plain.model.body_mass[plain.object_body]  # massless surface
     assert (seen.model.geom_contype[surface], seen.model.geom_conaffinity[surface]) == (0, 0)

@@ -55,7 +55,7 @@ class ObjectModel:
 
     parts: list[tuple[np.ndarray, np.ndarray]]
     density: float = DENSITY
-    visual: tuple[np.ndarray, np.ndarray] | None = None
+    surface: tuple[np.ndarray, np.ndarray] | None = None
 
 
 @dataclass
@@ -129,9 +129,9 @@ def build_scene(obj: ObjectModel, start_pose: np.ndarray, *, image_size: int = 1
         body.add_geom(name=f"object_part{i}", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"object_part{i}",
                       density=obj.density, friction=[FRICTION, TORSIONAL_FRICTION, 0.0001], condim=4,
                       solref=CONTACT_SOLREF, contype=1, conaffinity=1, rgba=OBJECT_COLOUR,
-                      group=COLLISION_GROUP if obj.visual is not None else 0)
-    if obj.visual is not None:
-        v, f = obj.visual
+                      group=COLLISION_GROUP if obj.surface is not None else 0)
+    if obj.surface is not None:
+        v, f = obj.surface
         spec.add_mesh(name="object_surface", uservert=np.asarray(v, np.float64).ravel().tolist(),
                       userface=np.asarray(f, np.int32).ravel().tolist())
         body.add_geom(name="object_surface", type=mujoco.mjtGeom.mjGEOM_MESH, meshname="object_surface", density=0.0,

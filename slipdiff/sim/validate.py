@@ -55,8 +55,8 @@ def gripping_frames(phase: np.ndarray) -> np.ndarray:
 def run_job(job: Job) -> tuple[Verdict, Rollout | None]:
     """Check the path for robot collisions, then simulate and judge it; image_size > 0 renders the
     cameras at every frame. A colliding path is not simulated (no rollout)."""
-    visual = job.surface if job.image_size else None
-    scene = build_scene(ObjectModel(job.parts, visual=visual), job.start, image_size=max(job.image_size, 64),
+    surface = job.surface if job.image_size else None
+    scene = build_scene(ObjectModel(job.parts, surface=surface), job.start, image_size=max(job.image_size, 64),
                         finger_friction=job.friction)
     hit = robot_collision(scene, job.q, job.fingers, job.object_path, gripping_frames(job.phase))
     if hit is not None:
