@@ -60,6 +60,15 @@ def write_npz(path, compressed: bool = False, **arrays) -> Path:
     return write_atomic(path, save)
 
 
+def usual_permissions(folder) -> None:
+    """Every file under `folder` readable as the umask allows (lerobot leaves a video it appended to
+    with a temporary file's 0600)."""
+    mode = 0o666 & ~_umask()
+    for path in Path(folder).rglob("*"):
+        if path.is_file() and not path.is_symlink():
+            os.chmod(path, mode)
+
+
 def new_folder(parent, prefix: str) -> Path:
     """A fresh folder in `parent` (for building a dataset before it is swapped in), with the usual
     permissions (mkdtemp's are 0700)."""

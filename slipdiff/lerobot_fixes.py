@@ -7,7 +7,9 @@ each by replacing one lerobot name with a wrapper that keeps lerobot's behaviour
   `meta/stats.json` came out about 1000 times too small (lerobot issue #3682, fixed by PR #3697);
 - its per-row image-embedding pass, which returns tables without images unchanged (skipped for them);
 - its process-wide video decoder cache, which a forked DataLoader worker shared (issue #2488);
-- its log lines about the video backend, and FFmpeg's x264 statistics after every video.
+- its log lines about the video backend, and FFmpeg's x264 statistics after every video;
+- and one choice where lerobot 0.4.4 offers none: x264's preset (`x264_preset`; it passes a preset to
+  SVT-AV1 only).
 """
 
 from __future__ import annotations
@@ -118,6 +120,23 @@ def quiet_encoder() -> None:
 
     for lib in glob.glob(str(Path(av.__file__).resolve().parents[1] / "av.libs" / "libavutil*.so*")):
         ctypes.CDLL(lib).av_log_set_level(av.logging.ERROR)
+
+
+def x264_preset(preset: str) -> None:
+    """H.264 videos encoded at x264's `preset` where lerobot names none (it names one for SVT-AV1
+    only, so x264 ran at its default, "medium"), for every video lerobot encodes in this process."""
+    from lerobot.datasets import video_utils
+
+    options = getattr(video_utils._get_codec_options, "original", video_utils._get_codec_options)
+
+    def codec_options(vcodec, *args, **kwargs):
+        chosen = options(vcodec, *args, **kwargs)
+        if vcodec in ("h264", "libx264"):
+            chosen.setdefault("preset", preset)
+        return chosen
+
+    codec_options.original = options
+    video_utils._get_codec_options = codec_options
 
 
 def _fork_safe_video_decoders() -> None:

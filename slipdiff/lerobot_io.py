@@ -27,7 +27,7 @@ import roma
 import torch
 
 from . import lerobot_fixes
-from .atomic import new_folder
+from .atomic import new_folder, usual_permissions
 from .demo import PHASES, Demo, demo_from_trajectory
 from .errors import SlipdiffError
 from .sim.criteria import Phases
@@ -215,7 +215,7 @@ WRIST_KEY = "observation.images.wrist"
 CAMERA_KEYS = {"front": IMAGE_KEY, "wrist": WRIST_KEY}
 
 
-# How the camera streams are stored: "video" (one MP4 per camera and episode, lerobot's own encoder) or
+# How the camera streams are stored: "video" (MP4 files per camera, lerobot's own encoder) or
 # "png" (one image per frame). H.264: PyAV's own FFmpeg encodes it, and the FFmpeg 5 that torchcodec
 # decodes with on Debian 12 reads it back (lerobot's default, SVT-AV1, it does not).
 IMAGE_FORMATS = ("video", "png")
@@ -223,6 +223,15 @@ VIDEO_CODEC = "h264"
 # x264 on one thread a camera: a 128-pixel frame is too little to share, and x264's own threads (1.5 a
 # core by default) cost about 10 % more CPU time for the same video (`benchmarks/episode_cost.py`)
 ENCODER_THREADS = 1
+# x264's "veryfast" preset instead of its default, "medium": less CPU time for videos of about the same
+# size (`benchmarks/dataset_writer.py`)
+VIDEO_PRESET = "veryfast"
+# Largest MP4 file of a camera, in MB. lerobot appends each episode's video to the camera's latest file
+# by copying that whole file (up to 200 MB by default), so an episode costs more to write the more the
+# dataset holds: 0.79 core-seconds an episode over the first 25 of the mug's, 1.75 over episodes
+# 126-150. At 2 MB (about 16 episodes a file at 128 pixels) it stays at 0.80-0.86
+# (`benchmarks/dataset_writer.py`).
+VIDEO_FILE_MB = 2
 
 
 def episode_features(image_size: int, points: int, images: str = "video") -> dict:
@@ -277,6 +286,7 @@ class EpisodeWriter:
         video = self.images == "video" and self.image_size > 0
         if video:
             lerobot_fixes.quiet_encoder()
+            lerobot_fixes.x264_preset(VIDEO_PRESET)
         self._target = new_folder(self.root.parent, f".{self.root.name}-") / "lerobot"
         # lerobot's streaming encoder drops a frame that finds its queue full: 0 is a queue without a
         # bound (it holds what the encoder has not taken yet)
@@ -285,6 +295,8 @@ class EpisodeWriter:
                                          root=self._target, robot_type=ROBOT_TYPE, use_videos=video, vcodec=VIDEO_CODEC,
                                          streaming_encoding=video, encoder_queue_maxsize=0,
                                          encoder_threads=ENCODER_THREADS)
+        if video:
+            self._ds.meta.update_chunk_settings(video_files_size_in_mb=VIDEO_FILE_MB)
 
     def add(self, ep: dict) -> None:
         """Append one episode (see the class notes)."""
@@ -317,6 +329,7 @@ class EpisodeWriter:
                 "cameras": list(CAMERA_KEYS.values()) if self.image_size else [],
                 "images": self.images if self.image_size else None, **self.extra_meta}
         (target / META_FILE).write_text(json.dumps(meta, indent=1))
+        usual_permissions(target)
         root = self.root
         link = root.parent / f".{root.name}.link"
         if link.is_symlink() or link.exists():

@@ -1,5 +1,6 @@
 """The main job: a small run end to end, its dataset, resuming after kill -9, refusals, bad objects."""
 
+import io
 import json
 import os
 import signal
@@ -13,6 +14,7 @@ import pytest
 import torch
 import trimesh
 
+from slipdiff import lerobot_io, pipeline
 from slipdiff.cli import main
 from slipdiff.demo import metres_per_unit, object_points
 from slipdiff.errors import SlipdiffError
@@ -86,7 +88,8 @@ def test_a_small_run_writes_a_dataset_that_lerobot_loads_and_a_report(small_run,
     assert {e["object"] for e in _episodes(run)} == {"hex_nut"}
     assert all(e["grasp"] in ("kept", "adjusted", "raised", "replaced") and "lift_m" in e["figures"] for e in _episodes(run))
     for path in [run / "config.json", run / "report" / "summary.json", run / "report" / "index.html",
-                 run / "work" / "hex_nut" / "variant_000.npz", run / "report" / "variants" / "hex_nut" / "variant_000.ply"]:
+                 run / "work" / "hex_nut" / "variant_000.npz", run / "report" / "variants" / "hex_nut" / "variant_000.ply",
+                 *(run / "dataset" / "videos").rglob("*.mp4")]:
         assert path.stat().st_mode & 0o777 == 0o644, path  # the usual permissions, not a temporary file's 0600
 
     # the same command again: nothing to redo, nothing duplicated
@@ -244,8 +247,6 @@ def test_a_long_run_writes_its_episodes_again_fewer_times_than_it_has_episodes(t
     """Swapped in after every object (REBUILD_SECONDS 0) only once the episodes have doubled, so the
     builds after the swaps write fewer episodes again than the dataset has (4 objects, 1 episode each:
     swaps after 1 and 2 episodes, 3 written again; a swap after every object wrote 6 again)."""
-    from slipdiff import lerobot_io, pipeline
-
     added, add = [], lerobot_io.EpisodeWriter.add
     monkeypatch.setattr(lerobot_io.EpisodeWriter, "add", lambda writer, ep: added.append(ep["object"]) or add(writer, ep))
     monkeypatch.setattr(pipeline, "REBUILD_SECONDS", 0.0)
@@ -317,3 +318,37 @@ def test_a_compressed_work_file_reads_back_as_written_and_is_smaller(tmp_path):
             assert back[name].dtype == value.dtype and np.array_equal(back[name], value)
     assert packed.stat().st_size < plain.stat().st_size / 5
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary file left
+
+
+def _x264_options(data: bytes) -> dict:
+    """The settings x264 writes into the stream it encodes ("options: cabac=1 ref=1 ...")."""
+    text = data[data.index(b"x264 - core"):].split(b"\0")[0].decode()
+    return dict(item.split("=", 1) for item in text.split("options: ")[1].split())
+
+
+def _reference_clip(size: int, **options) -> bytes:
+    import av
+
+    out = io.BytesIO()
+    with av.open(out, "w", format="mp4") as clip:
+        stream = clip.add_stream("h264", 20, options={"g": "2", "crf": "30", "threads": "1", **options})
+        stream.width = stream.height = size
+        stream.pix_fmt = "yuv420p"
+        for t in range(3):
+            frame = av.VideoFrame.from_ndarray(np.full((size, size, 3), 40 * t, np.uint8), format="rgb24")
+            frame.pts = t
+            for packet in stream.encode(frame):
+                clip.mux(packet)
+        for packet in stream.encode():
+            clip.mux(packet)
+    return out.getvalue()
+
+
+def test_the_cameras_videos_are_encoded_at_the_chosen_x264_preset(small_run):
+    run, _, _ = small_run
+    video = next((run / "dataset" / "videos" / IMAGE_KEY).rglob("*.mp4"))
+    written = _x264_options(video.read_bytes())
+    chosen, default = (_x264_options(_reference_clip(64, **p)) for p in ({"preset": lerobot_io.VIDEO_PRESET}, {}))
+    analysis = ("ref", "subme", "me", "trellis", "rc_lookahead", "mixed_ref")
+    assert {k: written[k] for k in analysis} == {k: chosen[k] for k in analysis} != {k: default[k] for k in analysis}
+    assert written["keyint"] == "2" and written["threads"] == "1"  # lerobot's keyframes, slipdiff's one thread

@@ -9,7 +9,8 @@ import torch
 from slipdiff.cli import main
 from slipdiff.errors import SlipdiffError
 from slipdiff.sim.criteria import CONTACT_TOLERANCE
-from slipdiff.lerobot_io import check_video_decoding, import_lerobot, load_demo, pose_to_vector, save_demo, vector_to_pose
+from slipdiff.lerobot_io import (IMAGE_KEY, check_video_decoding, import_lerobot, load_demo, pose_to_vector, save_demo,
+                                vector_to_pose, write_episodes)
 
 
 def test_pose_vectors_round_trip():
@@ -100,8 +101,6 @@ def test_skipping_lerobots_empty_embedding_pass_writes_the_same_data(tmp_path, i
     import pyarrow.parquet as pq
     from lerobot.datasets import lerobot_dataset
 
-    from slipdiff.lerobot_io import write_episodes
-
     episodes = _synthetic_episodes()
     options = dict(fps=20, image_size=16, repo_id="t/t", images=images)
     import_lerobot()
@@ -147,11 +146,28 @@ def test_image_statistics_by_value_counts_equal_lerobots_own_on_float_pixels():
 
 @pytest.mark.parametrize("images", ["video", "png"])
 def test_a_datasets_camera_statistics_are_those_of_its_frames(tmp_path, images):
-    from slipdiff.lerobot_io import IMAGE_KEY, write_episodes
-
     episodes = _synthetic_episodes()  # 12 frames: lerobot's PNG path samples every one of them
     root = write_episodes(tmp_path / "ds", episodes, fps=20, image_size=16, repo_id="t/t", images=images)
     stats = json.loads((root / "meta" / "stats.json").read_text())[IMAGE_KEY]
     pixels = np.concatenate([ep["images"]["front"].reshape(-1, 3) for ep in episodes]) / 255.0
     assert np.allclose(np.ravel(stats["mean"]), pixels.mean(0), atol=1e-6)
     assert np.allclose(np.ravel(stats["std"]), pixels.std(0), atol=1e-6)  # lerobot 0.4.4 alone: about 0.0005
+
+
+def test_videos_go_to_a_new_file_past_the_size_limit_and_every_frame_decodes(tmp_path, monkeypatch):
+    from torchcodec.decoders import VideoDecoder
+
+    from slipdiff import lerobot_io
+
+    default = write_episodes(tmp_path / "default", _synthetic_episodes(count=1), fps=20, image_size=16, repo_id="t/t")
+    info = json.loads((default / "meta" / "info.json").read_text())
+    assert info["video_files_size_in_mb"] == lerobot_io.VIDEO_FILE_MB < 200  # lerobot's own: 200 MB
+    monkeypatch.setattr(lerobot_io, "VIDEO_FILE_MB", 1)
+    episodes = _synthetic_episodes(count=3, frames=150, size=128)  # noise: about 0.6 MB of video an episode
+    root = write_episodes(tmp_path / "small", episodes, fps=20, image_size=128, repo_id="t/t")
+    videos = sorted((root / "videos" / IMAGE_KEY).rglob("*.mp4"))
+    assert len(videos) >= 2 and sum(VideoDecoder(str(v)).metadata.num_frames for v in videos) == 450
+    ds = import_lerobot()("t/t", root=root)
+    last = ds[449][IMAGE_KEY].permute(1, 2, 0).numpy()
+    source = episodes[2]["images"]["front"][149].astype(np.float32) / 255
+    assert np.abs(last - source).mean() < np.abs(last - episodes[1]["images"]["front"][149] / 255).mean()

@@ -102,7 +102,9 @@ def run(scene: Scene, q0: np.ndarray, finger0: float, steps: int, command, *, fp
     lead = -m.actuator_biasprm[:7, 2] / m.actuator_gainprm[:7, 0]  # kv / kp
     out = Rollout(np.zeros((steps, 4, 4)), np.zeros((steps, 4, 4)), np.zeros((steps, 9)), np.zeros((steps, 2), bool),
                   np.zeros((steps, 2, 3)), np.zeros((steps, 2, 3)))
-    frames = {c: [] for c in cameras} if renderer is not None else {}
+    # each camera renders straight into its (T, H, W, 3) array
+    frames = ({c: np.empty((steps, renderer.height, renderer.width, 3), np.uint8) for c in cameras}
+              if renderer is not None else {})
     previous = np.asarray(q0, np.float64)
     role = _geom_roles(scene)
     for t in range(steps):
@@ -122,8 +124,8 @@ def run(scene: Scene, q0: np.ndarray, finger0: float, steps: int, command, *, fp
         out.touching[t], out.contact_points[t], out.contact_normals[t] = _finger_contacts(scene, role)
         for camera, images in frames.items():
             renderer.update_scene(d, camera=camera)
-            images.append(renderer.render().copy())
-    out.images = {c: np.stack(images) for c, images in frames.items()}
+            renderer.render(out=images[t])
+    out.images = frames
     return out
 
 
