@@ -228,8 +228,8 @@ ENCODER_THREADS = 1
 VIDEO_PRESET = "veryfast"
 # Largest MP4 file of a camera, in MB. lerobot appends each episode's video to the camera's latest file
 # by copying that whole file (up to 200 MB by default), so an episode costs more to write the more the
-# dataset holds: 0.79 core-seconds an episode over the first 25 of the mug's, 1.75 over episodes
-# 126-150. At 2 MB (about 16 episodes a file at 128 pixels) it stays at 0.80-0.86
+# dataset holds (about twice as much over the mug's episodes 126-150 as over its first 25). At 2 MB,
+# about 16 episodes a file at 128 pixels, it stays within this machine's run-to-run spread
 # (`benchmarks/dataset_writer.py`).
 VIDEO_FILE_MB = 2
 
