@@ -8,7 +8,9 @@ user can size a cluster and see where the time goes:
   region detection, the deformation of --variants variants in float64 with their quality scores,
   transfer, collision checks, IK and the rollouts' jobs), per variant;
 - simulate: the whole-robot collision check and the MuJoCo rollout without cameras;
-- cameras: what rendering the front and wrist cameras at every frame adds;
+- cameras: what rendering the front and wrist cameras at every frame adds (and, as the baseline,
+  what it adds with every geom drawn: `cameras_without_culling`, the frustum culling of
+  `slipdiff.sim.culling` turned off);
 - store: the object's surface samples placed frame by frame and the resumable work file of a finished
   episode (`write_npz`, compressed), as the main job keeps it;
 - write: the LeRobot dataset writer (`EpisodeWriter`), H.264 videos and PNG frames.
@@ -36,6 +38,7 @@ from slipdiff.atomic import write_npz
 from slipdiff.correspondence import points_in_world
 from slipdiff.lerobot_io import EpisodeWriter, pose_to_vector
 from slipdiff.pipeline import Config, Source, prepare_object
+from slipdiff.sim import culling
 from slipdiff.sim.replay import actions_from_targets
 from slipdiff.sim.validate import run_job
 
@@ -58,6 +61,16 @@ def episode_of(job, object_points: np.ndarray, rollout) -> dict:
             "object_pose": pose_to_vector(rollout.object_poses), "object_points": object_points, "images": rollout.images,
             "edit_set": json.dumps({"name": "benchmark"}), "task": "pick up the mug and place it at the goal",
             "success": True, "object": "mug", "variant": 0}
+
+
+def without_culling(fn, *args):
+    """fn(*args) with every geom drawn in every camera's frame (the culling's baseline)."""
+    outside = culling.FrustumCulling.outside
+    culling.FrustumCulling.outside = lambda self, data, camera: np.zeros(0, np.int64)
+    try:
+        return fn(*args)
+    finally:
+        culling.FrustumCulling.outside = outside
 
 
 def writer_cost(episodes: list[dict], image_size: int, images: str) -> float:
@@ -84,13 +97,15 @@ def main():
         prepare_object(Source("mug"), Path(tmp), config)  # warm: the demo and the convex parts in their caches
         prepared, prepare = timed(prepare_object, Source("mug"), Path(tmp), config)
     jobs = [(job, points) for b, _, job, points, _ in prepared.todo if b > 0]  # the variants, not the canonical
-    simulate, cameras, store, episodes = [], [], [], []
+    simulate, cameras, unculled, store, episodes = [], [], [], [], []
     for job, points in jobs:
         (_, rollout), plain = timed(run_job, dataclasses.replace(job, image_size=0))
-        if args.image_size:
-            (_, rollout), seen = timed(run_job, dataclasses.replace(job, image_size=args.image_size))
         simulate.append(plain)
-        cameras.append(seen - plain if args.image_size else 0.0)
+        if args.image_size:
+            seen_job = dataclasses.replace(job, image_size=args.image_size)
+            (_, rollout), seen = timed(run_job, seen_job)
+            cameras.append(seen - plain)
+            unculled.append(timed(without_culling, run_job, seen_job)[1] - plain)
         if rollout is not None:
             object_points, placing = timed(points_in_world, points, prepared.faces, prepared.samples, rollout.object_poses)
             episodes.append(episode_of(job, object_points, rollout))
@@ -100,14 +115,16 @@ def main():
             arrays = {key: v for key, v in ep.items() if isinstance(v, np.ndarray)}
             images = {f"images_{c}": v for c, v in ep["images"].items()}
             store[k] += timed(write_npz, Path(tmp) / f"{k}.npz", True, **arrays, **images)[1]
-    figures = {"prepare": prepare / args.variants, "simulate": float(np.mean(simulate)), "cameras": float(np.mean(cameras)),
+    figures = {"prepare": prepare / args.variants, "simulate": float(np.mean(simulate)),
+               "cameras": float(np.mean(cameras)) if cameras else 0.0,
+               "cameras_without_culling": float(np.mean(unculled)) if unculled else 0.0,
                "store": float(np.mean(store)), "write_video": writer_cost(episodes, args.image_size, "video"),
                "write_png": writer_cost(episodes, args.image_size, "png")}
-    per_episode = sum(v for k, v in figures.items() if k != "write_png")
-    print(f"{'stage':<12} {'core-s per episode':>18}   (mug, {len(episodes)} episodes, cameras {args.image_size} px)")
+    per_episode = sum(v for k, v in figures.items() if k not in ("write_png", "cameras_without_culling"))
+    print(f"{'stage':<24} {'core-s per episode':>18}   (mug, {len(episodes)} episodes, cameras {args.image_size} px)")
     for name, value in figures.items():
-        print(f"{name:<12} {value:>18.3f}")
-    print(f"{'total':<12} {per_episode:>18.3f}   (with video; 2 cores: {7200 / per_episode:.0f} episodes per hour)")
+        print(f"{name:<24} {value:>18.3f}")
+    print(f"{'total':<24} {per_episode:>18.3f}   (with video; 2 cores: {7200 / per_episode:.0f} episodes per hour)")
     print(json.dumps({"object": "mug", "episodes": len(episodes), "variants": args.variants, "image_size": args.image_size,
                       "core_seconds_per_episode": {k: round(v, 4) for k, v in figures.items()},
                       "total_core_seconds": round(per_episode, 4),

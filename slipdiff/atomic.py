@@ -14,10 +14,11 @@ from typing import Callable
 import numpy as np
 
 
-def _umask() -> int:
+def _usual(mode: int = 0o666) -> int:
+    """`mode` less the process's umask: what a plain open() or mkdir() would have given."""
     mask = os.umask(0)
     os.umask(mask)
-    return mask
+    return mode & ~mask
 
 
 def write_atomic(path, write: Callable[[str], None]) -> Path:
@@ -28,7 +29,7 @@ def write_atomic(path, write: Callable[[str], None]) -> Path:
     os.close(fd)
     try:
         write(tmp)
-        os.chmod(tmp, 0o666 & ~_umask())
+        os.chmod(tmp, _usual())
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -63,7 +64,7 @@ def write_npz(path, compressed: bool = False, **arrays) -> Path:
 def usual_permissions(folder) -> None:
     """Every file under `folder` readable as the umask allows (lerobot leaves a video it appended to
     with a temporary file's 0600)."""
-    mode = 0o666 & ~_umask()
+    mode = _usual()
     for path in Path(folder).rglob("*"):
         if path.is_file() and not path.is_symlink():
             os.chmod(path, mode)
@@ -74,5 +75,5 @@ def new_folder(parent, prefix: str) -> Path:
     permissions (mkdtemp's are 0700)."""
     Path(parent).mkdir(parents=True, exist_ok=True)
     folder = Path(tempfile.mkdtemp(dir=parent, prefix=prefix))
-    os.chmod(folder, 0o777 & ~_umask())
+    os.chmod(folder, _usual(0o777))
     return folder

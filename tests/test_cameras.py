@@ -71,3 +71,40 @@ def test_the_cameras_draw_the_objects_surface_and_the_physics_keeps_its_parts(nu
         shares[name] = np.isin(ids, list(scene.object_geoms)).mean()
     assert len(drawn["parts"]) > 1 and drawn["surface"] == {surface}  # no convex part drawn beside the surface
     assert shares["surface"] == pytest.approx(shares["parts"], rel=0.2)  # the parts' hulls cover the same nut
+
+
+def test_leaving_out_the_geoms_outside_each_view_changes_no_pixel_of_an_episode(nut_demo, monkeypatch):
+    """Every frame of the nut's demo, both cameras at 128 pixels, is the same with the culling as with
+    every geom drawn, and the culling leaves out most of the arm in the wrist camera's frames (what it
+    is for) and some in the front camera's frames."""
+    from slipdiff.sim import culling
+
+    mesh, demo = nut_demo
+    points, faces = object_points(mesh), mesh.faces.numpy()
+    parts = convex_parts(points, faces)
+    q, fingers = demo.targets
+    left_out = {"front": [], "wrist": []}
+    outside = culling.FrustumCulling.outside
+
+    def counted(self, data, camera):
+        hidden = outside(self, data, camera)
+        left_out[camera].append(len(hidden))
+        return hidden
+
+    def rollout():  # a scene of its own: a rollout leaves the object where it put it
+        scene = build_scene(ObjectModel(parts, surface=(points, faces)), demo.start_pose, image_size=128)
+        renderer = mujoco.Renderer(scene.model, 128, 128)
+        groups = scene.model.geom_group.copy()
+        out = replay(scene, q, fingers, fps=demo.fps, renderer=renderer, cameras=("front", "wrist"))
+        renderer.close()
+        assert np.array_equal(scene.model.geom_group, groups)  # every geom back in its own group
+        return out
+
+    monkeypatch.setattr(culling.FrustumCulling, "outside", counted)
+    culled = rollout()
+    monkeypatch.setattr(culling.FrustumCulling, "outside", lambda self, data, camera: np.zeros(0, np.int64))
+    drawn = rollout()
+    assert np.mean(left_out["wrist"]) >= 5 and max(left_out["front"]) >= 1, {c: np.mean(n) for c, n in left_out.items()}
+    assert len(left_out["wrist"]) == len(q)
+    for camera in ("front", "wrist"):
+        assert np.array_equal(culled.images[camera], drawn.images[camera]), camera

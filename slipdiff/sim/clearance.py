@@ -38,7 +38,7 @@ def robot_collision(scene: Scene, q: np.ndarray, fingers: np.ndarray, object_pos
     m = scene.model
     d = mujoco.MjData(m)
     table = m.geom("table").id
-    robot = {g for g in range(m.ngeom) if m.body(m.geom_bodyid[g]).name.startswith("panda")}
+    robot = np.array([m.body(m.geom_bodyid[g]).name.startswith("panda") for g in range(m.ngeom)])
     finger = set().union(*scene.finger_geoms)
     lo, hi = m.jnt_range[m.joint("panda_finger_joint1").id]
     quat = np.zeros(4)
@@ -50,14 +50,11 @@ def robot_collision(scene: Scene, q: np.ndarray, fingers: np.ndarray, object_pos
         mujoco.mju_mat2Quat(quat, np.ascontiguousarray(object_poses[t, :3, :3]).ravel())
         d.qpos[a + 3:a + 7] = quat
         mujoco.mj_fwdPosition(m, d)
-        for c in d.contact[:d.ncon]:
-            if c.dist > -DEPTH:
-                continue
-            pair = (c.geom1, c.geom2)
-            link = next((g for g in pair if g in robot), None)
-            other = next((g for g in pair if g not in robot), None)
-            if link is None or other is None:
-                continue
+        contacts = d.contact  # as arrays: most frames have dozens of contacts and none of them deep
+        geom1, geom2 = contacts.geom1, contacts.geom2
+        robot1 = robot[geom1]
+        for i in np.flatnonzero((contacts.dist <= -DEPTH) & (robot1 != robot[geom2])):  # a robot geom and another
+            link, other = (geom1[i], geom2[i]) if robot1[i] else (geom2[i], geom1[i])
             if other in scene.object_geoms:
                 if gripping[t] and link in finger:
                     continue
@@ -66,5 +63,5 @@ def robot_collision(scene: Scene, q: np.ndarray, fingers: np.ndarray, object_pos
                 name = "table"
             else:
                 continue
-            return Collision(t, m.body(m.geom_bodyid[link]).name, name, float(-c.dist))
+            return Collision(t, m.body(m.geom_bodyid[link]).name, name, float(-contacts.dist[i]))
     return None

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from .culling import FrustumCulling
 from .scene import Scene
 
 SETTLE = 0.3  # s of physics before the first step, so the object rests on the table
@@ -93,18 +94,21 @@ def run(scene: Scene, q0: np.ndarray, finger0: float, steps: int, command, *, fp
     frame (frame 0 after the object has settled). command(t, rollout) gives the targets (q (7,),
     per-finger target) reached at frame t, knowing frames 0 .. t - 1 of the rollout: a fixed path
     (`replay`) or a policy that observes as it goes (`slipdiff.policy`). With a renderer, each of
-    `cameras` is rendered into `Rollout.images`."""
+    `cameras` is rendered into `Rollout.images`, each frame without the geoms outside its view
+    (`culling`)."""
     m, d = scene.model, scene.data
     _set_initial(scene, q0, 2 * finger0)
     for _ in range(int(round(SETTLE / m.opt.timestep))):
         mujoco.mj_step(m, d)
     substeps = max(1, int(round(1.0 / (fps * m.opt.timestep))))
     lead = -m.actuator_biasprm[:7, 2] / m.actuator_gainprm[:7, 0]  # kv / kp
+    ramp = np.arange(1, substeps + 1, dtype=np.float64)[:, None]  # the substeps' shares of the way, times substeps
     out = Rollout(np.zeros((steps, 4, 4)), np.zeros((steps, 4, 4)), np.zeros((steps, 9)), np.zeros((steps, 2), bool),
                   np.zeros((steps, 2, 3)), np.zeros((steps, 2, 3)))
     # each camera renders straight into its (T, H, W, 3) array
     frames = ({c: np.empty((steps, renderer.height, renderer.width, 3), np.uint8) for c in cameras}
               if renderer is not None else {})
+    culling = FrustumCulling(m, cameras, renderer.width, renderer.height) if frames else None
     previous = np.asarray(q0, np.float64)
     role = _geom_roles(scene)
     for t in range(steps):
@@ -113,8 +117,8 @@ def run(scene: Scene, q0: np.ndarray, finger0: float, steps: int, command, *, fp
             target = np.asarray(target, np.float64)
             d.ctrl[7:9] = finger
             velocity = (target - previous) * fps
-            for k in range(substeps):
-                d.ctrl[:7] = previous + (target - previous) * (k + 1) / substeps + lead * velocity
+            for ctrl in previous + (target - previous) * ramp / substeps + lead * velocity:  # (substeps, 7)
+                d.ctrl[:7] = ctrl
                 mujoco.mj_step(m, d)
             previous = target
         out.object_poses[t] = scene.object_pose()
@@ -123,7 +127,7 @@ def run(scene: Scene, q0: np.ndarray, finger0: float, steps: int, command, *, fp
         out.qpos[t, 7:] = d.qpos[scene.finger_qpos]
         out.touching[t], out.contact_points[t], out.contact_normals[t] = _finger_contacts(scene, role)
         for camera, images in frames.items():
-            renderer.update_scene(d, camera=camera)
+            culling.update_scene(renderer, d, camera)
             renderer.render(out=images[t])
     out.images = frames
     return out

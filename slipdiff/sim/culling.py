@@ -1,0 +1,55 @@
+"""View-frustum culling for the cameras: each render leaves out the geoms that lie wholly outside the
+camera's view.
+
+Mesa's software renderer pays for every geom it is handed, seen or not, and MuJoCo hands it every geom
+of the drawn groups. The wrist camera, on the hand, sees the fingers, the object and the table, and
+rarely any arm link, yet drawing the arm's links cost it about as much as all else in its frame
+(`benchmarks/episode_cost.py`, cameras). A geom is left out when its bounding sphere (MuJoCo's
+`geom_rbound`, about the geom's frame) lies wholly beyond one of the four side planes of the view or
+behind the camera: such a geom draws no pixel, so every frame comes out the same, pixel for pixel.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+HIDDEN_GROUP = 5  # a geom group no camera draws (they draw 0-2), for the length of one scene update
+MARGIN = 1e-3  # m added to every bounding sphere: a sphere that grazes the view's edge is drawn
+
+
+class FrustumCulling:
+    """Scene updates for `cameras` of `model` rendered at width x height that leave out what each camera
+    cannot see (see the module notes)."""
+
+    def __init__(self, model: mujoco.MjModel, cameras, width: int, height: int):
+        self.model = model
+        drawn = (model.geom_group <= 2) & (model.geom_rbound > 0) & (model.geom_type != mujoco.mjtGeom.mjGEOM_PLANE)
+        self.geoms = np.flatnonzero(drawn)  # those a camera draws that have a finite bounding sphere
+        self.radius = model.geom_rbound[self.geoms] + MARGIN
+        self.views = {}
+        for camera in cameras:
+            k = model.camera(camera).id
+            half = np.radians(model.cam_fovy[k]) / 2  # MuJoCo's fovy is vertical
+            half_width = np.arctan(np.tan(half) * width / height)
+            self.views[camera] = (k, np.cos(half_width), np.sin(half_width), np.cos(half), np.sin(half))
+
+    def outside(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+        """The geoms wholly outside `camera`'s view in the state `data` (ids)."""
+        k, cos_x, sin_x, cos_y, sin_y = self.views[camera]
+        # the geoms' centres in the camera's frame: x right, y up, looking along -z
+        local = (data.geom_xpos[self.geoms] - data.cam_xpos[k]) @ data.cam_xmat[k].reshape(3, 3)
+        x, y, z = local.T
+        depth, r = -z, self.radius
+        outside = (z > r) | (np.abs(x) * cos_x - depth * sin_x > r) | (np.abs(y) * cos_y - depth * sin_y > r)
+        return self.geoms[outside]
+
+    def update_scene(self, renderer: mujoco.Renderer, data: mujoco.MjData, camera: str) -> None:
+        """`renderer.update_scene(data, camera)` without the geoms outside the camera's view."""
+        hidden = self.outside(data, camera)
+        groups = self.model.geom_group[hidden].copy()
+        self.model.geom_group[hidden] = HIDDEN_GROUP
+        try:
+            renderer.update_scene(data, camera=camera)
+        finally:
+            self.model.geom_group[hidden] = groups
