@@ -3,8 +3,9 @@ camera's view.
 
 Mesa's software renderer pays for every geom it is handed, seen or not, and MuJoCo hands it every geom
 of the drawn groups. The wrist camera, on the hand, sees the fingers, the object and the table, and
-rarely any arm link, yet drawing the arm's links cost it about as much as all else in its frame
-(`benchmarks/episode_cost.py`, cameras). A geom is left out when its bounding sphere (MuJoCo's
+rarely any arm link, yet the arm links it did not see took about half of its frame's time (1.45
+against 0.77 ms with them hidden, a scratch measurement; `benchmarks/episode_cost.py` prints the
+cameras' cost with and without the culling). A geom is left out when its bounding sphere (MuJoCo's
 `geom_rbound`, about the geom's frame) lies wholly beyond one of the four side planes of the view or
 behind the camera: such a geom draws no pixel, so every frame comes out the same, pixel for pixel.
 """
