@@ -25,8 +25,8 @@ class FrustumCulling:
 
     def __init__(self, model: mujoco.MjModel, cameras, width: int, height: int):
         self.model = model
-        drawn = (model.geom_group <= 2) & (model.geom_rbound > 0) & (model.geom_type != mujoco.mjtGeom.mjGEOM_PLANE)
-        self.geoms = np.flatnonzero(drawn)  # those a camera draws that have a finite bounding sphere
+        # those a camera draws that have a finite bounding sphere (MuJoCo's is 0 for a plane)
+        self.geoms = np.flatnonzero((model.geom_group <= 2) & (model.geom_rbound > 0))
         self.radius = model.geom_rbound[self.geoms] + MARGIN
         self.views = {}
         for camera in cameras:
