@@ -12,7 +12,8 @@ user can size a cluster and see where the time goes:
   what it adds with every geom drawn: `cameras_without_culling`, the frustum culling of
   `slipdiff.sim.culling` turned off);
 - store: the object's surface samples placed frame by frame and the resumable work file of a finished
-  episode (`write_npz`, compressed), as the main job keeps it;
+  episode (`slipdiff.packed`, zstd), as the main job keeps it (and, as the baseline, the same arrays
+  in an .npz deflated at zlib's fastest level, the work files before stop 40: `store_zlib_npz`);
 - write: the LeRobot dataset writer (`EpisodeWriter`), H.264 videos and PNG frames.
 Torch runs on one thread, as in the main job's worker processes (two workers on two cores), so
 torch's threading adds no CPU time the main job does not spend.
@@ -29,18 +30,22 @@ import json
 import resource
 import tempfile
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from slipdiff.atomic import write_npz
 from slipdiff.correspondence import points_in_world
 from slipdiff.lerobot_io import EpisodeWriter, pose_to_vector
+from slipdiff.packed import write_arrays
 from slipdiff.pipeline import Config, Source, prepare_object
 from slipdiff.sim import culling
 from slipdiff.sim.replay import actions_from_targets
 from slipdiff.sim.validate import run_job
+
+
+BASELINES = ("cameras_without_culling", "store_zlib_npz", "write_png")  # printed beside, not in the total
 
 
 def cpu_seconds() -> float:
@@ -53,6 +58,14 @@ def timed(fn, *args, **kwargs):
     start = cpu_seconds()
     out = fn(*args, **kwargs)
     return out, cpu_seconds() - start
+
+
+def zlib_npz(path: Path, **arrays) -> None:
+    """The baseline work file: an .npz whose members are deflated at zlib's fastest level."""
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
+        for name, value in arrays.items():
+            with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
 
 
 def episode_of(job, object_points: np.ndarray, rollout) -> dict:
@@ -97,7 +110,7 @@ def main():
         prepare_object(Source("mug"), Path(tmp), config)  # warm: the demo and the convex parts in their caches
         prepared, prepare = timed(prepare_object, Source("mug"), Path(tmp), config)
     jobs = [(job, points) for b, _, job, points, _ in prepared.todo if b > 0]  # the variants, not the canonical
-    simulate, cameras, unculled, store, episodes = [], [], [], [], []
+    simulate, cameras, unculled, store, zlib_store, episodes = [], [], [], [], [], []
     for job, points in jobs:
         (_, rollout), plain = timed(run_job, dataclasses.replace(job, image_size=0))
         simulate.append(plain)
@@ -110,17 +123,20 @@ def main():
             object_points, placing = timed(points_in_world, points, prepared.faces, prepared.samples, rollout.object_poses)
             episodes.append(episode_of(job, object_points, rollout))
             store.append(placing)
+            zlib_store.append(placing)
     with tempfile.TemporaryDirectory() as tmp:
         for k, ep in enumerate(episodes):
             arrays = {key: v for key, v in ep.items() if isinstance(v, np.ndarray)}
             images = {f"images_{c}": v for c, v in ep["images"].items()}
-            store[k] += timed(write_npz, Path(tmp) / f"{k}.npz", True, **arrays, **images)[1]
+            store[k] += timed(write_arrays, Path(tmp) / f"{k}.arrays", **arrays, **images)[1]
+            zlib_store[k] += timed(zlib_npz, Path(tmp) / f"{k}.npz", **arrays, **images)[1]
     figures = {"prepare": prepare / args.variants, "simulate": float(np.mean(simulate)),
                "cameras": float(np.mean(cameras)) if cameras else 0.0,
                "cameras_without_culling": float(np.mean(unculled)) if unculled else 0.0,
-               "store": float(np.mean(store)), "write_video": writer_cost(episodes, args.image_size, "video"),
+               "store": float(np.mean(store)), "store_zlib_npz": float(np.mean(zlib_store)),
+               "write_video": writer_cost(episodes, args.image_size, "video"),
                "write_png": writer_cost(episodes, args.image_size, "png")}
-    per_episode = sum(v for k, v in figures.items() if k not in ("write_png", "cameras_without_culling"))
+    per_episode = sum(v for k, v in figures.items() if k not in BASELINES)
     print(f"{'stage':<24} {'core-s per episode':>18}   (mug, {len(episodes)} episodes, cameras {args.image_size} px)")
     for name, value in figures.items():
         print(f"{name:<24} {value:>18.3f}")

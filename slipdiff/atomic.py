@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-import zipfile
 from pathlib import Path
 from typing import Callable
 
@@ -45,20 +44,9 @@ def write_json(path, data) -> Path:
     return write_text(path, json.dumps(data, indent=2))
 
 
-def write_npz(path, compressed: bool = False, **arrays) -> Path:
-    """An .npz file of `arrays` (np.load reads it); `compressed` deflates it at zlib's fastest level,
-    which for rendered camera frames costs 0.2 core-seconds an episode instead of np.savez_compressed's
-    0.5, for files 40 % larger."""
-    if not compressed:
-        return write_atomic(path, lambda tmp: np.savez(tmp, **arrays))
-
-    def save(tmp: str) -> None:
-        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
-            for name, value in arrays.items():
-                with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
-                    np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
-
-    return write_atomic(path, save)
+def write_npz(path, **arrays) -> Path:
+    """An .npz file of `arrays` (np.load reads it)."""
+    return write_atomic(path, lambda tmp: np.savez(tmp, **arrays))
 
 
 def usual_permissions(folder) -> None:

@@ -3,7 +3,7 @@
 For each object (built-ins by name, or a user's mesh with its category): its source demo (cached, the
 scripted expert records it first), the category preset's variants, the demo transferred to every
 variant and solved for joints, every variant replayed in MuJoCo with the camera on and judged. Each
-finished episode is written at once to ``OUT/work/OBJECT/variant_NNN.npz`` (atomically); after every
+finished episode is written at once to ``OUT/work/OBJECT/variant_NNN.arrays`` (atomically, `packed`); after every
 object the report is rewritten, and the dataset ``OUT/dataset`` is written in a thread while the
 rollouts run, episode by episode as they finish (`DatasetStream`), and swapped in atomically at the
 end and, after an object, whenever REBUILD_SECONDS have passed since the last swap and the episodes
@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .atomic import write_json, write_npz
+from .atomic import write_json
 from .augment import augment, write_variants
 from .backends import open_backend, run_now
 from .correspondence import points_in_world, surface_samples
@@ -39,6 +39,7 @@ from .errors import SlipdiffError
 from .lerobot_io import IMAGE_FORMATS, EpisodeWriter, pose_to_vector
 from .mesh import fewer_faces, turned_upright
 from .objects import builtin_names, load_object
+from .packed import read_arrays, work_file, write_arrays
 from .render import regions_picture
 from .report import rollout_frames, write_report
 from .sim import convex_parts, embed_parts
@@ -53,8 +54,9 @@ UNITLESS_RATIO = 5.0  # beyond this from the typical size with every unit, a fil
 REBUILD_SECONDS = float(os.environ.get("SLIPDIFF_REBUILD_SECONDS", 600))
 # 2: action[t] is the command after frame t (the next targets), a wrist camera, the object's points,
 # per-variant records; 3: the cameras see the object's surface (before: its convex parts), so a run
-# of format 2 is not resumed into one dataset with format 3's episodes
-FORMAT = 3
+# of format 2 is not resumed into one dataset with format 3's episodes; 4: work files packed with
+# zstd (`packed`), not .npz
+FORMAT = 4
 POINTS = 256  # surface points of the object per frame in observation.object_points
 PREPARED_AHEAD = 2  # objects whose deformation, transfer and IK run ahead of the rollouts
 # Episodes handed to the dataset writer in memory while it is behind (about 30 MB each with cameras);
@@ -254,8 +256,8 @@ class Prepared:
     result: ObjectResult
     seconds: Counter
     records: dict = field(default_factory=dict)  # variant index b (0: the canonical) -> record
-    todo: list = field(default_factory=list)  # (b, npz path, Job, the variant's points in metres, grasp change)
-    refused: list = field(default_factory=list)  # (npz path, record) of variants the pre-simulation checks failed
+    todo: list = field(default_factory=list)  # (b, work file, Job, the variant's points in metres, grasp change)
+    refused: list = field(default_factory=list)  # (work file, record) of variants the pre-simulation checks failed
     augmentation: object = None  # the `Augmentation`, for the report's pictures
     names: list = field(default_factory=list)  # edit-set name of each b
     edits: list = field(default_factory=list)  # edit set (dict) of each b
@@ -309,11 +311,10 @@ def prepare_object(source: Source, out: Path, config: Config, device: str = "cpu
     causes = moved.causes()
     prepared.names = ["canonical"] + [v.edit_set.name for v in aug.variants]
     prepared.edits = [{"name": "canonical", "edits": []}] + [v.edit_set.to_dict() for v in aug.variants]
-    work = out / "work" / mesh.name
     for b in range(len(vertices)):
-        path = work / ("canonical.npz" if b == 0 else f"variant_{b - 1:03d}.npz")
+        path = work_file(out, mesh.name, b - 1 if b else None)
         if path.exists():
-            with np.load(path) as done:
+            with read_arrays(path) as done:
                 prepared.records[b] = json.loads(str(done["record"]))
         elif causes[b] is not None:
             prepared.records[b] = _record(b - 1, prepared.names[b], causes[b], moved.grasp_changes[b], {})
@@ -344,7 +345,7 @@ def _simulate_object(prepared: Prepared, out: Path, seconds: Counter, pool, stre
     write_variants(aug, pictures / "variants" / result.name)
     regions_picture(aug.mesh, aug.regions, pictures / "objects" / f"{result.name}.png")
     for path, record in prepared.refused:
-        write_npz(path, record=np.array(json.dumps(record)))
+        write_arrays(path, record=np.array(json.dumps(record)))
     seconds["pictures"] += time.perf_counter() - t
     t = time.perf_counter()
     streamed = 1  # the next variant index b to hand to the writer (0, the canonical, is no episode)
@@ -361,7 +362,7 @@ def _simulate_object(prepared: Prepared, out: Path, seconds: Counter, pool, stre
                                                                  disable=not progress, leave=False):
         records[b] = _record(b - 1, prepared.names[b], verdict.cause, grasp, verdict.figures)
         if rollout is None:  # the path collided: not simulated
-            write_npz(path, record=np.array(json.dumps(records[b])))
+            write_arrays(path, record=np.array(json.dumps(records[b])))
             stream_through(b)
             continue
         images = {f"images_{c}": v for c, v in rollout.images.items()}
@@ -370,7 +371,7 @@ def _simulate_object(prepared: Prepared, out: Path, seconds: Counter, pool, stre
                   "object_points": points_in_world(points, prepared.faces, prepared.samples, rollout.object_poses),
                   "edit_set": np.array(json.dumps(prepared.edits[b])), "task": np.array(_task(result.name)),
                   "moments": prepared.moments, **images}
-        write_npz(path, True, **arrays, **{f"job_{k}": v for k, v in job_arrays(job).items()})
+        write_arrays(path, **arrays, **{f"job_{k}": v for k, v in job_arrays(job).items()})
         if b:  # the canonical (b = 0) is no episode of the dataset
             finished[b] = arrays
         stream_through(b)
@@ -464,7 +465,7 @@ class DatasetStream:
 
     def _write(self, name: str, k: int, arrays: dict | None = None) -> bool:
         if arrays is None:
-            with np.load(self.out / "work" / name / f"variant_{k:03d}.npz") as stored:
+            with read_arrays(work_file(self.out, name, k)) as stored:
                 episode = _episode(stored, self.config, name)
         else:
             episode = _episode(arrays, self.config, name)
@@ -496,7 +497,7 @@ def replay_episode(out, episode: int = 0) -> dict:
     if not 0 <= episode < len(index):
         raise SlipdiffError(f"{root} has episodes 0 to {len(index) - 1}, not {episode}")
     entry = index[episode]
-    work = out / "work" / entry["object"] / f"variant_{entry['variant']:03d}.npz"
+    work = work_file(out, entry["object"], entry["variant"])
     if not work.is_file():
         raise SlipdiffError(f"{work} is missing: the episode's object parts and goal are kept in OUT/work")
     ds = open_dataset(root, "slipdiff/augmented")
@@ -505,7 +506,7 @@ def replay_episode(out, episode: int = 0) -> dict:
     actions = np.asarray(rows["action"], np.float64)
     recorded = vector_to_pose(np.asarray(rows["observation.object_pose"], np.float64))
     q, fingers = targets_from_actions(state[0], actions)
-    with np.load(work) as arrays:
+    with read_arrays(work) as arrays:
         job = job_from_arrays({k[4:]: arrays[k] for k in arrays.files if k.startswith("job_")}, q[:, :7], fingers)
     verdict, rollout = run_job(job)
     drift = float(np.linalg.norm(rollout.object_poses[:, :3, 3] - recorded[:, :3, 3], axis=1).max())

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import write_json, write_text
+from .packed import read_arrays, work_file
 from .render import filmstrip
 from .sim import criteria, scene
 from .sim.criteria import CAUSES
@@ -100,19 +101,18 @@ def rollout_frames(out: Path, name: str, records: list) -> str | None:
     """Draw frames of object `name`'s canonical rollout, its first successful variant and its first
     simulated failure, each from the front and the wrist camera (from OUT/work); the picture's path
     relative to OUT/report, None without cameras."""
-    work = out / "work" / name
-    picks = [("canonical", work / "canonical.npz")]
+    picks = [("canonical", work_file(out, name))]
     ok = next((r["variant"] for r in records if r["success"]), None)
     bad = next((r for r in records if not r["success"] and r["cause"] not in ("ik", "collision")), None)
     if ok is not None:
-        picks.append((f"variant {ok}: success", work / f"variant_{ok:03d}.npz"))
+        picks.append((f"variant {ok}: success", work_file(out, name, ok)))
     if bad is not None:
-        picks.append((f"variant {bad['variant']}: {bad['cause']}", work / f"variant_{bad['variant']:03d}.npz"))
+        picks.append((f"variant {bad['variant']}: {bad['cause']}", work_file(out, name, bad["variant"])))
     rows = []
     for label, path in picks:
         if not path.exists():
             continue
-        with np.load(path) as e:
+        with read_arrays(path) as e:
             if "moments" not in e.files:
                 continue
             edit = json.loads(str(e["edit_set"]))["name"]

@@ -17,6 +17,7 @@ from slipdiff.backends import open_backend
 from slipdiff.cli import main
 from slipdiff.errors import SlipdiffError
 from slipdiff.lerobot_io import IMAGE_KEY, open_dataset
+from slipdiff.packed import read_arrays, work_file
 from slipdiff.pipeline import Source, generate
 
 EXE = str(Path(sys.executable).with_name("slipdiff"))
@@ -28,8 +29,8 @@ def test_ray_and_local_give_the_same_variants_verdicts_and_episodes(tmp_path):
     assert runs["ray"]["backend"] == {"name": "ray", "workers": 2, "device": "cpu"} and runs["local"]["backend"]["name"] == "local"
     assert runs["ray"]["objects"] == runs["local"]["objects"] and runs["ray"]["episodes"] >= 2
     for k in range(3):
-        with np.load(tmp_path / "local" / "work" / "hex_nut" / f"variant_{k:03d}.npz") as a, \
-                np.load(tmp_path / "ray" / "work" / "hex_nut" / f"variant_{k:03d}.npz") as b:
+        with read_arrays(work_file(tmp_path / "local", "hex_nut", k)) as a, \
+                read_arrays(work_file(tmp_path / "ray", "hex_nut", k)) as b:
             assert json.loads(str(a["record"])) == json.loads(str(b["record"]))
             assert set(a.files) == set(b.files)
             for key in ("state", "action", "object_pose", "images_front"):

@@ -20,6 +20,7 @@ from slipdiff.demo import metres_per_unit, object_points
 from slipdiff.errors import SlipdiffError
 from slipdiff.lerobot_io import IMAGE_KEY, WRIST_KEY, episode_rows, import_lerobot
 from slipdiff.objects import load_object
+from slipdiff.packed import PackedArrays, read_arrays, work_file
 from slipdiff.pipeline import TYPICAL_SIZE, infer_units, replay_episode, set_units
 
 EXE = str(Path(sys.executable).with_name("slipdiff"))
@@ -76,7 +77,7 @@ def test_a_small_run_writes_a_dataset_that_lerobot_loads_and_a_report(small_run,
     assert batch["episode.success"].all()
     # the cameras are videos that decode to what was rendered, up to the codec's loss
     assert info["features"][IMAGE_KEY]["dtype"] == "video" and meta["images"] == "video"
-    with np.load(run / "work" / "hex_nut" / "variant_000.npz") as e:
+    with read_arrays(work_file(run, "hex_nut", 0)) as e:
         rendered = e["images_front"][[10, 150]].astype(np.float32) / 255
     decoded = np.stack([ds[t][IMAGE_KEY].permute(1, 2, 0).numpy() for t in (10, 150)])
     assert np.abs(decoded - rendered).mean() < 0.02 < np.abs(decoded - rendered[::-1]).mean()
@@ -88,7 +89,7 @@ def test_a_small_run_writes_a_dataset_that_lerobot_loads_and_a_report(small_run,
     assert {e["object"] for e in _episodes(run)} == {"hex_nut"}
     assert all(e["grasp"] in ("kept", "adjusted", "raised", "replaced") and "lift_m" in e["figures"] for e in _episodes(run))
     for path in [run / "config.json", run / "report" / "summary.json", run / "report" / "index.html",
-                 run / "work" / "hex_nut" / "variant_000.npz", run / "report" / "variants" / "hex_nut" / "variant_000.ply",
+                 work_file(run, "hex_nut", 0), run / "report" / "variants" / "hex_nut" / "variant_000.ply",
                  *(run / "dataset" / "videos").rglob("*.mp4")]:
         assert path.stat().st_mode & 0o777 == 0o644, path  # the usual permissions, not a temporary file's 0600
 
@@ -198,9 +199,9 @@ def test_episodes_finished_by_an_earlier_run_take_their_place_in_variant_order(t
 
     run = tmp_path / "run"
     generate([Source("hex_nut")], run, variants=3, image_size=0, progress=False)
-    (run / "work" / "hex_nut" / "variant_001.npz").unlink()
+    work_file(run, "hex_nut", 1).unlink()
     summary = generate([Source("hex_nut")], run, variants=3, image_size=0, progress=False)
-    assert summary["episodes"] == 3 and (run / "work" / "hex_nut" / "variant_001.npz").exists()
+    assert summary["episodes"] == 3 and work_file(run, "hex_nut", 1).exists()
     assert [e["variant"] for e in _episodes(run)] == [0, 1, 2]
     assert import_lerobot()("slipdiff/augmented", root=run / "dataset").num_episodes == 3
 
@@ -219,7 +220,7 @@ def test_episodes_handed_to_the_writer_in_memory_make_the_dataset_their_work_fil
     read.clear()
     monkeypatch.setattr(pipeline, "EPISODES_IN_MEMORY", 0)
     pipeline.generate([pipeline.Source("hex_nut")], tmp_path / "files", variants=2, image_size=32, progress=False)
-    assert read == [np.lib.npyio.NpzFile] * 2
+    assert read == [PackedArrays] * 2
     LeRobotDataset = import_lerobot()
     memory, files = (LeRobotDataset("slipdiff/augmented", root=tmp_path / run / "dataset") for run in ("memory", "files"))
     assert memory.num_frames == files.num_frames == 600
@@ -303,21 +304,6 @@ def test_an_object_whose_edit_sets_all_fold_it_is_named_in_the_run_not_a_crash(t
     assert prepared.result.error == ("hex_nut: no edit set of the fastener preset makes a valid variant of this mesh "
                                      "(1 tried; the first: edit set 'bore x1.1' folds the surface over)")
     assert prepared.todo == []
-
-
-def test_a_compressed_work_file_reads_back_as_written_and_is_smaller(tmp_path):
-    from slipdiff.atomic import write_npz
-
-    frames = np.zeros((20, 32, 32, 3), np.uint8)
-    frames[:, 8:24, 8:24] = np.arange(20, dtype=np.uint8)[:, None, None, None]  # a rendered frame: flat areas
-    arrays = {"images_front": frames, "state": np.linspace(0, 1, 27).reshape(3, 9), "record": np.array('{"success": true}')}
-    packed, plain = write_npz(tmp_path / "packed.npz", True, **arrays), write_npz(tmp_path / "plain.npz", **arrays)
-    with np.load(packed) as back:
-        assert sorted(back.files) == sorted(arrays)
-        for name, value in arrays.items():
-            assert back[name].dtype == value.dtype and np.array_equal(back[name], value)
-    assert packed.stat().st_size < plain.stat().st_size / 5
-    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary file left
 
 
 def _x264_options(data: bytes) -> dict:

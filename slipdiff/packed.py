@@ -1,0 +1,82 @@
+"""Arrays packed in one file, each compressed on its own with Zstandard: the main job's work files
+(``OUT/work/OBJECT/variant_NNN.arrays``).
+
+A packed file is a zip archive whose members are ``NAME.npy.zst``: NumPy's .npy bytes, compressed
+at zstd's level 1 (the archive stores them as they are). For an episode's rendered frames that is
+4 times faster than zlib's fastest level, as np.savez_compressed would use, and the files are half
+the size (0.05 against 0.21 core-seconds and 2.9 against 5.7 MB for a mug episode with two
+128-pixel cameras, a scratch measurement); reading them back is 4 times faster too. A member is
+read only when asked for, so an episode's record is read without its frames.
+"""
+
+from __future__ import annotations
+
+import io
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import zstandard
+
+from .atomic import write_atomic
+from .errors import SlipdiffError
+
+SUFFIX = ".arrays"
+MEMBER = ".npy.zst"
+LEVEL = 1
+
+
+def work_file(out, name: str, variant: int | None = None) -> Path:
+    """Where the main job keeps variant `variant` of object `name` (None: the canonical object)."""
+    stem = "canonical" if variant is None else f"variant_{variant:03d}"
+    return Path(out) / "work" / name / (stem + SUFFIX)
+
+
+def write_arrays(path, **arrays) -> Path:
+    """Pack `arrays` (name -> array) into the file `path`, atomically."""
+    compressor = zstandard.ZstdCompressor(level=LEVEL)
+
+    def save(tmp: str) -> None:
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as archive:
+            for name, value in arrays.items():
+                raw = io.BytesIO()
+                np.lib.format.write_array(raw, np.asanyarray(value), allow_pickle=False)
+                archive.writestr(name + MEMBER, compressor.compress(raw.getbuffer()))
+
+    return write_atomic(path, save)
+
+
+class PackedArrays:
+    """The arrays of a packed file, read one at a time (`files`, `in`, `[name]`, like np.load's
+    NpzFile); use it as a context manager, or call `close`."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        try:
+            self._archive = zipfile.ZipFile(self.path)
+            self.files = [m[:-len(MEMBER)] for m in self._archive.namelist() if m.endswith(MEMBER)]
+        except (OSError, zipfile.BadZipFile) as exc:
+            raise SlipdiffError(f"{self.path} is not a readable packed file ({exc}); remove it to have it made again") from None
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.files
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name not in self.files:
+            raise KeyError(f"{name} is not in {self.path}")
+        data = zstandard.ZstdDecompressor().decompress(self._archive.read(name + MEMBER))
+        return np.lib.format.read_array(io.BytesIO(data), allow_pickle=False)
+
+    def close(self) -> None:
+        self._archive.close()
+
+    def __enter__(self) -> PackedArrays:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def read_arrays(path) -> PackedArrays:
+    """The packed file at `path` (see `PackedArrays`)."""
+    return PackedArrays(path)

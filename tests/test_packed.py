@@ -1,0 +1,44 @@
+import zipfile
+
+import numpy as np
+import pytest
+
+from slipdiff.atomic import write_npz
+from slipdiff.errors import SlipdiffError
+from slipdiff.packed import read_arrays, work_file, write_arrays
+
+
+def _episode_like() -> dict:
+    frames = np.zeros((20, 32, 32, 3), np.uint8)
+    frames[:, 8:24, 8:24] = np.arange(20, dtype=np.uint8)[:, None, None, None]  # a rendered frame: flat areas
+    return {"images_front": frames, "state": np.linspace(0, 1, 27).reshape(3, 9),
+            "points": np.arange(12, dtype=np.float32).reshape(4, 3), "record": np.array('{"success": true}')}
+
+
+def test_packed_arrays_read_back_as_written_and_are_smaller_than_an_npz(tmp_path):
+    arrays = _episode_like()
+    packed, plain = write_arrays(tmp_path / "e.arrays", **arrays), write_npz(tmp_path / "e.npz", **arrays)
+    with read_arrays(packed) as back:
+        assert sorted(back.files) == sorted(arrays) and "state" in back and "job_q" not in back
+        for name, value in arrays.items():
+            assert back[name].dtype == value.dtype and back[name].shape == value.shape
+            assert np.array_equal(back[name], value) and back[name].flags.writeable
+        with pytest.raises(KeyError, match="job_q"):
+            back["job_q"]
+    assert packed.stat().st_size < plain.stat().st_size / 5
+    with zipfile.ZipFile(packed) as archive:  # each member compressed by zstd, stored as it is
+        assert {i.filename for i in archive.infolist()} == {f"{n}.npy.zst" for n in arrays}
+        assert all(i.compress_type == zipfile.ZIP_STORED for i in archive.infolist())
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary file left
+
+
+def test_a_file_that_is_not_packed_gets_an_error_that_says_what_to_do(tmp_path):
+    bad = tmp_path / "variant_000.arrays"
+    bad.write_bytes(b"half a file")
+    with pytest.raises(SlipdiffError, match="variant_000.arrays is not a readable packed file.*remove it"):
+        read_arrays(bad)
+
+
+def test_work_files_are_named_by_object_and_variant(tmp_path):
+    assert work_file(tmp_path, "mug") == tmp_path / "work" / "mug" / "canonical.arrays"
+    assert work_file(tmp_path, "mug", 7) == tmp_path / "work" / "mug" / "variant_007.arrays"
