@@ -156,6 +156,10 @@ def _check_config(out: Path, config: Config) -> None:
             previous = json.loads(path.read_text())
         except json.JSONDecodeError:
             raise SlipdiffError(f"{path} is corrupt; remove {out} or choose another --out") from None
+        if isinstance(previous, dict) and previous.get("format") != config.format:
+            raise SlipdiffError(f"{out} holds a run of another slipdiff version (run format {previous.get('format')}; "
+                                f"this one writes format {config.format}), which it cannot resume; "
+                                "choose another --out or remove it")
         if previous != asdict(config):
             raise SlipdiffError(f"{out} holds a run with another configuration ({previous}); "
                                 "choose another --out or remove it")

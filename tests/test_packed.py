@@ -1,3 +1,4 @@
+import json
 import zipfile
 
 import numpy as np
@@ -6,6 +7,7 @@ import pytest
 from slipdiff.atomic import write_npz
 from slipdiff.errors import SlipdiffError
 from slipdiff.packed import read_arrays, work_file, write_arrays
+from slipdiff.pipeline import FORMAT, Source, generate
 
 
 def _episode_like() -> dict:
@@ -42,3 +44,12 @@ def test_a_file_that_is_not_packed_gets_an_error_that_says_what_to_do(tmp_path):
 def test_work_files_are_named_by_object_and_variant(tmp_path):
     assert work_file(tmp_path, "mug") == tmp_path / "work" / "mug" / "canonical.arrays"
     assert work_file(tmp_path, "mug", 7) == tmp_path / "work" / "mug" / "variant_007.arrays"
+
+
+def test_a_run_of_another_format_is_refused_by_name_not_resumed(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "config.json").write_text(json.dumps({"objects": [{"name": "hex_nut"}], "format": FORMAT - 1}))
+    with pytest.raises(SlipdiffError, match=f"another slipdiff version \\(run format {FORMAT - 1}; this one writes "
+                                            f"format {FORMAT}\\), which it cannot resume; choose another --out"):
+        generate([Source("hex_nut")], out, variants=1, progress=False)
