@@ -3,8 +3,8 @@
 
 A packed file is a zip archive whose members are ``NAME.npy.zst``: NumPy's .npy bytes, compressed
 at zstd's level 1 (the archive stores them as they are). For an episode's rendered frames that is
-4 times faster than zlib's fastest level, as np.savez_compressed would use, and the files are half
-the size (0.05 against 0.21 core-seconds and 2.9 against 5.7 MB for a mug episode with two
+4 times faster than zlib at its fastest level (the .npz work files before run format 4), and the
+files are half the size (0.05 against 0.21 core-seconds and 2.9 against 5.7 MB for a mug episode with two
 128-pixel cameras, a scratch measurement); reading them back is 4 times faster too. A member is
 read only when asked for, so an episode's record is read without its frames.
 """
@@ -64,8 +64,11 @@ class PackedArrays:
     def __getitem__(self, name: str) -> np.ndarray:
         if name not in self.files:
             raise KeyError(f"{name} is not in {self.path}")
-        data = zstandard.ZstdDecompressor().decompress(self._archive.read(name + MEMBER))
-        return np.lib.format.read_array(io.BytesIO(data), allow_pickle=False)
+        try:
+            data = zstandard.ZstdDecompressor().decompress(self._archive.read(name + MEMBER))
+            return np.lib.format.read_array(io.BytesIO(data), allow_pickle=False)
+        except (zipfile.BadZipFile, zstandard.ZstdError, ValueError) as exc:
+            raise SlipdiffError(f"{name} in {self.path} is corrupt ({exc}); remove the file to have it made again") from None
 
     def close(self) -> None:
         self._archive.close()

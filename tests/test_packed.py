@@ -39,6 +39,12 @@ def test_a_file_that_is_not_packed_gets_an_error_that_says_what_to_do(tmp_path):
     bad.write_bytes(b"half a file")
     with pytest.raises(SlipdiffError, match="variant_000.arrays is not a readable packed file.*remove it"):
         read_arrays(bad)
+    damaged = write_arrays(tmp_path / "variant_001.arrays", **_episode_like())
+    data = bytearray(damaged.read_bytes())
+    data[200:210] = bytes(10)  # inside the first member's compressed bytes
+    damaged.write_bytes(bytes(data))
+    with read_arrays(damaged) as back, pytest.raises(SlipdiffError, match="images_front in .*variant_001.arrays is corrupt"):
+        back["images_front"]
 
 
 def test_work_files_are_named_by_object_and_variant(tmp_path):
