@@ -14,8 +14,10 @@ Per category: strict success (mapped contacts only: a replaced grasp counts as a
 with replaced grasps, the paper's Stage 2, and the friction sweep.
 Last line: one JSON object.
 With --backend ray the main run is made a second time on a local Ray cluster of --workers CPUs, and
-both episodes-per-hour figures are printed.
+both episodes-per-hour figures are printed. With --one-camera NAME it is made once more (locally) with
+only that camera (`--cameras NAME`), for its episodes per hour beside the default's.
 Run: python benchmarks/pipeline.py [--workers 2] [--variants 24] [--real] [--sweep 0.5,0.7,1.0] [--backend ray]
+     [--one-camera front]
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from slipdiff import builtin_names
 from slipdiff.pipeline import Source, generate
 from slipdiff.realmeshes import real_sources
 from slipdiff.report import PAPER_TABLE_I
+from slipdiff.sim.scene import CAMERAS
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "meshes"
 
@@ -46,6 +49,7 @@ def main():
     parser.add_argument("--sweep", default="0.5,0.7,1.0", help="finger frictions to run (default 0.5,0.7,1.0)")
     parser.add_argument("--backend", choices=["local", "ray"], default="local",
                         help="ray: the main run again on a local Ray cluster of --workers CPUs, episodes per hour of both")
+    parser.add_argument("--one-camera", choices=CAMERAS, help="also the main run with only this camera")
     parser.add_argument("--out", help="keep the runs here (default: a temporary folder)")
     args = parser.parse_args()
     sources = [Source(n) for n in builtin_names()]
@@ -63,6 +67,14 @@ def main():
         on_ray = generate(sources, root / "ray", variants=args.variants, workers=args.workers, backend="ray", progress=False)
         backends["ray"] = round(on_ray["episodes"] / (time.perf_counter() - t) * 3600, 1)
         print("backends", json.dumps(backends))
+    one_camera = None
+    if args.one_camera:
+        t = time.perf_counter()
+        alone = generate(sources, root / args.one_camera, variants=args.variants, workers=args.workers,
+                         cameras=[args.one_camera], progress=False)
+        one_camera = {"camera": args.one_camera, "episodes": alone["episodes"],
+                      "episodes_per_hour": round(alone["episodes"] / (time.perf_counter() - t) * 3600, 1)}
+        print("one_camera", json.dumps(one_camera))
     # the main run writes its dataset beside the rollouts; these reruns simulate nothing and write it once each
     rebuilt = {kind: generate(sources, root / "run", variants=args.variants, workers=args.workers, images=kind,
                               progress=False) for kind in ("png", "video")}
@@ -84,6 +96,7 @@ def main():
         sweep[f"{friction:g}"] = _rates(run, "categories")
     print(json.dumps({
         "episodes": summary["episodes"], "episodes_per_hour": backends["local"], "backends": backends,
+        "one_camera": one_camera,
         "wall_seconds": round(wall, 1), "categories": _rates(summary, "categories"),
         "strict": _rates(summary, "categories_strict"), "paper_stage2": _rates(paper, "categories"),
         "friction_sweep": sweep, "grasps": {c: t["grasps"] for c, t in summary["category_table"].items()},

@@ -11,6 +11,7 @@ from pathlib import Path
 from .deform import ITERATIONS
 from .errors import SlipdiffError
 from .mesh import UP_AXES
+from .sim.scene import CAMERAS
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -151,7 +152,10 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--friction", type=_positive, default=1.0, help="the fingers' friction in simulation and in the judge's "
                    "friction cones (default 1.0)")
     g.add_argument("--image-size", type=at_least(0), default=128, metavar="PIXELS",
-                   help="front and wrist camera images, this many pixels square (default 128; 0: no cameras)")
+                   help="camera images, this many pixels square (default 128; 0: no cameras)")
+    g.add_argument("--cameras", nargs="+", choices=CAMERAS, default=list(CAMERAS), metavar="NAME",
+                   help=f"the cameras to render, of {', '.join(CAMERAS)} (default: all; one camera takes about half "
+                        "the cameras' and the video writer's time)")
     g.add_argument("--images", choices=["video", "png"], default="video",
                    help="how the dataset stores the cameras: video (default; MP4, H.264) or png (one file per frame)")
     g.add_argument("--seed", type=int, default=0, help="seed for choosing the preset's edit sets")
@@ -303,7 +307,8 @@ def _generate(args) -> int:
     sources = [Source(n) for n in names]
     sources += [Source(Path(p).stem, p, args.category, args.units, args.size, args.remesh, args.up) for p in args.mesh or []]
     summary = generate(sources, args.out, variants=args.variants, seed=args.seed, workers=args.workers,
-                       keep_failures=args.keep_failures, image_size=args.image_size, images=args.images, stage2=args.stage2,
+                       keep_failures=args.keep_failures, image_size=args.image_size, images=args.images, cameras=args.cameras,
+                       stage2=args.stage2,
                        friction=args.friction, backend=args.backend, address=args.address, device=args.device,
                        progress=_watched())
     failed = []

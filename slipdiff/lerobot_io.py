@@ -234,13 +234,13 @@ VIDEO_PRESET = "veryfast"
 VIDEO_FILE_MB = 2
 
 
-def episode_features(image_size: int, points: int, images: str = "video") -> dict:
-    """Features of augmented episodes: the source demo's, the object's points, the cameras (none when
+def episode_features(image_size: int, points: int, images: str = "video", cameras=tuple(CAMERA_KEYS)) -> dict:
+    """Features of augmented episodes: the source demo's, the object's points, the `cameras` (none when
     image_size is 0; lerobot "video" or "image" features as `images` says), the variant's edits, a
     success flag."""
     dtype = "video" if images == "video" else "image"
-    cameras = {key: {"dtype": dtype, "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
-               for key in CAMERA_KEYS.values()} if image_size else {}
+    cameras = {CAMERA_KEYS[c]: {"dtype": dtype, "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
+               for c in cameras} if image_size else {}
     return {
         "observation.state": DEMO_FEATURES["observation.state"],
         "action": DEMO_FEATURES["action"],
@@ -262,17 +262,19 @@ class EpisodeWriter:
     (T, 7), object_points (T, P, 3), images {camera: (T, H, W, 3) uint8}, edit_set (JSON text),
     success (bool), task (text), and object, variant, cause, grasp and figures for
     `meta/slipdiff_episodes.json`. `meta/slipdiff.json` says the format and its conventions. The
-    cameras are stored as `images` says (IMAGE_FORMATS): videos are encoded while the frames come in.
+    `cameras` (names in CAMERA_KEYS) are stored as `images` says (IMAGE_FORMATS): videos are encoded
+    while the frames come in.
     """
 
     def __init__(self, root, *, fps: float, image_size: int, repo_id: str, images: str = "video",
-                 extra_meta: dict | None = None):
+                 cameras=tuple(CAMERA_KEYS), extra_meta: dict | None = None):
         if images not in IMAGE_FORMATS:
             raise SlipdiffError(f"unknown --images {images!r}; choose one of {', '.join(IMAGE_FORMATS)}")
         self.root = Path(root)
         if self.root.exists() and not self.root.is_symlink():
             raise SlipdiffError(f"{self.root} is not a dataset written by slipdiff; move it away")
         self.fps, self.image_size, self.repo_id, self.images = fps, image_size, repo_id, images
+        self.cameras = tuple(cameras) if image_size else ()
         self.extra_meta = extra_meta or {}
         current = self.root.resolve().parent if self.root.is_symlink() else None
         for stale in self.root.parent.glob(f".{self.root.name}-*"):  # builds of writers that never finished
@@ -283,7 +285,7 @@ class EpisodeWriter:
 
     def _create(self, points: int):
         LeRobotDataset = import_lerobot()
-        video = self.images == "video" and self.image_size > 0
+        video = self.images == "video" and bool(self.cameras)
         if video:
             lerobot_fixes.quiet_encoder()
             lerobot_fixes.x264_preset(VIDEO_PRESET)
@@ -291,7 +293,7 @@ class EpisodeWriter:
         # lerobot's streaming encoder drops a frame that finds its queue full: 0 is a queue without a
         # bound (it holds what the encoder has not taken yet)
         self._ds = LeRobotDataset.create(self.repo_id, fps=int(round(self.fps)),
-                                         features=episode_features(self.image_size, points, self.images),
+                                         features=episode_features(self.image_size, points, self.images, self.cameras),
                                          root=self._target, robot_type=ROBOT_TYPE, use_videos=video, vcodec=VIDEO_CODEC,
                                          streaming_encoding=video, encoder_queue_maxsize=0,
                                          encoder_threads=ENCODER_THREADS)
@@ -308,7 +310,7 @@ class EpisodeWriter:
                           "action": ep["action"][t].astype(np.float32),
                           "observation.object_pose": ep["object_pose"][t].astype(np.float32),
                           POINTS_KEY: ep["object_points"][t],
-                          **{CAMERA_KEYS[c]: images[t] for c, images in ep["images"].items() if self.image_size},
+                          **{CAMERA_KEYS[c]: ep["images"][c][t] for c in self.cameras},
                           "variant.edit_set": ep["edit_set"],
                           "episode.success": np.array([bool(ep["success"])]), "task": ep["task"]})
         self.index.append({"episode_index": len(self.index), "object": ep["object"], "variant": int(ep["variant"]),
@@ -326,7 +328,7 @@ class EpisodeWriter:
         target = self._target
         (target / "meta" / "slipdiff_episodes.json").write_text(json.dumps(self.index, indent=1))
         meta = {"kind": "augmented", "format": FORMAT, "action": ACTION_CONVENTION, "fps": self.fps,
-                "cameras": list(CAMERA_KEYS.values()) if self.image_size else [],
+                "cameras": [CAMERA_KEYS[c] for c in self.cameras],
                 "images": self.images if self.image_size else None, **self.extra_meta}
         (target / META_FILE).write_text(json.dumps(meta, indent=1))
         usual_permissions(target)
@@ -344,7 +346,7 @@ class EpisodeWriter:
 
 def write_episodes(root, episodes: list[dict], **options) -> Path | None:
     """A LeRobot dataset of `episodes` at `root`, swapped in atomically (`EpisodeWriter`, whose
-    keyword options it takes: fps, image_size, repo_id, images, extra_meta)."""
+    keyword options it takes: fps, image_size, repo_id, images, cameras, extra_meta)."""
     writer = EpisodeWriter(root, **options)
     for ep in episodes:
         writer.add(ep)

@@ -75,6 +75,7 @@ class Config:
     image_size: int = IMAGE_SIZE
     stage2: str = "slipdiff"
     friction: float = FRICTION
+    cameras: list = field(default_factory=lambda: list(CAMERAS))
     format: int = FORMAT
 
 
@@ -192,15 +193,17 @@ def _record(k: int, edit_set: str, cause: str | None, grasp: str, figures: dict)
 
 
 def generate(sources: list[Source] | None = None, out="out", *, variants: int = 24, seed: int = 0, workers: int = 1,
-             keep_failures: bool = False, image_size: int = IMAGE_SIZE, images: str = "video", stage2: str = "slipdiff",
-             friction: float = FRICTION, backend: str = "local", address: str | None = None,
+             keep_failures: bool = False, image_size: int = IMAGE_SIZE, images: str = "video", cameras=CAMERAS,
+             stage2: str = "slipdiff", friction: float = FRICTION, backend: str = "local", address: str | None = None,
              device="cpu", progress: bool = True) -> dict:
     """Run the main job; returns the summary also written to ``OUT/report/summary.json``.
 
     stage2: "slipdiff" or the paper's literal "paper" (see `transfer`); friction: the fingers'
-    friction in simulation and in the judge's cones; image_size 0 renders no camera; images: how the
-    dataset stores the cameras, "video" or "png" (not part of the run's configuration: the same folder
-    rerun with the other rewrites its dataset from the finished episodes).
+    friction in simulation and in the judge's cones; image_size 0 renders no camera; cameras: which
+    of the scene's (`sim.scene.CAMERAS`) are rendered, each an `observation.images.NAME` feature
+    (one camera costs about half the cameras' and the video writer's time); images: how the dataset
+    stores them, "video" or "png" (not part of the run's configuration: the same folder rerun with
+    the other rewrites its dataset from the finished episodes).
     backend: where the rollouts run (`slipdiff.backends`): "local", where workers > 1 runs them in
     spawned processes (a script that calls this needs the usual ``if __name__ == "__main__":``
     guard), or "ray", on a local Ray cluster of `workers` CPUs or the cluster at `address`. Either
@@ -219,10 +222,15 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
         raise SlipdiffError(f"unknown --images {images!r}; choose one of {', '.join(IMAGE_FORMATS)}")
     if image_size < 0 or 0 < image_size < 16:
         raise SlipdiffError(f"--image-size must be 0 (no cameras) or at least 16 pixels, got {image_size}")
+    cameras = [cameras] if isinstance(cameras, str) else list(cameras)
+    unknown = [c for c in cameras if c not in CAMERAS]
+    if unknown or not cameras or len(set(cameras)) < len(cameras):
+        raise SlipdiffError(f"--cameras must name each camera once, from {', '.join(CAMERAS)}; got {' '.join(cameras) or 'none'} "
+                            "(no cameras at all: --image-size 0)")
     device = resolve_device(device)
     out = Path(out)
     sources = sources or [Source(n) for n in builtin_names()]
-    config = Config([asdict(s) for s in sources], variants, seed, keep_failures, image_size, stage2, friction)
+    config = Config([asdict(s) for s in sources], variants, seed, keep_failures, image_size, stage2, friction, cameras)
     _check_config(out, config)
     seconds = Counter()
     results = []
@@ -325,7 +333,8 @@ def prepare_object(source: Source, out: Path, config: Config, device: str = "cpu
             prepared.refused.append((path, prepared.records[b]))
         else:
             points = object_points(mesh, vertices[b])
-            job = variant_job(demo, parts, points, moved, b, config.image_size, config.friction, surface_faces)
+            job = variant_job(demo, parts, points, moved, b, config.image_size, config.friction, surface_faces,
+                              tuple(config.cameras))
             prepared.todo.append((b, path, job, points, moved.grasp_changes[b]))
     p = demo.phases
     prepared.moments = np.array([p.closed - 30, p.closed, p.lifted, (p.lifted + p.lowered) // 2, p.end])
@@ -427,6 +436,7 @@ class DatasetStream:
 
     def _new_writer(self) -> EpisodeWriter:
         return EpisodeWriter(self.out / "dataset", fps=FPS, image_size=self.config.image_size, images=self.images,
+                             cameras=self.config.cameras,
                              repo_id="slipdiff/augmented",
                              extra_meta={"stage2": self.config.stage2, "friction": self.config.friction})
 

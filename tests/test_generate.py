@@ -244,6 +244,29 @@ def test_each_objects_report_frames_are_drawn_once_though_the_report_is_rewritte
     assert "frames/hex_nut.png" in page and "frames/l_bracket.png" in page
 
 
+def test_a_run_with_one_camera_renders_stores_and_writes_that_camera_only(tmp_path):
+    run = tmp_path / "run"
+    summary = pipeline.generate([pipeline.Source("hex_nut")], run, variants=1, image_size=16, cameras=["wrist"],
+                                progress=False)
+    assert summary["episodes"] == 1
+    with read_arrays(work_file(run, "hex_nut", 0)) as e:
+        assert "images_wrist" in e.files and "images_front" not in e.files and e["images_wrist"].shape[1:] == (16, 16, 3)
+    info = json.loads((run / "dataset" / "meta" / "info.json").read_text())
+    assert info["features"][WRIST_KEY]["dtype"] == "video" and IMAGE_KEY not in info["features"]
+    assert json.loads((run / "dataset" / "meta" / "slipdiff.json").read_text())["cameras"] == [WRIST_KEY]
+    frame = import_lerobot()("slipdiff/augmented", root=run / "dataset")[0]
+    assert frame[WRIST_KEY].shape == (3, 16, 16) and IMAGE_KEY not in frame
+    assert json.loads((run / "config.json").read_text())["cameras"] == ["wrist"]
+    assert (run / "report" / "frames" / "hex_nut.png").exists()
+
+
+@pytest.mark.parametrize("cameras", [["side"], [], ["front", "front"]])
+def test_cameras_that_are_not_the_scenes_each_once_are_refused_before_any_work(tmp_path, cameras):
+    with pytest.raises(SlipdiffError, match="--cameras must name each camera once, from front, wrist"):
+        pipeline.generate([pipeline.Source("hex_nut")], tmp_path / "run", cameras=cameras, progress=False)
+    assert not (tmp_path / "run").exists()
+
+
 def test_a_long_run_writes_its_episodes_again_fewer_times_than_it_has_episodes(tmp_path, monkeypatch):
     """Swapped in after every object (REBUILD_SECONDS 0) only once the episodes have doubled, so the
     builds after the swaps write fewer episodes again than the dataset has (4 objects, 1 episode each:

@@ -72,11 +72,11 @@ def run_job(job: Job) -> tuple[Verdict, Rollout | None]:
 
 
 def variant_job(demo, parts: PartEmbedding, variant: np.ndarray, transfer, b: int, image_size: int = 0,
-                friction: float = FRICTION, surface_faces: np.ndarray | None = None) -> Job:
+                friction: float = FRICTION, surface_faces: np.ndarray | None = None, cameras: tuple = CAMERAS) -> Job:
     """The job for variant b of `transfer` (the variant's points in metres; `parts`: the canonical
-    object's convex parts embedded on its surface, `collision.embed_parts`). With image_size > 0 and
-    `surface_faces` (triangles over the canonical's vertices, `mesh.fewer_faces`), the cameras see the
-    variant's surface through them."""
+    object's convex parts embedded on its surface, `collision.embed_parts`). With image_size > 0 the
+    `cameras` render every frame, and with `surface_faces` (triangles over the canonical's vertices,
+    `mesh.fewer_faces`) they see the variant's surface through them."""
     surface = None
     if image_size and surface_faces is not None:
         kept, faces = np.unique(surface_faces, return_inverse=True)
@@ -86,7 +86,7 @@ def variant_job(demo, parts: PartEmbedding, variant: np.ndarray, transfer, b: in
                transfer.goal[b].detach().numpy(), transfer.contacts[b].detach().numpy(),
                transfer.joints.q[b].detach().numpy(), transfer.fingers[b].detach().numpy(),
                (variant.min(0) + variant.max(0)) / 2, transfer.object_poses[b].detach().numpy(), image_size, friction,
-               surface=surface)
+               cameras, surface)
 
 
 def demo_carries_over(demo, job: Job) -> bool:
