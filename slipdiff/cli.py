@@ -154,8 +154,8 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--image-size", type=at_least(0), default=128, metavar="PIXELS",
                    help="camera images, this many pixels square (default 128; 0: no cameras)")
     g.add_argument("--cameras", nargs="+", choices=CAMERAS, default=list(CAMERAS), metavar="NAME",
-                   help=f"the cameras to render, of {', '.join(CAMERAS)} (default: all; one camera takes about half "
-                        "the cameras' and the video writer's time)")
+                   help=f"the cameras to render, of {', '.join(CAMERAS)} (default: all); fewer cameras, fewer core-seconds "
+                        "an episode")
     g.add_argument("--images", choices=["video", "png"], default="video",
                    help="how the dataset stores the cameras: video (default; MP4, H.264) or png (one file per frame)")
     g.add_argument("--seed", type=int, default=0, help="seed for choosing the preset's edit sets")

@@ -201,7 +201,7 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
     stage2: "slipdiff" or the paper's literal "paper" (see `transfer`); friction: the fingers'
     friction in simulation and in the judge's cones; image_size 0 renders no camera; cameras: which
     of the scene's (`sim.scene.CAMERAS`) are rendered, each an `observation.images.NAME` feature
-    (one camera costs about half the cameras' and the video writer's time); images: how the dataset
+    (rendering and encoding are about half an episode's CPU time); images: how the dataset
     stores them, "video" or "png" (not part of the run's configuration: the same folder rerun with
     the other rewrites its dataset from the finished episodes).
     backend: where the rollouts run (`slipdiff.backends`): "local", where workers > 1 runs them in
