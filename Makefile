@@ -17,9 +17,9 @@ system:
 	else apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
 	  $(FFMPEG_LIBS) || apt-get install -y -qq --no-install-recommends ffmpeg; fi
 
-# What the environment takes on disk, in GB: 7.9 on x86_64, 5.5 of them torch's CUDA build (the only
+# Disk the environment needs, in GB: it takes 7.9 on x86_64, 5.5 of them torch's CUDA build (the only
 # torch / torchvision pair there is that imports together; see TORCH)
-VENV_GB ?= 9
+VENV_GB ?= 8
 $(VENV)/.installed: pyproject.toml
 	@free=$$(df -Pk $(dir $(abspath $(VENV))) | awk 'NR == 2 {print int($$4 / 1048576)}'); \
 	if [ "$$free" -lt $(VENV_GB) ]; then \
