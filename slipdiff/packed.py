@@ -2,11 +2,11 @@
 (``OUT/work/OBJECT/variant_NNN.arrays``).
 
 A packed file is a zip archive whose members are ``NAME.npy.zst``: NumPy's .npy bytes, compressed
-at zstd's level 1 (the archive stores them as they are). For an episode's rendered frames that is
-4 times faster than zlib at its fastest level (the .npz work files before run format 4), and the
-files are half the size (0.05 against 0.21 core-seconds and 2.9 against 5.7 MB for a mug episode with two
-128-pixel cameras, a scratch measurement); reading them back is 4 times faster too. A member is
-read only when asked for, so an episode's record is read without its frames.
+at zstd's level 1 (the archive stores them as they are). Against zlib at its fastest level (the
+.npz work files before run format 4) a mug episode with two 128-pixel cameras is stored in 0.087
+instead of 0.313 core-seconds, the object points' placing included (`benchmarks/episode_cost.py`),
+and the main job's work folder is half the size (390 against 759 MB, docs/benchmarks.md). A member
+is read only when asked for, so an episode's record is read without its frames.
 """
 
 from __future__ import annotations
