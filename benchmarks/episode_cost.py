@@ -14,7 +14,10 @@ user can size a cluster and see where the time goes:
 - store: the object's surface samples placed frame by frame and the resumable work file of a finished
   episode (`slipdiff.packed`, zstd), as the main job keeps it (and, as the baseline, the same arrays
   in an .npz deflated at zlib's fastest level, the work files before stop 40: `store_zlib_npz`);
-- write: the LeRobot dataset writer (`EpisodeWriter`), H.264 videos and PNG frames.
+- write: the LeRobot dataset writer (`EpisodeWriter`), H.264 videos and PNG frames;
+- with one camera (`generate --cameras front`): what rendering the front camera alone adds
+  (`cameras_front_only`) and the video writer's cost for it (`write_video_front_only`), printed
+  beside with the total they make (`total_front_only`, the store counted at both cameras').
 Torch runs on one thread, as in the main job's worker processes (two workers on two cores), so
 torch's threading adds no CPU time the main job does not spend.
 Last line: one JSON object, with the episodes per hour that 2 cores would make were the stages all
@@ -45,7 +48,9 @@ from slipdiff.sim.replay import actions_from_targets
 from slipdiff.sim.validate import run_job
 
 
-BASELINES = ("cameras_without_culling", "store_zlib_npz", "write_png")  # printed beside, not in the total
+# printed beside, not in the total
+BASELINES = ("cameras_without_culling", "store_zlib_npz", "write_png", "cameras_front_only", "write_video_front_only")
+FRONT = ("front",)
 
 
 def cpu_seconds() -> float:
@@ -86,10 +91,11 @@ def without_culling(fn, *args):
         culling.FrustumCulling.outside = outside
 
 
-def writer_cost(episodes: list[dict], image_size: int, images: str) -> float:
+def writer_cost(episodes: list[dict], image_size: int, images: str, cameras=("front", "wrist")) -> float:
     """CPU seconds per episode of writing `episodes` (the first one, which creates the dataset, not counted)."""
     with tempfile.TemporaryDirectory() as tmp:
-        writer = EpisodeWriter(Path(tmp) / "dataset", fps=20, image_size=image_size, repo_id="bench/cost", images=images)
+        writer = EpisodeWriter(Path(tmp) / "dataset", fps=20, image_size=image_size, repo_id="bench/cost", images=images,
+                               cameras=cameras)
         writer.add(episodes[0])
         start = cpu_seconds()
         for ep in episodes[1:]:
@@ -110,7 +116,7 @@ def main():
         prepare_object(Source("mug"), Path(tmp), config)  # warm: the demo and the convex parts in their caches
         prepared, prepare = timed(prepare_object, Source("mug"), Path(tmp), config)
     jobs = [(job, points) for b, _, job, points, _ in prepared.todo if b > 0]  # the variants, not the canonical
-    simulate, cameras, unculled, store, zlib_store, episodes = [], [], [], [], [], []
+    simulate, cameras, unculled, front, store, zlib_store, episodes = [], [], [], [], [], [], []
     for job, points in jobs:
         (_, rollout), plain = timed(run_job, dataclasses.replace(job, image_size=0))
         simulate.append(plain)
@@ -119,6 +125,7 @@ def main():
             (_, rollout), seen = timed(run_job, seen_job)
             cameras.append(seen - plain)
             unculled.append(timed(without_culling, run_job, seen_job)[1] - plain)
+            front.append(timed(run_job, dataclasses.replace(seen_job, cameras=FRONT))[1] - plain)
         if rollout is not None:
             object_points, placing = timed(points_in_world, points, prepared.faces, prepared.samples, rollout.object_poses)
             episodes.append(episode_of(job, object_points, rollout))
@@ -135,16 +142,23 @@ def main():
                "cameras_without_culling": float(np.mean(unculled)) if unculled else 0.0,
                "store": float(np.mean(store)), "store_zlib_npz": float(np.mean(zlib_store)),
                "write_video": writer_cost(episodes, args.image_size, "video"),
-               "write_png": writer_cost(episodes, args.image_size, "png")}
+               "write_png": writer_cost(episodes, args.image_size, "png"),
+               "cameras_front_only": float(np.mean(front)) if front else 0.0,
+               "write_video_front_only": writer_cost(episodes, args.image_size, "video", FRONT)}
     per_episode = sum(v for k, v in figures.items() if k not in BASELINES)
+    front_only = (per_episode - figures["cameras"] - figures["write_video"] + figures["cameras_front_only"]
+                  + figures["write_video_front_only"])
     print(f"{'stage':<24} {'core-s per episode':>18}   (mug, {len(episodes)} episodes, cameras {args.image_size} px)")
     for name, value in figures.items():
         print(f"{name:<24} {value:>18.3f}")
     print(f"{'total':<24} {per_episode:>18.3f}   (with video; 2 cores: {7200 / per_episode:.0f} episodes per hour)")
+    print(f"{'total_front_only':<24} {front_only:>18.3f}   (the front camera alone: {7200 / front_only:.0f} episodes per hour)")
     print(json.dumps({"object": "mug", "episodes": len(episodes), "variants": args.variants, "image_size": args.image_size,
                       "core_seconds_per_episode": {k: round(v, 4) for k, v in figures.items()},
                       "total_core_seconds": round(per_episode, 4),
-                      "episodes_per_hour_on_2_cores": round(7200 / per_episode, 1)}))
+                      "episodes_per_hour_on_2_cores": round(7200 / per_episode, 1),
+                      "total_core_seconds_front_only": round(front_only, 4),
+                      "episodes_per_hour_on_2_cores_front_only": round(7200 / front_only, 1)}))
 
 
 if __name__ == "__main__":
