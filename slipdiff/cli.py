@@ -308,9 +308,8 @@ def _generate(args) -> int:
     sources += [Source(Path(p).stem, p, args.category, args.units, args.size, args.remesh, args.up) for p in args.mesh or []]
     summary = generate(sources, args.out, variants=args.variants, seed=args.seed, workers=args.workers,
                        keep_failures=args.keep_failures, image_size=args.image_size, images=args.images, cameras=args.cameras,
-                       stage2=args.stage2,
-                       friction=args.friction, backend=args.backend, address=args.address, device=args.device,
-                       progress=_watched())
+                       stage2=args.stage2, friction=args.friction, backend=args.backend, address=args.address,
+                       device=args.device, progress=_watched())
     failed = []
     for name, o in summary["objects"].items():
         if "error" in o:

@@ -227,6 +227,7 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
     if unknown or not cameras or len(set(cameras)) < len(cameras):
         raise SlipdiffError(f"--cameras must name each camera once, from {', '.join(CAMERAS)}; got {' '.join(cameras) or 'none'} "
                             "(no cameras at all: --image-size 0)")
+    cameras = [c for c in CAMERAS if c in cameras]  # in the scene's order: the same run whatever order they came in
     device = resolve_device(device)
     out = Path(out)
     sources = sources or [Source(n) for n in builtin_names()]

@@ -258,6 +258,11 @@ def test_a_run_with_one_camera_renders_stores_and_writes_that_camera_only(tmp_pa
     assert frame[WRIST_KEY].shape == (3, 16, 16) and IMAGE_KEY not in frame
     assert json.loads((run / "config.json").read_text())["cameras"] == ["wrist"]
     assert (run / "report" / "frames" / "hex_nut.png").exists()
+    # both cameras in either order are one configuration
+    pipeline.generate([pipeline.Source("hex_nut")], tmp_path / "both", variants=1, image_size=0, cameras=["wrist", "front"],
+                      progress=False)
+    both = json.loads((tmp_path / "both" / "config.json").read_text())["cameras"]
+    assert both == ["front", "wrist"] == pipeline.Config([]).cameras
 
 
 @pytest.mark.parametrize("cameras", [["side"], [], ["front", "front"]])
