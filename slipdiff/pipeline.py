@@ -156,13 +156,18 @@ def _check_config(out: Path, config: Config) -> None:
         try:
             previous = json.loads(path.read_text())
         except json.JSONDecodeError:
-            raise SlipdiffError(f"{path} is corrupt; remove {out} or choose another --out") from None
-        if isinstance(previous, dict) and previous.get("format") != config.format:
+            previous = None
+        if not isinstance(previous, dict):
+            raise SlipdiffError(f"{path} is corrupt; remove {out} or choose another --out")
+        if previous.get("format") != config.format:
             raise SlipdiffError(f"{out} holds a run of another slipdiff version (run format {previous.get('format')}; "
                                 f"this one writes format {config.format}), which it cannot resume; "
                                 "choose another --out or remove it")
-        if previous != asdict(config):
-            raise SlipdiffError(f"{out} holds a run with another configuration ({previous}); "
+        current = asdict(config)
+        differ = [key for key in current if previous.get(key) != current[key]] + sorted(set(previous) - set(current))
+        if differ:
+            said = "; ".join(f"{key} {previous.get(key)!r} there, {current.get(key)!r} now" for key in differ)
+            raise SlipdiffError(f"{out} holds a run with another configuration ({said}); "
                                 "choose another --out or remove it")
     elif out.exists() and any(out.iterdir()):
         raise SlipdiffError(f"{out} exists and is not a slipdiff generate folder; choose another --out")

@@ -103,7 +103,7 @@ def test_a_small_run_writes_a_dataset_that_lerobot_loads_and_a_report(small_run,
     assert main(args) == 2  # and back to videos, for the tests below
     # another configuration into the same folder is refused
     assert main([a if a != "2" else "3" for a in args]) == 2
-    assert "another configuration" in capsys.readouterr().err
+    assert "another configuration (variants 2 there, 3 now); choose another --out" in capsys.readouterr().err
 
 
 def test_actions_are_the_next_targets_and_replay_open_loop_to_the_same_verdict(small_run, capsys):
@@ -263,6 +263,20 @@ def test_a_run_with_one_camera_renders_stores_and_writes_that_camera_only(tmp_pa
                       progress=False)
     both = json.loads((tmp_path / "both" / "config.json").read_text())["cameras"]
     assert both == ["front", "wrist"] == pipeline.Config([]).cameras
+
+
+def test_a_folder_of_another_configuration_is_refused_naming_what_differs_and_a_corrupt_one_as_corrupt(tmp_path):
+    from dataclasses import asdict
+
+    config = pipeline.Config([{"name": "hex_nut"}])
+    (tmp_path / "config.json").write_text(json.dumps({**asdict(config), "cameras": ["front"], "old": 1}))
+    with pytest.raises(SlipdiffError, match=r"another configuration \(cameras \['front'\] there, \['front', 'wrist'\] now; "
+                                            r"old 1 there, None now\); choose another --out or remove it"):
+        pipeline._check_config(tmp_path, config)
+    for text in ("{not json", "[1, 2]"):
+        (tmp_path / "config.json").write_text(text)
+        with pytest.raises(SlipdiffError, match="config.json is corrupt; remove"):
+            pipeline._check_config(tmp_path, config)
 
 
 @pytest.mark.parametrize("cameras", [["side"], [], ["front", "front"]])
