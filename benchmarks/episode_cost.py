@@ -45,6 +45,7 @@ from slipdiff.packed import write_arrays
 from slipdiff.pipeline import Config, Source, prepare_object
 from slipdiff.sim import culling
 from slipdiff.sim.replay import actions_from_targets
+from slipdiff.sim.scene import CAMERAS
 from slipdiff.sim.validate import run_job
 
 
@@ -91,7 +92,7 @@ def without_culling(fn, *args):
         culling.FrustumCulling.outside = outside
 
 
-def writer_cost(episodes: list[dict], image_size: int, images: str, cameras=("front", "wrist")) -> float:
+def writer_cost(episodes: list[dict], image_size: int, images: str, cameras=CAMERAS) -> float:
     """CPU seconds per episode of writing `episodes` (the first one, which creates the dataset, not counted)."""
     with tempfile.TemporaryDirectory() as tmp:
         writer = EpisodeWriter(Path(tmp) / "dataset", fps=20, image_size=image_size, repo_id="bench/cost", images=images,

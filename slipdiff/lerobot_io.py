@@ -31,6 +31,7 @@ from .atomic import new_folder, usual_permissions
 from .demo import PHASES, Demo, demo_from_trajectory
 from .errors import SlipdiffError
 from .sim.criteria import Phases
+from .sim.scene import CAMERAS
 
 ROBOT_TYPE = "franka_panda"
 STATE_NAMES = [f"panda_joint{i}" for i in range(1, 8)] + ["panda_finger_joint1", "panda_finger_joint2"]
@@ -210,9 +211,8 @@ def load_demo(root, *, episode: int = 0, mesh=None, object_pose_key: str = "obse
                 float(meta["metres_per_unit"]), meta.get("figures", {}))
 
 
-IMAGE_KEY = "observation.images.front"
-WRIST_KEY = "observation.images.wrist"
-CAMERA_KEYS = {"front": IMAGE_KEY, "wrist": WRIST_KEY}
+CAMERA_KEYS = {camera: f"observation.images.{camera}" for camera in CAMERAS}  # the scene's cameras' features
+IMAGE_KEY, WRIST_KEY = CAMERA_KEYS["front"], CAMERA_KEYS["wrist"]
 
 
 # How the camera streams are stored: "video" (MP4 files per camera, lerobot's own encoder) or
@@ -234,7 +234,7 @@ VIDEO_PRESET = "veryfast"
 VIDEO_FILE_MB = 2
 
 
-def episode_features(image_size: int, points: int, images: str = "video", cameras=tuple(CAMERA_KEYS)) -> dict:
+def episode_features(image_size: int, points: int, images: str = "video", cameras=CAMERAS) -> dict:
     """Features of augmented episodes: the source demo's, the object's points, the `cameras` (none when
     image_size is 0; lerobot "video" or "image" features as `images` says), the variant's edits, a
     success flag."""
@@ -262,12 +262,12 @@ class EpisodeWriter:
     (T, 7), object_points (T, P, 3), images {camera: (T, H, W, 3) uint8}, edit_set (JSON text),
     success (bool), task (text), and object, variant, cause, grasp and figures for
     `meta/slipdiff_episodes.json`. `meta/slipdiff.json` says the format and its conventions. The
-    `cameras` (names in CAMERA_KEYS) are stored as `images` says (IMAGE_FORMATS): videos are encoded
+    `cameras` (of `sim.scene.CAMERAS`) are stored as `images` says (IMAGE_FORMATS): videos are encoded
     while the frames come in.
     """
 
     def __init__(self, root, *, fps: float, image_size: int, repo_id: str, images: str = "video",
-                 cameras=tuple(CAMERA_KEYS), extra_meta: dict | None = None):
+                 cameras=CAMERAS, extra_meta: dict | None = None):
         if images not in IMAGE_FORMATS:
             raise SlipdiffError(f"unknown --images {images!r}; choose one of {', '.join(IMAGE_FORMATS)}")
         self.root = Path(root)
