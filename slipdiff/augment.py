@@ -20,7 +20,7 @@ from .roles import name_regions, object_frame
 from .mesh import Mesh
 from .presets import preset
 from .quality import inside_faces, quality
-from .regions import Region, detect_regions
+from .regions import Region, cached_regions
 
 
 COPY_TOLERANCE = 0.002  # a variant none of whose vertices moved more than this (of the object's size) is a copy
@@ -81,7 +81,7 @@ def augment(mesh: Mesh, edit_sets: list[EditSet] | None = None, *, category: str
     device: where the solver runs ("auto", "cpu", "cuda"; see `slipdiff.devices`); the variants come
     back on the CPU. handles: 'dense' or 'sections', which vertices the edits pin (`edits.compile_edits`).
     """
-    regions = regions if regions is not None else detect_regions(mesh)
+    regions = regions if regions is not None else cached_regions(mesh)
     groups = name_regions(mesh, regions, category or mesh.category)
     frame = object_frame(mesh, groups, regions)
     if edit_sets is None:

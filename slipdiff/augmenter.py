@@ -32,7 +32,7 @@ from .mesh import Mesh
 from .objects import CATEGORIES, builtin_names, load_object
 from .presets import category_preset
 from .quality import inverted_faces
-from .regions import detect_regions
+from .regions import cached_regions
 from .sim import convex_parts, embed_parts
 from .sim.collision import PartEmbedding
 from .sim.replay import actions_from_targets
@@ -71,7 +71,7 @@ class Augmenter:
             raise SlipdiffError(f"{self.mesh.name}: unknown category {self.mesh.category!r}; choose one of "
                                 f"{', '.join(CATEGORIES)}")
         self.category = self.mesh.category
-        self.regions = detect_regions(self.mesh)
+        self.regions = cached_regions(self.mesh)
         self.groups = name_regions(self.mesh, self.regions, self.category)
         self.frame = object_frame(self.mesh, self.groups, self.regions)
         self.space = category_preset(self.category, set(self.groups)).widened(reach).restricted(ranges or {})

@@ -22,6 +22,7 @@ import trimesh
 
 from . import se3
 from .atomic import write_npz
+from .cache import cache_dir
 from .errors import SlipdiffError
 from .grasp import (REJECTIONS, TABLE_CLEARANCE, THIN_PART_CLEARANCE, Grasp, antipodal_grasps, half_turn,
                     lowest_hand_point, opening_for)
@@ -30,7 +31,6 @@ from .mesh import Mesh
 from .robot import GRIP_SQUEEZE, MAX_OPENING, load_panda
 from .sim import ObjectModel, build_scene, convex_parts, replay
 from .sim.clearance import robot_collision
-from .sim.collision import cache_dir
 from .sim.replay import actions_from_targets, targets_from_actions
 from .sim.validate import gripping_frames
 from .sim.criteria import CONTACT_TOLERANCE, PHASE_NAMES, Phases, judge, phases_from_heights

@@ -22,9 +22,9 @@ from pathlib import Path
 import trimesh
 
 from .atomic import write_atomic, write_text
+from .cache import cache_dir
 from .errors import SlipdiffError
 from .inventor import read_triangle_strips
-from .sim.collision import cache_dir
 
 METAWORLD = "pypi:metaworld==3.1.1"
 CGAL = "debian:libcgal-demo"  # its data tarball (CGAL_DATA) holds CGAL's sample meshes

@@ -121,3 +121,35 @@ def test_a_free_form_label_gets_no_primitives():
     assert on_thread and all(r.kind in ("other", "plane") for r in on_thread)
     screw.freeform = ()
     assert sum(r.kind in ("cylinder", "sphere") and r.name == "thread" for r in detect_regions(screw)) > 10
+
+
+def _same_regions(a, b) -> bool:
+    def fields(r):
+        fit = {k: v.tolist() if torch.is_tensor(v) else v for k, v in vars(r.fit).items()} if r.fit is not None else None
+        return r.kind, r.faces.tolist(), r.vertices.tolist(), r.rms, r.area, r.inward, r.name, fit
+    return [fields(r) for r in a] == [fields(r) for r in b]
+
+
+def test_cached_regions_are_the_detected_ones_found_once_per_mesh_and_options(tmp_path, monkeypatch):
+    """The cache gives what detection gives, runs it once per mesh and options, runs it again for a
+    moved vertex or other options, and recovers from a cache file it cannot read."""
+    from slipdiff import regions as regions_module
+
+    monkeypatch.setenv("SLIPDIFF_CACHE", str(tmp_path))
+    mesh = load_builtin("hex_nut")
+    fresh = detect_regions(mesh)
+    calls = []
+    detect = regions_module.detect_regions
+    monkeypatch.setattr(regions_module, "detect_regions", lambda m, **o: calls.append(o) or detect(m, **o))
+    assert _same_regions(regions_module.cached_regions(mesh), fresh) and len(calls) == 1
+    assert _same_regions(regions_module.cached_regions(load_builtin("hex_nut")), fresh) and len(calls) == 1
+    files = list((tmp_path / "regions").glob("hex_nut-*.pkl"))
+    assert len(files) == 1
+    regions_module.cached_regions(mesh, tol=0.002)
+    moved = load_builtin("hex_nut")
+    moved.vertices[0] += 1e-3
+    regions_module.cached_regions(moved)
+    assert len(calls) == 3 and len(list((tmp_path / "regions").glob("*.pkl"))) == 3
+    files[0].write_bytes(b"not what the cache wrote")
+    assert _same_regions(regions_module.cached_regions(mesh), fresh) and len(calls) == 4
+    assert _same_regions(regions_module.cached_regions(mesh), fresh) and len(calls) == 4  # written again

@@ -9,22 +9,16 @@ parts are the canonical ones carried through the correspondence (`embed_parts`, 
 from __future__ import annotations
 
 import hashlib
-import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from ..atomic import write_npz
+from ..cache import cache_dir
 
 # Concavity threshold and part budget: a mug's inside and handle, a bracket's corner stay open.
 THRESHOLD = 0.04
 MAX_PARTS = 32
-
-
-def cache_dir() -> Path:
-    """Where decompositions are kept: $SLIPDIFF_CACHE or ~/.cache/slipdiff."""
-    return Path(os.environ.get("SLIPDIFF_CACHE", Path.home() / ".cache" / "slipdiff"))
 
 
 def convex_parts(vertices: np.ndarray, faces: np.ndarray, *, threshold: float = THRESHOLD,
