@@ -1,12 +1,39 @@
 """Where slipdiff keeps what it computes once per object and reuses across runs and processes (demos,
-convex parts, regions, fetched real meshes): $SLIPDIFF_CACHE or ~/.cache/slipdiff."""
+convex parts, built-in objects, regions, fetched real meshes): $SLIPDIFF_CACHE or ~/.cache/slipdiff."""
 
 from __future__ import annotations
 
+import hashlib
 import os
+import pickle
 from pathlib import Path
+from typing import Callable, TypeVar
+
+from .atomic import write_atomic
+
+T = TypeVar("T")
 
 
 def cache_dir() -> Path:
     """$SLIPDIFF_CACHE or ~/.cache/slipdiff."""
     return Path(os.environ.get("SLIPDIFF_CACHE", Path.home() / ".cache" / "slipdiff"))
+
+
+def code_digest(*modules) -> bytes:
+    """The source files of `modules`, for a cache key: what they compute is found again once they change."""
+    return b"".join(Path(m.__file__).read_bytes() for m in modules)
+
+
+def cached(folder: str, name: str, key: bytes, compute: Callable[[], T]) -> T:
+    """compute(), kept on disk in the cache's `folder` (a pickle named `name` and a hash of `key`, which
+    must hold all the result depends on: its inputs and, with `code_digest`, the code that computes
+    it). A file that cannot be read is computed again; a new one is written atomically."""
+    path = cache_dir() / folder / f"{name}-{hashlib.sha256(key).hexdigest()[:24]}.pkl"
+    if path.exists():
+        try:
+            return pickle.loads(path.read_bytes())
+        except Exception:  # noqa: BLE001 -- a cache: whatever went wrong, the result is computed again
+            pass
+    result = compute()
+    write_atomic(path, lambda tmp: Path(tmp).write_bytes(pickle.dumps(result)))
+    return result

@@ -8,7 +8,9 @@ open to 8 cm, so every object has a part narrower than that to hold.
 from __future__ import annotations
 
 import copy
+import sys
 from dataclasses import dataclass
+from importlib import metadata
 from functools import lru_cache
 from typing import Callable
 
@@ -17,6 +19,7 @@ import numpy as np
 import torch
 import trimesh
 
+from .cache import cached, code_digest
 from .errors import SlipdiffError
 from .mesh import Mesh, prepare, remesh
 
@@ -221,6 +224,16 @@ def load_builtin(name: str) -> Mesh:
 
 @lru_cache(maxsize=None)
 def _generate(name: str) -> Mesh:
+    """The built-in `name`, kept on disk (`cache.cached`) by its name, the code that makes it (this
+    module and `mesh`) and the versions of the libraries that mesh it: the remeshed ones take 2-3 s."""
+    from . import mesh as mesh_module
+
+    versions = repr([metadata.version(p) for p in ("manifold3d", "pymeshlab", "trimesh", "numpy")]).encode()
+    key = name.encode() + versions + code_digest(sys.modules[__name__], mesh_module)
+    return cached("builtins", name, key, lambda: _build(name))
+
+
+def _build(name: str) -> Mesh:
     spec = BUILTINS[name]
     solid, labels = spec.build()
     out = solid.to_mesh64()

@@ -16,17 +16,14 @@ Guibas 2004): a plane slips in 3 directions, a cylinder in 2, a sphere in 3.
 
 from __future__ import annotations
 
-import hashlib
-import pickle
+import sys
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 import torch
 from . import fit as fit_module
-from .atomic import write_atomic
-from .cache import cache_dir
+from .cache import cached, code_digest
 from .errors import FitError
 from .fit import CylinderFit, PlaneFit, SphereFit, fit_cylinder, fit_plane, fit_sphere
 from .mesh import Mesh
@@ -113,26 +110,14 @@ def detect_regions(
 
 
 def cached_regions(mesh: Mesh, **options) -> list[Region]:
-    """`detect_regions(mesh, **options)`, kept on disk (the slipdiff cache's regions/) by a hash of the
-    mesh (vertices, faces, labels), the options and the detection's code (this module and `fit`), so
-    a run, a worker process or a DataLoader transform pays for it once per object (0.1-4.6 s for a
-    built-in on this machine) and a changed detection never reads what the old one found. A cache
-    file that cannot be read is computed again."""
-    digest = hashlib.sha256(mesh.vertices.cpu().numpy().round(9).tobytes() + mesh.faces.cpu().numpy().tobytes())
-    for name in sorted(mesh.labels):
-        digest.update(name.encode() + mesh.labels[name].cpu().numpy().tobytes())
-    digest.update(repr((sorted(mesh.freeform), sorted(options.items()))).encode())
-    for module in (__file__, fit_module.__file__):
-        digest.update(Path(module).read_bytes())
-    path = cache_dir() / "regions" / f"{mesh.name}-{digest.hexdigest()[:24]}.pkl"
-    if path.exists():
-        try:
-            return pickle.loads(path.read_bytes())
-        except Exception:  # noqa: BLE001 -- a cache: whatever went wrong, the regions are found again
-            pass
-    regions = detect_regions(mesh, **options)
-    write_atomic(path, lambda tmp: Path(tmp).write_bytes(pickle.dumps(regions)))
-    return regions
+    """`detect_regions(mesh, **options)`, kept on disk (`cache.cached`) by the mesh (vertices, faces,
+    labels), the options and the detection's code (this module and `fit`), so that a run, a worker
+    process or a DataLoader transform pays for it once per object (0.1-4.6 s for a built-in on this
+    machine) and a changed detection never reads what the old one found."""
+    key = [mesh.vertices.cpu().numpy().round(9).tobytes(), mesh.faces.cpu().numpy().tobytes(),
+           repr((sorted(mesh.freeform), sorted(options.items()))).encode(), code_digest(sys.modules[__name__], fit_module)]
+    key += [name.encode() + mesh.labels[name].cpu().numpy().tobytes() for name in sorted(mesh.labels)]
+    return cached("regions", mesh.name, b"".join(key), lambda: detect_regions(mesh, **options))
 
 
 def _freeform_faces(mesh: Mesh) -> np.ndarray:
