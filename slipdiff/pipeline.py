@@ -22,7 +22,7 @@ import queue
 import threading
 import time
 from collections import Counter, deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -327,6 +327,8 @@ def prepare_object(source: Source, out: Path, config: Config, device: str = "cpu
     parts = embed_parts(convex_parts(canonical, prepared.faces), canonical, prepared.faces)
     surface_faces = fewer_faces(canonical, prepared.faces, CAMERA_FACES) if config.image_size else None
     causes = moved.causes()
+    p = demo.phases
+    prepared.moments = np.array([p.closed - 30, p.closed, p.lifted, (p.lifted + p.lowered) // 2, p.end])
     prepared.names = ["canonical"] + [v.edit_set.name for v in aug.variants]
     prepared.edits = [{"name": "canonical", "edits": []}] + [v.edit_set.to_dict() for v in aug.variants]
     for b in range(len(vertices)):
@@ -341,9 +343,9 @@ def prepare_object(source: Source, out: Path, config: Config, device: str = "cpu
             points = object_points(mesh, vertices[b])
             job = variant_job(demo, parts, points, moved, b, config.image_size, config.friction, surface_faces,
                               tuple(config.cameras))
+            if not b:  # the canonical is no episode: its cameras are seen in the report's frames only
+                job = replace(job, image_frames=prepared.moments)
             prepared.todo.append((b, path, job, points, moved.grasp_changes[b]))
-    p = demo.phases
-    prepared.moments = np.array([p.closed - 30, p.closed, p.lifted, (p.lifted + p.lowered) // 2, p.end])
     return prepared
 
 
@@ -390,6 +392,8 @@ def _simulate_object(prepared: Prepared, out: Path, seconds: Counter, pool, stre
                   "object_points": points_in_world(points, prepared.faces, prepared.samples, rollout.object_poses),
                   "edit_set": np.array(json.dumps(prepared.edits[b])), "task": np.array(_task(result.name)),
                   "moments": prepared.moments, **images}
+        if rollout.image_frames is not None:  # the canonical's: the frames of the report's moments only
+            arrays["image_frames"] = rollout.image_frames
         write_arrays(path, **arrays, **{f"job_{k}": v for k, v in job_arrays(job).items()})
         if b:  # the canonical (b = 0) is no episode of the dataset
             finished[b] = arrays

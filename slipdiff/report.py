@@ -116,10 +116,13 @@ def rollout_frames(out: Path, name: str, records: list) -> str | None:
             if "moments" not in e.files:
                 continue
             edit = json.loads(str(e["edit_set"]))["name"]
+            # the rows of the moments' frames: the canonical's cameras rendered those frames only
+            rendered = e["image_frames"] if "image_frames" in e.files else None
+            at = e["moments"] if rendered is None else np.searchsorted(rendered, e["moments"])
             for camera in scene.CAMERAS:
                 if f"images_{camera}" in e.files:
                     rows.append((f"{label if edit == label else label + chr(10) + edit}\n({camera})",
-                                 e[f"images_{camera}"][e["moments"]]))
+                                 e[f"images_{camera}"][at]))
     if not rows:
         return None
     picture = filmstrip(rows, out / "report" / "frames" / f"{name}.png", titles=list(MOMENTS))

@@ -244,6 +244,31 @@ def test_each_objects_report_frames_are_drawn_once_though_the_report_is_rewritte
     assert "frames/hex_nut.png" in page and "frames/l_bracket.png" in page
 
 
+def test_the_canonical_rollout_renders_the_reports_moments_only_and_the_same_frames_as_a_full_render(tmp_path):
+    """The canonical object's rollout is no episode: its cameras render the report's five moments,
+    which come out as a render of every frame has them, on the same physics; its work file says which."""
+    from dataclasses import replace
+
+    from slipdiff.sim.validate import run_job
+
+    config = pipeline.Config([{"name": "hex_nut"}], variants=1, image_size=16)
+    prepared = pipeline.prepare_object(pipeline.Source("hex_nut"), tmp_path / "prepare", config)
+    (b, _, job, _, _), (variant, _, variant_job, _, _) = prepared.todo
+    assert b == 0 and np.array_equal(job.image_frames, prepared.moments) and variant and variant_job.image_frames is None
+    (_, moments_only), (_, every_frame) = run_job(job), run_job(replace(job, image_frames=None))
+    assert np.array_equal(moments_only.qpos, every_frame.qpos)
+    for camera in ("front", "wrist"):
+        assert moments_only.images[camera].shape == (5, 16, 16, 3)
+        assert np.array_equal(moments_only.images[camera], every_frame.images[camera][prepared.moments]), camera
+    run = tmp_path / "run"
+    pipeline.generate([pipeline.Source("hex_nut")], run, variants=1, image_size=16, progress=False)
+    with read_arrays(work_file(run, "hex_nut")) as canonical:
+        assert canonical["images_front"].shape[0] == 5 and np.array_equal(canonical["image_frames"], canonical["moments"])
+    with read_arrays(work_file(run, "hex_nut", 0)) as episode:
+        assert episode["images_front"].shape[0] == len(episode["state"]) and "image_frames" not in episode.files
+    assert (run / "report" / "frames" / "hex_nut.png").exists()
+
+
 def test_a_run_with_one_camera_renders_stores_and_writes_that_camera_only(tmp_path):
     run = tmp_path / "run"
     summary = pipeline.generate([pipeline.Source("hex_nut")], run, variants=1, image_size=16, cameras=["wrist"],

@@ -34,6 +34,7 @@ class Rollout:
     contact_points: np.ndarray  # (T, 2, 3) world, mean contact point per finger (nan if none)
     contact_normals: np.ndarray  # (T, 2, 3) mean contact normal per finger, pointing into the finger
     images: dict = field(default_factory=dict)  # camera name -> (T, H, W, 3) uint8, when rendered
+    image_frames: np.ndarray | None = None  # the frames `images` holds, where not every frame was rendered
 
 
 def _set_initial(scene: Scene, q0: np.ndarray, opening0: float) -> None:
@@ -89,13 +90,15 @@ def targets_from_actions(state0: np.ndarray, actions: np.ndarray) -> tuple[np.nd
 
 
 def run(scene: Scene, q0: np.ndarray, finger0: float, steps: int, command, *, fps: float,
-        renderer: mujoco.Renderer | None = None, cameras: tuple[str, ...] = ()) -> Rollout:
+        renderer: mujoco.Renderer | None = None, cameras: tuple[str, ...] = (),
+        image_frames: np.ndarray | None = None) -> Rollout:
     """Run `steps` frames from the arm at q0 (7,) and the fingers at finger0 each, and record every
     frame (frame 0 after the object has settled). command(t, rollout) gives the targets (q (7,),
     per-finger target) reached at frame t, knowing frames 0 .. t - 1 of the rollout: a fixed path
     (`replay`) or a policy that observes as it goes (`slipdiff.policy`). With a renderer, each of
     `cameras` is rendered into `Rollout.images`, each frame without the geoms outside its view
-    (`culling`)."""
+    (`culling`): every frame, or only those in `image_frames` (increasing), which rendering does not
+    change (the physics runs the same)."""
     m, d = scene.model, scene.data
     _set_initial(scene, q0, 2 * finger0)
     for _ in range(int(round(SETTLE / m.opt.timestep))):
@@ -105,8 +108,11 @@ def run(scene: Scene, q0: np.ndarray, finger0: float, steps: int, command, *, fp
     ramp = np.arange(1, substeps + 1, dtype=np.float64)[:, None]  # the substeps' shares of the way, times substeps
     out = Rollout(np.zeros((steps, 4, 4)), np.zeros((steps, 4, 4)), np.zeros((steps, 9)), np.zeros((steps, 2), bool),
                   np.zeros((steps, 2, 3)), np.zeros((steps, 2, 3)))
-    # each camera renders straight into its (T, H, W, 3) array
-    frames = ({c: np.empty((steps, renderer.height, renderer.width, 3), np.uint8) for c in cameras}
+    # each camera renders straight into its (T, H, W, 3) array, or (len(image_frames), H, W, 3)
+    row = np.arange(steps) if image_frames is None else np.full(steps, -1)  # frame -> its row of the images; -1: none
+    if image_frames is not None:
+        row[np.asarray(image_frames)] = np.arange(len(image_frames))
+    frames = ({c: np.empty((int((row >= 0).sum()), renderer.height, renderer.width, 3), np.uint8) for c in cameras}
               if renderer is not None else {})
     culling = FrustumCulling(m, cameras, renderer.width, renderer.height) if frames else None
     previous = np.asarray(q0, np.float64)
@@ -126,10 +132,11 @@ def run(scene: Scene, q0: np.ndarray, finger0: float, steps: int, command, *, fp
         out.qpos[t, :7] = d.qpos[scene.arm_qpos]
         out.qpos[t, 7:] = d.qpos[scene.finger_qpos]
         out.touching[t], out.contact_points[t], out.contact_normals[t] = _finger_contacts(scene, role)
-        for camera, images in frames.items():
+        for camera, images in frames.items() if row[t] >= 0 else ():
             culling.update_scene(renderer, d, camera)
-            renderer.render(out=images[t])
+            renderer.render(out=images[row[t]])
     out.images = frames
+    out.image_frames = None if image_frames is None or not frames else np.asarray(image_frames)
     return out
 
 

@@ -41,10 +41,11 @@ class Job:
     fingers: np.ndarray
     centre: np.ndarray
     object_path: np.ndarray
-    image_size: int = 0  # > 0: render every camera at every frame, this many pixels square
+    image_size: int = 0  # > 0: render the cameras (at every frame, or at image_frames), this many pixels square
     friction: float = FRICTION  # the fingers'
     cameras: tuple = field(default=CAMERAS)
     surface: tuple | None = None  # (vertices, faces) the cameras see (object frame, m); None: the parts
+    image_frames: np.ndarray | None = None  # the frames the cameras render (increasing); None: every frame
 
 
 def gripping_frames(phase: np.ndarray) -> np.ndarray:
@@ -54,7 +55,7 @@ def gripping_frames(phase: np.ndarray) -> np.ndarray:
 
 def run_job(job: Job) -> tuple[Verdict, Rollout | None]:
     """Check the path for robot collisions, then simulate and judge it; image_size > 0 renders the
-    cameras at every frame. A colliding path is not simulated (no rollout)."""
+    cameras (at every frame, or at the job's image_frames). A colliding path is not simulated (no rollout)."""
     surface = job.surface if job.image_size else None
     scene = build_scene(ObjectModel(job.parts, surface=surface), job.start, image_size=max(job.image_size, 64),
                         finger_friction=job.friction)
@@ -64,7 +65,8 @@ def run_job(job: Job) -> tuple[Verdict, Rollout | None]:
                                             "collision_frame": hit.frame, "collision_depth_m": hit.depth}), None
     renderer = mujoco.Renderer(scene.model, job.image_size, job.image_size) if job.image_size else None
     try:
-        rollout = replay(scene, job.q, job.fingers, fps=job.fps, renderer=renderer, cameras=job.cameras)
+        rollout = replay(scene, job.q, job.fingers, fps=job.fps, renderer=renderer, cameras=job.cameras,
+                         image_frames=job.image_frames)
     finally:
         if renderer is not None:
             renderer.close()
