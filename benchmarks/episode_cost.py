@@ -8,9 +8,10 @@ user can size a cluster and see where the time goes:
   region detection, the deformation of --variants variants in float64 with their quality scores,
   transfer, collision checks, IK and the rollouts' jobs), per variant;
 - simulate: the whole-robot collision check and the MuJoCo rollout without cameras;
-- cameras: what rendering the front and wrist cameras at every frame adds (and, as the baseline,
+- cameras: what rendering the front and wrist cameras at every frame adds (and, as the baselines,
   what it adds with every geom drawn: `cameras_without_culling`, the frustum culling of
-  `slipdiff.sim.culling` turned off);
+  `slipdiff.sim.culling` turned off; and with the front camera drawing the object's whole camera
+  surface, not its far one: `cameras_without_far_surface`);
 - store: the object's surface samples placed frame by frame and the resumable work file of a finished
   episode (`slipdiff.packed`, zstd), as the main job keeps it (and, as the baseline, the same arrays
   in an .npz deflated at zlib's fastest level, the work files before stop 40: `store_zlib_npz`);
@@ -50,7 +51,7 @@ from slipdiff.sim.validate import run_job
 
 
 # printed beside, not in the total
-BASELINES = ("cameras_without_culling", "store_zlib_npz", "write_png", "cameras_front_only", "write_video_front_only")
+BASELINES = ("cameras_without_culling", "cameras_without_far_surface", "store_zlib_npz", "write_png", "cameras_front_only", "write_video_front_only")
 FRONT = ("front",)
 
 
@@ -117,7 +118,7 @@ def main():
         prepare_object(Source("mug"), Path(tmp), config)  # warm: the demo and the convex parts in their caches
         prepared, prepare = timed(prepare_object, Source("mug"), Path(tmp), config)
     jobs = [(job, points) for b, _, job, points, _ in prepared.todo if b > 0]  # the variants, not the canonical
-    simulate, cameras, unculled, front, store, zlib_store, episodes = [], [], [], [], [], [], []
+    simulate, cameras, unculled, near, front, store, zlib_store, episodes = [], [], [], [], [], [], [], []
     for job, points in jobs:
         (_, rollout), plain = timed(run_job, dataclasses.replace(job, image_size=0))
         simulate.append(plain)
@@ -126,6 +127,7 @@ def main():
             (_, rollout), seen = timed(run_job, seen_job)
             cameras.append(seen - plain)
             unculled.append(timed(without_culling, run_job, seen_job)[1] - plain)
+            near.append(timed(run_job, dataclasses.replace(seen_job, far_surface=None))[1] - plain)
             front.append(timed(run_job, dataclasses.replace(seen_job, cameras=FRONT))[1] - plain)
         if rollout is not None:
             object_points, placing = timed(points_in_world, points, prepared.faces, prepared.samples, rollout.object_poses)
@@ -141,6 +143,7 @@ def main():
     figures = {"prepare": prepare / args.variants, "simulate": float(np.mean(simulate)),
                "cameras": float(np.mean(cameras)) if cameras else 0.0,
                "cameras_without_culling": float(np.mean(unculled)) if unculled else 0.0,
+               "cameras_without_far_surface": float(np.mean(near)) if near else 0.0,
                "store": float(np.mean(store)), "store_zlib_npz": float(np.mean(zlib_store)),
                "write_video": writer_cost(episodes, args.image_size, "video"),
                "write_png": writer_cost(episodes, args.image_size, "png"),

@@ -9,13 +9,16 @@ bounding box centred at the origin, its largest side 1, as the paper normalises)
 from __future__ import annotations
 
 import os
+import sys
 from dataclasses import dataclass, field, replace
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 import torch
 import trimesh
 
+from .cache import cached, code_digest
 from .errors import MeshError
 from .se3 import turn_onto
 
@@ -455,9 +458,17 @@ def fewer_faces(vertices: np.ndarray, faces: np.ndarray, limit: int) -> np.ndarr
     """At most `limit` triangles over the same `vertices` that look the same: MeshLab's quadric edge
     collapse (pymeshlab) with every kept vertex one of the input's, so the result also draws every
     variant of the mesh (deformed vertices, the same vertex order) without decimating it again. For
-    pictures and cameras, which show no more detail than this."""
+    pictures and cameras, which show no more detail than this. Kept on disk (`cache.cached`): it
+    takes about 0.4 s for a built-in, and a run asks for each object's pictures and cameras."""
     if len(faces) <= limit:
         return np.asarray(faces)
+    vertices, faces = np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces, np.int64)
+    key = (vertices.round(9).tobytes() + faces.tobytes() + repr((limit, metadata.version("pymeshlab"))).encode()
+           + code_digest(sys.modules[__name__]))
+    return cached("fewer_faces", f"{len(faces)}-{limit}", key, lambda: _collapse_edges(vertices, faces, limit))
+
+
+def _collapse_edges(vertices: np.ndarray, faces: np.ndarray, limit: int) -> np.ndarray:
     import pymeshlab
     from scipy.spatial import cKDTree
 

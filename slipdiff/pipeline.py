@@ -44,7 +44,7 @@ from .render import regions_picture
 from .report import rollout_frames, write_report
 from .sim import convex_parts, embed_parts
 from .sim.replay import actions_from_targets, targets_from_actions
-from .sim.scene import CAMERA_FACES, CAMERAS, FRICTION
+from .sim.scene import CAMERA_FACES, CAMERAS, FAR_CAMERA_FACES, FAR_CAMERAS, FRICTION
 from .sim.validate import job_arrays, job_from_arrays, run_job, variant_job
 from .transfer import STAGE2, check_collisions, solve_joints, transfer
 
@@ -55,8 +55,9 @@ REBUILD_SECONDS = float(os.environ.get("SLIPDIFF_REBUILD_SECONDS", 600))
 # 2: action[t] is the command after frame t (the next targets), a wrist camera, the object's points,
 # per-variant records; 3: the cameras see the object's surface (before: its convex parts), so a run
 # of format 2 is not resumed into one dataset with format 3's episodes; 4: work files packed with
-# zstd (`packed`), not .npz
-FORMAT = 4
+# zstd (`packed`), not .npz; 5: the front camera sees the object through fewer triangles
+# (`sim.scene.FAR_CAMERA_FACES`)
+FORMAT = 5
 POINTS = 256  # surface points of the object per frame in observation.object_points
 PREPARED_AHEAD = 2  # objects whose deformation, transfer and IK run ahead of the rollouts
 # Episodes handed to the dataset writer in memory while it is behind (about 30 MB each with cameras);
@@ -326,6 +327,8 @@ def prepare_object(source: Source, out: Path, config: Config, device: str = "cpu
     prepared.samples = surface_samples(mesh, POINTS)
     parts = embed_parts(convex_parts(canonical, prepared.faces), canonical, prepared.faces)
     surface_faces = fewer_faces(canonical, prepared.faces, CAMERA_FACES) if config.image_size else None
+    far = config.image_size and set(FAR_CAMERAS) & set(config.cameras)
+    far_faces = fewer_faces(canonical, prepared.faces, FAR_CAMERA_FACES) if far else None
     causes = moved.causes()
     p = demo.phases
     prepared.moments = np.array([p.closed - 30, p.closed, p.lifted, (p.lifted + p.lowered) // 2, p.end])
@@ -342,7 +345,7 @@ def prepare_object(source: Source, out: Path, config: Config, device: str = "cpu
         else:
             points = object_points(mesh, vertices[b])
             job = variant_job(demo, parts, points, moved, b, config.image_size, config.friction, surface_faces,
-                              tuple(config.cameras))
+                              tuple(config.cameras), far_faces)
             if not b:  # the canonical is no episode: its cameras are seen in the report's frames only
                 job = replace(job, image_frames=prepared.moments)
             prepared.todo.append((b, path, job, points, moved.grasp_changes[b]))

@@ -7,6 +7,7 @@ import pytest
 from slipdiff.demo import object_points
 from slipdiff.sim import ObjectModel, build_scene, convex_parts
 from slipdiff.sim.replay import replay
+from slipdiff.sim.scene import CAMERAS, FAR_CAMERAS
 
 
 @pytest.fixture(scope="module")
@@ -108,3 +109,36 @@ def test_leaving_out_the_geoms_outside_each_view_changes_no_pixel_of_an_episode(
     assert len(left_out["wrist"]) == len(q)
     for camera in ("front", "wrist"):
         assert np.array_equal(culled.images[camera], drawn.images[camera]), camera
+
+
+def test_a_far_camera_draws_the_objects_far_surface_and_the_others_its_surface(nut_demo):
+    """With a far surface in the scene, the front camera (a far one, `scene.FAR_CAMERAS`) draws it in
+    place of the surface, the wrist camera and a plain render draw the surface, every geom goes back to
+    its group, and the front frame differs from the surface's in few pixels."""
+    from slipdiff.mesh import fewer_faces
+    from slipdiff.sim.culling import FrustumCulling
+
+    mesh, demo = nut_demo
+    points, faces = object_points(mesh), mesh.faces.numpy()
+    kept, far = np.unique(fewer_faces(points, faces, 1000), return_inverse=True)
+    scene = build_scene(ObjectModel(convex_parts(points, faces), surface=(points, faces),
+                                    far_surface=(points[kept], far.reshape(-1, 3))), demo.start_pose, image_size=128)
+    m, d = scene.model, scene.data
+    q, fingers = demo.targets
+    d.qpos[scene.arm_qpos], d.qpos[scene.finger_qpos] = q[demo.phases.closed], fingers[demo.phases.closed]
+    mujoco.mj_forward(m, d)
+    surface, far_surface = m.geom("object_surface").id, m.geom("object_surface_far").id
+    renderer, culling, groups = mujoco.Renderer(m, 128, 128), FrustumCulling(m, CAMERAS, 128, 128), m.geom_group.copy()
+
+    def render(camera, culled=True, segmentation=False):
+        renderer.enable_segmentation_rendering() if segmentation else renderer.disable_segmentation_rendering()
+        culling.update_scene(renderer, d, camera) if culled else renderer.update_scene(d, camera=camera)
+        return renderer.render().copy()
+
+    drawn = lambda *args: set(np.unique(render(*args, segmentation=True)[..., 0]).tolist()) & {surface, far_surface}  # noqa: E731
+    assert FAR_CAMERAS == ("front",)
+    assert drawn("front") == {far_surface} and drawn("wrist") == {surface} and drawn("front", False) == {surface}
+    assert np.array_equal(m.geom_group, groups)
+    apart = np.abs(render("front").astype(int) - render("front", False)).max(-1) > 8
+    assert 0 < apart.mean() < 0.01, apart.mean()  # the nut's surface at a third of its triangles, 0.75 m away
+    renderer.close()

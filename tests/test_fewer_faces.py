@@ -24,3 +24,17 @@ def test_fewer_faces_draw_the_same_closed_surface_with_at_most_the_limit():
 def test_a_mesh_within_the_limit_is_drawn_as_it_is():
     mesh = load_builtin("hex_nut")  # 3,036 faces
     assert np.array_equal(fewer_faces(mesh.vertices.numpy(), mesh.faces.numpy(), limit=4000), mesh.faces.numpy())
+
+
+def test_fewer_faces_are_computed_once_per_mesh_and_limit(tmp_path, monkeypatch):
+    from slipdiff import mesh as mesh_module
+
+    monkeypatch.setenv("SLIPDIFF_CACHE", str(tmp_path))
+    calls, collapse = [], mesh_module._collapse_edges
+    monkeypatch.setattr(mesh_module, "_collapse_edges", lambda v, f, limit: calls.append(limit) or collapse(v, f, limit))
+    mesh = load_builtin("plate")  # 7,872 faces
+    vertices, faces = mesh.vertices.numpy(), mesh.faces.numpy()
+    first = fewer_faces(vertices, faces, limit=4000)
+    assert np.array_equal(fewer_faces(vertices.copy(), faces.copy(), limit=4000), first) and calls == [4000]
+    assert len(fewer_faces(vertices, faces, limit=2000)) <= 2000 and calls == [4000, 2000]
+    assert np.array_equal(first, collapse(np.ascontiguousarray(vertices), np.ascontiguousarray(faces, np.int64), 4000))

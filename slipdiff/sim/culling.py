@@ -8,12 +8,18 @@ against 0.77 ms with them hidden, a scratch measurement; `benchmarks/episode_cos
 cameras' cost with and without the culling). A geom is left out when its bounding sphere (MuJoCo's
 `geom_rbound`, about the geom's frame) lies wholly beyond one of the four side planes of the view or
 behind the camera: such a geom draws no pixel, so every frame comes out the same, pixel for pixel.
+
+A far camera (`scene.FAR_CAMERAS`) draws the object's far surface, where the scene has one (the same
+surface through fewer triangles), in place of its surface: those frames differ from the full surface's
+by what the decimation changes, which the far camera is too far away to show (`scene.FAR_CAMERA_FACES`).
 """
 
 from __future__ import annotations
 
 import mujoco
 import numpy as np
+
+from .scene import FAR_CAMERAS
 
 HIDDEN_GROUP = 5  # a geom group no camera draws (they draw 0-2), for the length of one scene update
 MARGIN = 1e-3  # m added to every bounding sphere: a sphere that grazes the view's edge is drawn
@@ -28,6 +34,9 @@ class FrustumCulling:
         # those a camera draws that have a finite bounding sphere (MuJoCo's is 0 for a plane)
         self.geoms = np.flatnonzero((model.geom_group <= 2) & (model.geom_rbound > 0))
         self.radius = model.geom_rbound[self.geoms] + MARGIN
+        # the far cameras draw the object's far surface, where the scene has one, in place of its surface
+        near, far = (mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in ("object_surface", "object_surface_far"))
+        self.swaps = {camera: (near, far) for camera in cameras if camera in FAR_CAMERAS and min(near, far) >= 0}
         self.views = {}
         for camera in cameras:
             k = model.camera(camera).id
@@ -46,11 +55,18 @@ class FrustumCulling:
         return self.geoms[outside]
 
     def update_scene(self, renderer: mujoco.Renderer, data: mujoco.MjData, camera: str) -> None:
-        """`renderer.update_scene(data, camera)` without the geoms outside the camera's view."""
-        hidden = self.outside(data, camera)
-        groups = self.model.geom_group[hidden].copy()
+        """`renderer.update_scene(data, camera)` without the geoms outside the camera's view, and with
+        the object's far surface in place of its surface for a far camera."""
+        hidden, shown = self.outside(data, camera), []
+        if camera in self.swaps:
+            near, far = self.swaps[camera]
+            shown = [far] if near not in hidden else []  # the far surface where the surface is in view
+            hidden = np.union1d(hidden, [near])
+        changed = np.concatenate([hidden, shown]).astype(np.int64)
+        groups = self.model.geom_group[changed].copy()
         self.model.geom_group[hidden] = HIDDEN_GROUP
+        self.model.geom_group[shown] = 0
         try:
             renderer.update_scene(data, camera=camera)
         finally:
-            self.model.geom_group[hidden] = groups
+            self.model.geom_group[changed] = groups

@@ -36,8 +36,13 @@ CAMERAS = ("front", "wrist")
 OBJECT_COLOUR = [0.2, 0.5, 0.8, 1]
 COLLISION_GROUP = 3
 # Triangles of the object's surface the cameras draw (`mesh.fewer_faces`): at 128 pixels the wrist
-# camera's close view of a mug's rim shows no more, and Mesa's software renderer pays per triangle
-CAMERA_FACES = 4000
+# camera's close view of a mug's rim shows no more, and Mesa's software renderer pays per triangle.
+# The far cameras (the front one, 0.75 m away: a mug there is about 20 pixels wide) draw it through
+# FAR_CAMERA_FACES instead (`culling`): 0.3 % of the front camera's pixels of a mug's rollout come out
+# more than 8 levels apart, and its frames cost an eighth less (`benchmarks/episode_cost.py`)
+CAMERA_FACES, FAR_CAMERA_FACES = 4000, 2000
+FAR_CAMERAS = ("front",)
+FAR_GROUP = 4  # the far cameras' surface, which no camera draws unless `culling` puts it in view
 ROBOT_PRIORITY, TABLE_PRIORITY = 2, 1
 # The front camera: 0.75 m from the middle of the workspace (the start and goal at y = -+0.15, the lift
 # above them), 20 degrees down, a 38 degree field of view (about 52 cm across there).
@@ -51,11 +56,13 @@ WRIST_POSITION, WRIST_TARGET, WRIST_FOVY = np.array([0.06, 0.0, 0.07]), np.array
 @dataclass
 class ObjectModel:
     """An object for simulation: convex parts in its own frame (metres), and optionally the surface the
-    cameras see (vertices, faces; same frame): without it they see the convex parts."""
+    cameras see (vertices, faces; same frame): without it they see the convex parts. far_surface: the
+    same surface through fewer triangles, which the far cameras (FAR_CAMERAS) draw instead."""
 
     parts: list[tuple[np.ndarray, np.ndarray]]
     density: float = DENSITY
     surface: tuple[np.ndarray, np.ndarray] | None = None
+    far_surface: tuple[np.ndarray, np.ndarray] | None = None
 
 
 @dataclass
@@ -130,12 +137,14 @@ def build_scene(obj: ObjectModel, start_pose: np.ndarray, *, image_size: int = 1
                       density=obj.density, friction=[FRICTION, TORSIONAL_FRICTION, 0.0001], condim=4,
                       solref=CONTACT_SOLREF, contype=1, conaffinity=1, rgba=OBJECT_COLOUR,
                       group=COLLISION_GROUP if obj.surface is not None else 0)
-    if obj.surface is not None:
-        v, f = obj.surface
-        spec.add_mesh(name="object_surface", uservert=np.asarray(v, np.float64).ravel().tolist(),
-                      userface=np.asarray(f, np.int32).ravel().tolist())
-        body.add_geom(name="object_surface", type=mujoco.mjtGeom.mjGEOM_MESH, meshname="object_surface", density=0.0,
-                      contype=0, conaffinity=0, rgba=OBJECT_COLOUR)
+    far = obj.far_surface if obj.surface is not None else None
+    for name, surface, group in (("object_surface", obj.surface, 0), ("object_surface_far", far, FAR_GROUP)):
+        if surface is not None:  # what the cameras see: massless, touching nothing
+            v, f = surface
+            spec.add_mesh(name=name, uservert=np.asarray(v, np.float64).ravel().tolist(),
+                          userface=np.asarray(f, np.int32).ravel().tolist())
+            body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=name, density=0.0, contype=0,
+                          conaffinity=0, rgba=OBJECT_COLOUR, group=group)
     model = spec.compile()
     data = mujoco.MjData(model)
     body_id = model.body("object").id

@@ -45,6 +45,7 @@ class Job:
     friction: float = FRICTION  # the fingers'
     cameras: tuple = field(default=CAMERAS)
     surface: tuple | None = None  # (vertices, faces) the cameras see (object frame, m); None: the parts
+    far_surface: tuple | None = None  # the same through fewer faces, for the far cameras (`sim.scene.FAR_CAMERAS`)
     image_frames: np.ndarray | None = None  # the frames the cameras render (increasing); None: every frame
 
 
@@ -57,8 +58,8 @@ def run_job(job: Job) -> tuple[Verdict, Rollout | None]:
     """Check the path for robot collisions, then simulate and judge it; image_size > 0 renders the
     cameras (at every frame, or at the job's image_frames). A colliding path is not simulated (no rollout)."""
     surface = job.surface if job.image_size else None
-    scene = build_scene(ObjectModel(job.parts, surface=surface), job.start, image_size=max(job.image_size, 64),
-                        finger_friction=job.friction)
+    scene = build_scene(ObjectModel(job.parts, surface=surface, far_surface=job.far_surface), job.start,
+                        image_size=max(job.image_size, 64), finger_friction=job.friction)
     hit = robot_collision(scene, job.q, job.fingers, job.object_path, gripping_frames(job.phase))
     if hit is not None:
         return Verdict(False, "collision", {"collision_link": hit.link, "collision_with": hit.other,
@@ -74,21 +75,28 @@ def run_job(job: Job) -> tuple[Verdict, Rollout | None]:
 
 
 def variant_job(demo, parts: PartEmbedding, variant: np.ndarray, transfer, b: int, image_size: int = 0,
-                friction: float = FRICTION, surface_faces: np.ndarray | None = None, cameras: tuple = CAMERAS) -> Job:
+                friction: float = FRICTION, surface_faces: np.ndarray | None = None, cameras: tuple = CAMERAS,
+                far_faces: np.ndarray | None = None) -> Job:
     """The job for variant b of `transfer` (the variant's points in metres; `parts`: the canonical
     object's convex parts embedded on its surface, `collision.embed_parts`). With image_size > 0 the
     `cameras` render every frame, and with `surface_faces` (triangles over the canonical's vertices,
-    `mesh.fewer_faces`) they see the variant's surface through them."""
-    surface = None
-    if image_size and surface_faces is not None:
-        kept, faces = np.unique(surface_faces, return_inverse=True)
-        surface = (variant[kept], faces.reshape(-1, 3))
+    `mesh.fewer_faces`) they see the variant's surface through them, the far cameras through
+    `far_faces` where given."""
+    seen = image_size and surface_faces is not None
+    surface = _surface(variant, surface_faces) if seen else None
+    far_surface = _surface(variant, far_faces) if seen and far_faces is not None else None
     return Job(demo.fps, demo.phase, demo.phases, parts.carry(variant),
                transfer.start[b].detach().numpy(),
                transfer.goal[b].detach().numpy(), transfer.contacts[b].detach().numpy(),
                transfer.joints.q[b].detach().numpy(), transfer.fingers[b].detach().numpy(),
                (variant.min(0) + variant.max(0)) / 2, transfer.object_poses[b].detach().numpy(), image_size, friction,
-               cameras, surface)
+               cameras, surface, far_surface)
+
+
+def _surface(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (vertices, faces) of `faces` over `points`, with only the vertices they use."""
+    kept, index = np.unique(faces, return_inverse=True)
+    return points[kept], index.reshape(-1, 3)
 
 
 def demo_carries_over(demo, job: Job) -> bool:
