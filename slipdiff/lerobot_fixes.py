@@ -6,6 +6,8 @@ each by replacing one lerobot name with a wrapper that keeps lerobot's behaviour
 - image statistics (`ImageStats`): lerobot squares uint8 pixels in uint8, so every camera's `std` in
   `meta/stats.json` came out about 1000 times too small (lerobot issue #3682, fixed by PR #3697);
 - its per-row image-embedding pass, which returns tables without images unchanged (skipped for them);
+- the costs of saving an episode that buy nothing here: a task's index looked up once per frame
+  (remembered), and each episode table's contents hashed for a `datasets` fingerprint (a random one);
 - its process-wide video decoder cache, which a forked DataLoader worker shared (issue #2488);
 - its log lines about the video backend, and FFmpeg's x264 statistics after every video;
 - and one choice where lerobot 0.4.4 offers none: x264's preset (`x264_preset`; it passes a preset to
@@ -37,6 +39,12 @@ def apply() -> None:
     embed = getattr(lerobot_dataset, "embed_images", None)
     if embed is not None and not getattr(embed, "skips_tables_without_images", False):
         lerobot_dataset.embed_images = _embed_where_needed(embed)
+    metadata = lerobot_dataset.LeRobotDatasetMetadata
+    if not getattr(metadata.get_task_index, "remembered", False):
+        metadata.get_task_index = _remembered_task_indices(metadata.get_task_index)
+    dataset = lerobot_dataset.LeRobotDataset
+    if not getattr(dataset._save_episode_data, "unhashed", False):
+        dataset._save_episode_data = _unhashed_episode_tables(dataset._save_episode_data)
     _fork_safe_video_decoders()
 
 
@@ -173,3 +181,52 @@ def _embed_where_needed(embed):
 
     embed_images.skips_tables_without_images, embed_images.original = True, embed
     return embed_images
+
+
+def _remembered_task_indices(get_task_index):
+    """lerobot's `get_task_index`, remembered per task table: lerobot 0.4.4 looks an episode's task up
+    once per frame when it saves the episode (300 pandas lookups, about 0.04 core-seconds), and a task
+    keeps its index once the table has it (lerobot only appends tasks)."""
+
+    def remembered(self, task: str) -> int | None:
+        memo = self.__dict__.get("_remembered_task_indices")
+        if memo is None or memo[0] is not self.tasks:  # a table read again starts afresh
+            memo = self._remembered_task_indices = (self.tasks, {})
+        if task not in memo[1]:
+            index = get_task_index(self, task)
+            if index is None:  # not in the table yet
+                return None
+            memo[1][task] = index
+        return memo[1][task]
+
+    remembered.remembered, remembered.original = True, get_task_index
+    return remembered
+
+
+_UNHASHED = threading.local()  # set while lerobot saves an episode's table in this thread
+
+
+def _unhashed_episode_tables(save_episode_data):
+    """lerobot's `_save_episode_data`, whose episode table gets a random `datasets` fingerprint, as
+    `datasets` gives a table it cannot hash, instead of one hashed from its contents (about 0.04
+    core-seconds a 300-frame episode): the fingerprint names cached transforms of the table, and this
+    one is written to parquet and dropped. Only the thread saving an episode is affected."""
+    from datasets import arrow_dataset, fingerprint
+
+    hashed = getattr(arrow_dataset.generate_fingerprint, "original", arrow_dataset.generate_fingerprint)
+
+    def generate_fingerprint(dataset) -> str:
+        return fingerprint.generate_random_fingerprint() if getattr(_UNHASHED, "saving", False) else hashed(dataset)
+
+    generate_fingerprint.original = hashed
+    arrow_dataset.generate_fingerprint = generate_fingerprint
+
+    def save(self, *args, **kwargs):
+        _UNHASHED.saving = True
+        try:
+            return save_episode_data(self, *args, **kwargs)
+        finally:
+            _UNHASHED.saving = False
+
+    save.unhashed, save.original = True, save_episode_data
+    return save

@@ -171,3 +171,40 @@ def test_videos_go_to_a_new_file_past_the_size_limit_and_every_frame_decodes(tmp
     last = ds[449][IMAGE_KEY].permute(1, 2, 0).numpy()
     source = episodes[2]["images"]["front"][149].astype(np.float32) / 255
     assert np.abs(last - source).mean() < np.abs(last - episodes[1]["images"]["front"][149] / 255).mean()
+
+
+def test_saving_without_per_frame_task_lookups_or_table_hashing_writes_the_same_data(tmp_path, monkeypatch):
+    """lerobot's episode saving with its task indices remembered and its episode tables unhashed writes
+    what lerobot's own writes, tasks included (three episodes of two tasks); a table made outside the
+    saving still gets datasets' fingerprint of its contents."""
+    import datasets
+    import pyarrow.parquet as pq
+    from datasets import arrow_dataset, fingerprint
+    from lerobot.datasets import lerobot_dataset
+
+    import_lerobot()
+    metadata, dataset = lerobot_dataset.LeRobotDatasetMetadata, lerobot_dataset.LeRobotDataset
+    assert metadata.get_task_index.remembered and dataset._save_episode_data.unhashed
+    episodes = _synthetic_episodes(count=3)
+    for ep, task in zip(episodes, ("pick the nut", "pick the gear", "pick the nut")):
+        ep["task"] = task
+    randoms, random_fingerprint = [], fingerprint.generate_random_fingerprint
+    monkeypatch.setattr(fingerprint, "generate_random_fingerprint", lambda *a: randoms.append(1) or random_fingerprint(*a))
+    options = dict(fps=20, image_size=16, repo_id="t/t")
+    fixed = write_episodes(tmp_path / "fixed", episodes, **options)
+    assert len(randoms) >= 3  # each saved episode's table
+    table = {"a": [1, 2, 3]}
+    assert datasets.Dataset.from_dict(table)._fingerprint == datasets.Dataset.from_dict(table)._fingerprint
+    monkeypatch.setattr(metadata, "get_task_index", metadata.get_task_index.original)
+    monkeypatch.setattr(dataset, "_save_episode_data", dataset._save_episode_data.original)
+    monkeypatch.setattr(arrow_dataset, "generate_fingerprint", arrow_dataset.generate_fingerprint.original)
+    own = write_episodes(tmp_path / "own", episodes, **options)
+
+    def data(root):
+        (path,) = sorted((root / "data").rglob("*.parquet"))
+        return pq.read_table(path).to_pydict()
+
+    assert data(fixed) == data(own)
+    assert sorted(set(data(fixed)["task_index"])) == [0, 1]
+    frames = import_lerobot()("t/t", root=fixed)
+    assert [frames[i]["task"] for i in (0, 12, 24)] == ["pick the nut", "pick the gear", "pick the nut"]
