@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import os
 import pickle
+import re
 from pathlib import Path
 from typing import Callable, TypeVar
 
@@ -28,7 +29,8 @@ def cached(folder: str, name: str, key: bytes, compute: Callable[[], T]) -> T:
     """compute(), kept on disk in the cache's `folder` (a pickle named `name` and a hash of `key`, which
     must hold all the result depends on: its inputs and, with `code_digest`, the code that computes
     it). A file that cannot be read is computed again; a new one is written atomically."""
-    path = cache_dir() / folder / f"{name}-{hashlib.sha256(key).hexdigest()[:24]}.pkl"
+    readable = re.sub(r"[^A-Za-z0-9_.-]", "_", name)[:64]  # a mesh file's name, say, made safe for a file name
+    path = cache_dir() / folder / f"{readable}-{hashlib.sha256(key).hexdigest()[:24]}.pkl"
     if path.exists():
         try:
             return pickle.loads(path.read_bytes())

@@ -10,8 +10,8 @@ from __future__ import annotations
 import copy
 import sys
 from dataclasses import dataclass
-from importlib import metadata
 from functools import lru_cache
+from importlib import metadata
 from typing import Callable
 
 import manifold3d as mf
@@ -19,6 +19,7 @@ import numpy as np
 import torch
 import trimesh
 
+from . import mesh as mesh_module
 from .cache import cached, code_digest
 from .errors import SlipdiffError
 from .mesh import Mesh, prepare, remesh
@@ -226,8 +227,6 @@ def load_builtin(name: str) -> Mesh:
 def _generate(name: str) -> Mesh:
     """The built-in `name`, kept on disk (`cache.cached`) by its name, the code that makes it (this
     module and `mesh`) and the versions of the libraries that mesh it: the remeshed ones take 2-3 s."""
-    from . import mesh as mesh_module
-
     versions = repr([metadata.version(p) for p in ("manifold3d", "pymeshlab", "trimesh", "numpy")]).encode()
     key = name.encode() + versions + code_digest(sys.modules[__name__], mesh_module)
     return cached("builtins", name, key, lambda: _build(name))

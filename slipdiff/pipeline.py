@@ -347,7 +347,7 @@ def prepare_object(source: Source, out: Path, config: Config, device: str = "cpu
             job = variant_job(demo, parts, points, moved, b, config.image_size, config.friction, surface_faces,
                               tuple(config.cameras), far_faces)
             if not b:  # the canonical is no episode: its cameras are seen in the report's frames only
-                job = replace(job, image_frames=prepared.moments)
+                job = replace(job, image_frames=np.unique(prepared.moments))
             prepared.todo.append((b, path, job, points, moved.grasp_changes[b]))
     return prepared
 

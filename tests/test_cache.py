@@ -25,6 +25,8 @@ def test_a_result_is_computed_once_per_key_and_again_when_its_file_is_unreadable
         f.write_bytes(b"\x80\x04 cut short")
     assert cache.cached("things", "a", b"key 1", lambda: compute(3))["value"] == 3 and calls == [1, 2, 3]
     assert cache.cached("things", "a", b"key 1", lambda: compute(4))["value"] == 3  # written again
+    assert cache.cached("things", "../a b/c", b"key", lambda: compute(5))["value"] == 5
+    assert sorted(f.name.split("-")[0] for f in (tmp_path / "things").iterdir()) == [".._a_b_c", "a", "a"]
 
 
 def test_a_builtin_object_is_made_once_and_read_back_the_same(tmp_path, monkeypatch):

@@ -254,7 +254,8 @@ def test_the_canonical_rollout_renders_the_reports_moments_only_and_the_same_fra
     config = pipeline.Config([{"name": "hex_nut"}], variants=1, image_size=16)
     prepared = pipeline.prepare_object(pipeline.Source("hex_nut"), tmp_path / "prepare", config)
     (b, _, job, _, _), (variant, _, variant_job, _, _) = prepared.todo
-    assert b == 0 and np.array_equal(job.image_frames, prepared.moments) and variant and variant_job.image_frames is None
+    assert (b, variant) == (0, 1) and np.array_equal(job.image_frames, np.unique(prepared.moments))
+    assert variant_job.image_frames is None
     (_, moments_only), (_, every_frame) = run_job(job), run_job(replace(job, image_frames=None))
     assert np.array_equal(moments_only.qpos, every_frame.qpos)
     for camera in ("front", "wrist"):
