@@ -39,7 +39,7 @@ COLLISION_GROUP = 3
 # camera's close view of a mug's rim shows no more, and Mesa's software renderer pays per triangle.
 # The far cameras (the front one, 0.75 m away: a mug there is about 20 pixels wide) draw it through
 # FAR_CAMERA_FACES instead (`culling`): 0.3 % of the front camera's pixels of a mug's rollout come out
-# more than 8 levels apart, and its frames cost an eighth less (`benchmarks/episode_cost.py`)
+# more than 8 levels apart, and a front frame took 0.71 ms against 0.85 (scratch measurements)
 CAMERA_FACES, FAR_CAMERA_FACES = 4000, 2000
 FAR_CAMERAS = ("front",)
 FAR_GROUP = 4  # the far cameras' surface, which no camera draws unless `culling` puts it in view
