@@ -24,9 +24,9 @@ import sys
 import tempfile
 from concurrent.futures import Future, ProcessPoolExecutor
 
+from .defaults import BACKENDS
 from .errors import SlipdiffError
 
-BACKENDS = ("local", "ray")
 RAY_TASK_RETRIES = 3
 CONNECT_TIMEOUT = 10.0  # s to reach a Ray cluster's address before giving up
 # Local workers share the cores with the driver, the one writer, whose backlog is the run's tail (the

@@ -8,10 +8,8 @@ import os
 import sys
 from pathlib import Path
 
-from .deform import ITERATIONS
+from .defaults import BACKENDS, CAMERAS, CATEGORIES, IMAGE_FORMATS, ITERATIONS, UP_AXES
 from .errors import SlipdiffError
-from .mesh import UP_AXES
-from .sim.scene import CAMERAS
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -102,7 +100,7 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("mesh", metavar="MESH_OR_NAME", help="a mesh file or a built-in name")
     a.add_argument("--variants", type=at_least(1), default=24, help="how many of the preset's 24 edit sets (default 24)")
     a.add_argument("--out", required=True, help="output folder")
-    a.add_argument("--preset", metavar="CATEGORY", choices=["gear", "fastener", "bracket", "container"],
+    a.add_argument("--preset", metavar="CATEGORY", choices=CATEGORIES,
                    help="the category whose preset to use (default: the built-in's category)")
     a.add_argument("--edit", action="append", metavar="SPEC",
                    help="one edit, e.g. radial:wall:1.2 or bulge:region=wall,amplitude=0.05; "
@@ -132,7 +130,7 @@ def _parser() -> argparse.ArgumentParser:
     g = sub.add_parser("generate", help="the main job: variants, transfer, IK, MuJoCo validation, LeRobot dataset, report")
     g.add_argument("--objects", nargs="+", metavar="NAME", help="built-in objects (default: all of them)")
     g.add_argument("--mesh", action="append", metavar="PATH", help="a mesh file of your own (repeatable); needs --category")
-    g.add_argument("--category", choices=["gear", "fastener", "bracket", "container"], help="the category of --mesh")
+    g.add_argument("--category", choices=CATEGORIES, help="the category of --mesh")
     g.add_argument("--units", choices=["m", "cm", "mm"], help="the length unit of --mesh (default: inferred from its size)")
     g.add_argument("--size", type=_positive, metavar="METRES", help="instead of --units: the largest extent of --mesh in metres "
                    "(for a file drawn without a unit)")
@@ -141,7 +139,7 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--variants", type=at_least(1), default=24, help="shape variants per object from its preset (default 24)")
     g.add_argument("--out", default="out", help="output folder (default: out); a resumed run needs the same options")
     g.add_argument("--workers", type=at_least(1), default=max(1, (os.cpu_count() or 1)), help="simulation processes (default: the cores)")
-    g.add_argument("--backend", choices=["local", "ray"], default="local",
+    g.add_argument("--backend", choices=BACKENDS, default="local",
                    help="where the rollouts run: local processes (default) or Ray tasks (a local Ray cluster of "
                         "--workers CPUs, or the one at --address)")
     g.add_argument("--address", help="a running Ray cluster to join: HOST:PORT or auto (with --backend ray)")
@@ -156,7 +154,7 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--cameras", nargs="+", choices=CAMERAS, default=list(CAMERAS), metavar="NAME",
                    help=f"the cameras to render, of {', '.join(CAMERAS)} (default: all); fewer cameras, fewer core-seconds "
                         "an episode")
-    g.add_argument("--images", choices=["video", "png"], default="video",
+    g.add_argument("--images", choices=IMAGE_FORMATS, default="video",
                    help="how the dataset stores the cameras: video (default; MP4, H.264) or png (one file per frame)")
     g.add_argument("--seed", type=int, default=0, help="seed for choosing the preset's edit sets")
     g.add_argument("--device", default="auto", metavar="auto|cpu|cuda", help=DEVICE_HELP)

@@ -28,10 +28,10 @@ import torch
 
 from . import lerobot_fixes
 from .atomic import new_folder, usual_permissions
+from .defaults import CAMERAS, IMAGE_FORMATS
 from .demo import PHASES, Demo, demo_from_trajectory
 from .errors import SlipdiffError
 from .sim.criteria import Phases
-from .sim.scene import CAMERAS
 
 ROBOT_TYPE = "franka_panda"
 STATE_NAMES = [f"panda_joint{i}" for i in range(1, 8)] + ["panda_finger_joint1", "panda_finger_joint2"]
@@ -215,10 +215,8 @@ CAMERA_KEYS = {camera: f"observation.images.{camera}" for camera in CAMERAS}  # 
 IMAGE_KEY, WRIST_KEY = CAMERA_KEYS["front"], CAMERA_KEYS["wrist"]
 
 
-# How the camera streams are stored: "video" (MP4 files per camera, lerobot's own encoder) or
-# "png" (one image per frame). H.264: PyAV's own FFmpeg encodes it, and the FFmpeg 5 that torchcodec
-# decodes with on Debian 12 reads it back (lerobot's default, SVT-AV1, it does not).
-IMAGE_FORMATS = ("video", "png")
+# Videos (IMAGE_FORMATS' "video") in H.264: PyAV's own FFmpeg encodes it, and the FFmpeg 5 that
+# torchcodec decodes with on Debian 12 reads it back (lerobot's default, SVT-AV1, it does not).
 VIDEO_CODEC = "h264"
 # x264 on one thread a camera: a 128-pixel frame is too little to share, and x264's own threads (1.5 a
 # core by default) cost about 10 % more CPU time for the same video (`benchmarks/episode_cost.py`)

@@ -19,6 +19,7 @@ import torch
 import trimesh
 
 from .cache import cached, code_digest
+from .defaults import UP_AXES
 from .errors import MeshError
 from .se3 import turn_onto
 
@@ -32,7 +33,6 @@ SLIVER_SHARE = 0.02  # ... more than this share of all: a few of them already fo
 AUTO_EDGE = 0.02  # ... to this edge length (unit box): finer than the root gap of a gear's teeth
 AUTO_MAX_EDGE = 0.05  # else remesh="auto" splits edges longer than this, so that every face has vertices to move
 
-UP_AXES = ("z", "y", "x", "-z", "-y", "-x")  # the axis that points up in a mesh file
 
 
 @dataclass

@@ -21,10 +21,10 @@ import trimesh
 
 from . import mesh as mesh_module
 from .cache import cached, code_digest
+from .defaults import CATEGORIES
 from .errors import SlipdiffError
 from .mesh import Mesh, prepare, remesh
 
-CATEGORIES = ("gear", "fastener", "bracket", "container")
 MM = 1e-3
 
 

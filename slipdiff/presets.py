@@ -19,9 +19,8 @@ from typing import Callable
 
 import torch
 
+from .defaults import CATEGORIES
 from .edits import Bulge, EditError, EditSet, Height, Offset, Preserve, Radial, Stretch
-
-CATEGORIES = ("gear", "fastener", "bracket", "container")
 
 
 @dataclass(frozen=True)

@@ -147,3 +147,32 @@ def test_an_edit_that_folds_the_surface_is_refused_before_any_output(capsys, tmp
     code, _, err = _run(capsys, "augment", "mug", "--edit", "radial:wall:0.5", "--out", str(tmp_path / "v"))
     assert code == 2 and len(_said(err)) == 1 and "folds the surface over or makes it intersect itself" in _said(err)[0]
     assert not (tmp_path / "v").exists()
+
+
+HELP_LOADS_NOTHING_HEAVY = """
+import sys
+from slipdiff.cli import main
+assert main(["generate", "--help"]) == 0
+assert main(["generate", "--backend", "nope"]) == 2
+heavy = sorted({"torch", "trimesh", "mujoco", "lerobot", "ray"} & set(sys.modules))
+print("heavy:", heavy)
+"""
+
+
+def test_help_and_a_mistyped_option_load_no_heavy_library():
+    """`slipdiff --help` answers at once: the package and the parser load torch, trimesh and the rest
+    only when a command runs (the choices come from `slipdiff.defaults`)."""
+    proc = subprocess.run([sys.executable, "-c", HELP_LOADS_NOTHING_HEAVY], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip().splitlines()[-1] == "heavy: []"
+    assert "--backend" in proc.stdout and "invalid choice: 'nope'" in proc.stderr
+
+
+def test_the_package_names_load_on_first_use():
+    import slipdiff
+    from slipdiff.mesh import Mesh
+
+    assert slipdiff.Mesh is Mesh and "load_builtin" in dir(slipdiff)
+    assert set(slipdiff.__all__) >= {"Mesh", "prepare", "detect_regions", "load_object", "CATEGORIES", "SlipdiffError"}
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        slipdiff.nope

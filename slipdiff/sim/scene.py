@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from ..defaults import CAMERAS
 from ..robot import ARM_JOINTS, FINGER_JOINTS, HAND_LINK, panda_spec
 
 DENSITY = 1000.0  # kg/m^3
@@ -29,7 +30,6 @@ TIMESTEP = 0.002  # s
 # Stiffer contacts than MuJoCo's default (time constant 0.02 s): a pinched part sits in the pads
 # about 0.5 mm deep instead of 3 mm and cannot pivot on the soft contact.
 CONTACT_SOLREF = [0.005, 1.0]
-CAMERAS = ("front", "wrist")
 # Geom groups: a camera draws groups 0-2 (MuJoCo's default); an object's convex parts go in COLLISION_GROUP
 # when it has a surface to be seen, which is drawn instead (massless, touching nothing): the cameras then
 # see the mug's rim and bore, not the hulls that stand in for them in the physics
