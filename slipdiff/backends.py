@@ -5,8 +5,9 @@ writer, the driver, stores each finished episode as it comes (resumable: a kille
 finished episode, and a rerun redoes only what is missing); `submit` runs one call as a task (the main
 job prepares the next object that way: deformation, transfer and IK while the rollouts run).
 
-- `local`: the driver itself with one worker, else that many spawned processes, each running torch
-  in one thread, at a lower priority than the driver (WORKER_NICENESS).
+- `local`: the driver itself with one worker, else that many processes forked from a fork server
+  that has imported what the tasks need once (WORKER_PRELOAD), each running torch in one thread, at a
+  lower priority than the driver (WORKER_NICENESS).
 - `ray`: one Ray task per job. With no address a local Ray cluster is started for the run, `workers`
   CPUs, no dashboard, no usage statistics, nothing reached outside the machine; with an address
   (HOST:PORT or "auto") the run joins that cluster. A task whose worker dies is retried by Ray
@@ -29,6 +30,10 @@ from .errors import SlipdiffError
 
 RAY_TASK_RETRIES = 3
 CONNECT_TIMEOUT = 10.0  # s to reach a Ray cluster's address before giving up
+# What a local worker needs for the main job's tasks, imported once by the fork server that the workers
+# are forked from (about 7 core-seconds: torch, roma's torch._dynamo, trimesh, mujoco), not by each
+# spawned worker again
+WORKER_PRELOAD = ("slipdiff.sim.validate", "slipdiff.pipeline")
 # Local workers share the cores with the driver, the one writer, whose backlog is the run's tail (the
 # rollouts done, the writer still at work): niced, they take what the driver leaves
 WORKER_NICENESS = 5
@@ -38,14 +43,21 @@ _TOKEN_HINT = ("; a cluster started by `ray start` has token authentication on: 
 
 
 class LocalBackend:
-    """The driver process, or `workers` spawned processes."""
+    """The driver process, or `workers` processes forked from a fork server that has imported
+    WORKER_PRELOAD (a clean process: no threads, no GL context, unlike the driver)."""
 
     name = "local"
 
     def __init__(self, workers: int):
         self.workers = workers
-        self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                         initializer=_worker_setup) if workers > 1 else None
+        self._pool = None
+        if workers > 1:
+            if "forkserver" in multiprocessing.get_all_start_methods():
+                context = multiprocessing.get_context("forkserver")
+                context.set_forkserver_preload(list(WORKER_PRELOAD))
+            else:  # Windows: spawned workers, each importing what it needs
+                context = multiprocessing.get_context("spawn")
+            self._pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_setup)
 
     def map(self, fn, jobs: list):
         return self._pool.map(fn, jobs) if self._pool is not None else map(fn, jobs)

@@ -85,13 +85,16 @@ def test_an_address_that_accepts_but_is_no_ray_cluster_is_a_one_line_error_in_se
     assert capfd.readouterr().err == ""
 
 
-def test_local_workers_run_below_the_driver_on_one_torch_thread():
-    from slipdiff.backends import WORKER_NICENESS, LocalBackend
+def test_local_workers_run_below_the_driver_on_one_torch_thread_with_the_tasks_modules_loaded():
+    from slipdiff.backends import WORKER_NICENESS, WORKER_PRELOAD, LocalBackend
 
     backend = LocalBackend(2)
     try:
         assert list(backend.map(os.nice, [0, 0])) == [os.nice(0) + WORKER_NICENESS] * 2
         assert list(backend.map(_torch_threads, [None])) == [1]
+        # a task that imports nothing finds what the fork server imported once for all workers
+        loaded = f"[name in __import__('sys').modules for name in {WORKER_PRELOAD!r}]"
+        assert backend.submit(eval, loaded).result() == [True] * len(WORKER_PRELOAD)
     finally:
         backend.shutdown()
 
