@@ -1,4 +1,12 @@
-"""Pictures of meshes: shaded triangles coloured per face, one panel per mesh (matplotlib, headless)."""
+"""Pictures of meshes: shaded triangles coloured per face, one panel per mesh (headless).
+
+A panel is drawn by the painter's algorithm: the triangles projected orthographically in the panel's
+view, farthest first, each filled with its colour shaded by its normal (Pillow, at SUPERSAMPLE times the
+panel's size, then scaled down: smooth edges), and the panels are put together with their titles in
+Pillow too. matplotlib's 3D axes did the same a path object a triangle: the 25 panels of a built-in's
+variants took about 3.4 core-seconds, in every object of every run (docs/benchmarks.md, stop 43).
+matplotlib draws the filmstrips and charts.
+"""
 
 from __future__ import annotations
 
@@ -10,53 +18,91 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
+from PIL import Image, ImageDraw  # noqa: E402
 
 from .atomic import write_atomic  # noqa: E402
 
 KIND_COLOURS = {"plane": "#4c72b0", "cylinder": "#dd8452", "sphere": "#55a868", "other": "#b0b0b0"}
-# A panel is about 350 pixels wide: more triangles than this draw no differently, only slower
-# (matplotlib draws a path per triangle: a 20k-face mug's 25 panels took 6 s, 4000 faces each 1.5 s).
+# A panel is PANEL_PIXELS wide: more triangles than this draw no differently, only slower
 PICTURE_FACES = 4000
+PANEL_PIXELS, SUPERSAMPLE, TITLE_PIXELS = 320, 2, 26
+VIEW = (25.0, -60.0)  # elevation and azimuth in degrees (matplotlib's convention): from the front left, above
+LIGHT = np.array([0.4, -0.5, 0.75]) / np.linalg.norm([0.4, -0.5, 0.75])
 
 
-def draw(ax, vertices: np.ndarray, faces: np.ndarray, colours, title: str = "", view=(25, -60), limits=None) -> None:
-    """Draw one shaded mesh on a 3D axis; colours is one colour or one per face; limits (lo, hi) fix the box."""
+def view_axes(view=VIEW) -> np.ndarray:
+    """(3, 3): the picture's right, up and towards-the-viewer directions in the mesh's frame (z up)."""
+    elevation, azimuth = np.radians(view)
+    towards = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+    right = np.array([-np.sin(azimuth), np.cos(azimuth), 0.0])
+    return np.stack([right, np.cross(towards, right), towards])
+
+
+def mesh_image(vertices: np.ndarray, faces: np.ndarray, colours, limits=None, view=VIEW,
+               pixels: int = PANEL_PIXELS) -> np.ndarray:
+    """(pixels, pixels, 3) uint8: the mesh on white, seen from `view`; colours is one colour or one per
+    face; limits (lo, hi), a box that fills the picture (default: the mesh's own), so that pictures of
+    one box share a scale."""
+    vertices, faces = np.asarray(vertices, np.float64), np.asarray(faces)
     tri = vertices[faces]
     normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
     base = np.broadcast_to(np.asarray(matplotlib.colors.to_rgba_array(colours))[:, :3], (len(faces), 3))
-    light = np.array([0.4, -0.5, 0.75]) / np.linalg.norm([0.4, -0.5, 0.75])
-    shade = 0.45 + 0.55 * np.abs(normals @ light)
-    ax.add_collection3d(Poly3DCollection(tri, facecolors=base * shade[:, None], edgecolors="none"))
+    fill = np.round(255 * base * (0.45 + 0.55 * np.abs(normals @ LIGHT))[:, None]).astype(np.uint8)
     lo, hi = limits if limits is not None else (vertices.min(axis=0), vertices.max(axis=0))
-    centre, half = (lo + hi) / 2, (hi - lo).max() / 2
-    for setter, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), centre):
-        setter(c - half, c + half)
-    ax.set_box_aspect((1, 1, 1))
-    ax.view_init(*view)
-    ax.set_axis_off()
-    ax.set_title(title, fontsize=9)
+    axes = view_axes(view)
+    corners = np.array(np.meshgrid(*zip(lo, hi), indexing="ij")).reshape(3, -1).T @ axes[:2].T
+    middle, extent = (corners.min(0) + corners.max(0)) / 2, (corners.max(0) - corners.min(0)).max()
+    size = pixels * SUPERSAMPLE
+    scale = 0.92 * size / max(extent, 1e-12)
+    screen = (tri @ axes[:2].T - middle) * [scale, -scale] + size / 2  # image rows grow downwards
+    order = np.argsort((tri @ axes[2]).mean(axis=1))  # the farthest first
+    image = Image.new("RGB", (size, size), "white")
+    draw = ImageDraw.Draw(image)
+    for corners_xy, colour in zip(screen[order].reshape(-1, 6).tolist(), map(tuple, fill[order].tolist())):
+        draw.polygon(corners_xy, fill=colour)
+    return np.asarray(image.resize((pixels, pixels), Image.LANCZOS))
 
 
 def save_panels(panels: list[dict], path, columns: int = 4, legend: dict | None = None, title: str = "") -> Path:
     """Write a grid of mesh panels (dicts with vertices, faces, colours, title) to a PNG, atomically.
 
-    All panels share one box, so sizes compare across panels (a wider variant looks wider).
+    All panels share one box, so sizes compare across panels (a wider variant looks wider). Each panel
+    stands under its title; the picture's title goes above them all, the legend ({label: colour})
+    below.
     """
     limits = (np.min([p["vertices"].min(axis=0) for p in panels], axis=0), np.max([p["vertices"].max(axis=0) for p in panels], axis=0))
     rows = int(np.ceil(len(panels) / columns))
     cols = min(columns, len(panels))
-    fig = plt.figure(figsize=(max(3.2 * cols, 4.8), 3.2 * rows + 0.4 * bool(title) + 0.3 * bool(legend)))
-    for i, panel in enumerate(panels):
-        ax = fig.add_subplot(rows, cols, i + 1, projection="3d")
-        draw(ax, panel["vertices"], panel["faces"], panel["colours"], panel.get("title", ""), limits=limits)
-    if legend:
-        handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in legend.values()]
-        fig.legend(handles, list(legend), loc="lower center", ncol=len(legend), frameon=False, fontsize=8)
+    cell, band = PANEL_PIXELS, TITLE_PIXELS
+    above, below = 2 * band * bool(title), band * bool(legend)
+    image = Image.new("RGB", (max(cols * cell, 2 * cell), above + rows * (cell + band) + below), "white")
+    draw = ImageDraw.Draw(image)
+    small, large = _font(13), _font(17)
     if title:
-        fig.suptitle(title)
-    return _save(fig, path)
+        draw.text((image.width / 2, band), title, fill="black", font=large, anchor="mm")
+    margin = (image.width - cols * cell) // 2  # the panels in the middle
+    for i, panel in enumerate(panels):
+        r, c = divmod(i, cols)
+        left, top = margin + c * cell, above + r * (cell + band)
+        draw.text((left + cell / 2, top + band * 0.6), panel.get("title", ""), fill="black", font=small, anchor="mm")
+        picture = mesh_image(panel["vertices"], panel["faces"], panel["colours"], limits)
+        image.paste(Image.fromarray(picture), (left, top + band))
+    if legend:
+        x, y = image.width / 2 - 55 * len(legend), image.height - band / 2
+        for label, colour in legend.items():
+            draw.rectangle((x, y - 6, x + 12, y + 6), fill=colour)
+            draw.text((x + 18, y), label, fill="black", font=small, anchor="lm")
+            x += 110
+    return write_atomic(path, lambda tmp: image.save(tmp, format="png"))
+
+
+def _font(pixels: int):
+    """matplotlib's own sans-serif typeface at `pixels` (it ships with matplotlib)."""
+    from matplotlib import font_manager
+    from PIL import ImageFont
+
+    return ImageFont.truetype(font_manager.findfont(font_manager.FontProperties(family=["sans-serif"])), pixels)
 
 
 def _save(fig, path) -> Path:
