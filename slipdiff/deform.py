@@ -36,9 +36,10 @@ from .fit import algebraic_sphere, tangent_basis
 
 MAX_RHS = 128  # cholespy solves at most this many right-hand sides at once
 ANDERSON_DEPTH = 5  # iterates the acceleration mixes
-# the default iteration cap (`defaults.ITERATIONS`, 150) and tolerance: the residual is a move of an iteration, and the slow modes
-# contract by about 0.99 an iteration, so a tolerance of 1e-5 ends within about 0.1 % of the converged
-# shape (1e-3 ended up to 19 % away on the mug); `python benchmarks/deform.py --quick`, docs/benchmarks.md
+# the default iteration cap (`defaults.ITERATIONS`, 150) and tolerance: the residual is a move of an
+# iteration, and the slow modes contract by about 0.99 an iteration, so a tolerance of 1e-5 ends within
+# about 0.1 % of the converged shape (1e-3 ended up to 19 % away on the mug);
+# `python benchmarks/deform.py --quick`, docs/benchmarks.md
 TOL = 1e-5
 DIVERGING = 10.0  # a mixed iterate whose residual grows this many times over restarts the acceleration
 ADJOINT_TOL = 1e-6  # the adjoint iteration stops when no entry moves more than this (relative to the largest)

@@ -34,7 +34,6 @@ AUTO_EDGE = 0.02  # ... to this edge length (unit box): finer than the root gap 
 AUTO_MAX_EDGE = 0.05  # else remesh="auto" splits edges longer than this, so that every face has vertices to move
 
 
-
 @dataclass
 class Mesh:
     """A closed triangle mesh in the unit frame, with the map back to the input's units.
