@@ -57,7 +57,9 @@ class LocalBackend:
                 context.set_forkserver_preload(list(WORKER_PRELOAD))
             else:  # Windows: spawned workers, each importing what it needs
                 context = multiprocessing.get_context("spawn")
-            self._pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_setup)
+            # the driver's environment as it is now: the fork server's is the one it had when it started
+            self._pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_setup,
+                                             initargs=(dict(os.environ),))
 
     def map(self, fn, jobs: list):
         return self._pool.map(fn, jobs) if self._pool is not None else map(fn, jobs)
@@ -129,12 +131,16 @@ class RayBackend:
         self._ray.shutdown()
 
 
-def _worker_setup() -> None:
+def _worker_setup(environment: dict) -> None:
     """A local worker's torch runs its ops in one thread, as Ray's workers do (OMP_NUM_THREADS=1): the
     workers are the parallelism, and torch's own threads beside them oversubscribe the cores (two
     objects prepared at once, each deformation on as many threads as there are cores). The worker
-    runs WORKER_NICENESS below the driver."""
+    runs WORKER_NICENESS below the driver, with the driver's `environment` (SLIPDIFF_CACHE and the
+    like, as they were when the backend was made)."""
     import torch
+
+    os.environ.clear()
+    os.environ.update(environment)
 
     torch.set_num_threads(1)
     os.nice(WORKER_NICENESS)

@@ -99,6 +99,24 @@ def test_local_workers_run_below_the_driver_on_one_torch_thread_with_the_tasks_m
         backend.shutdown()
 
 
+def test_local_workers_see_the_drivers_environment_as_it_is_when_the_backend_is_made(monkeypatch):
+    """The fork server keeps the environment it started with; each backend's workers get the driver's."""
+    from slipdiff.backends import LocalBackend
+
+    read = "__import__('os').environ.get('SLIPDIFF_TEST_MARK')"
+    first = LocalBackend(2)
+    try:
+        assert first.submit(eval, read).result() is None  # the fork server runs from here on
+    finally:
+        first.shutdown()
+    monkeypatch.setenv("SLIPDIFF_TEST_MARK", "set later")
+    second = LocalBackend(2)
+    try:
+        assert second.submit(eval, read).result() == "set later"
+    finally:
+        second.shutdown()
+
+
 def _torch_threads(_) -> int:
     import torch
 
