@@ -10,6 +10,7 @@ matplotlib draws the filmstrips and charts.
 
 from __future__ import annotations
 
+import functools
 import textwrap
 from pathlib import Path
 
@@ -25,7 +26,7 @@ from .atomic import write_atomic  # noqa: E402
 KIND_COLOURS = {"plane": "#4c72b0", "cylinder": "#dd8452", "sphere": "#55a868", "other": "#b0b0b0"}
 # A panel is PANEL_PIXELS wide: more triangles than this draw no differently, only slower
 PICTURE_FACES = 4000
-PANEL_PIXELS, SUPERSAMPLE, TITLE_PIXELS = 320, 2, 26
+PANEL_PIXELS, SUPERSAMPLE, TITLE_PIXELS, LEGEND_PIXELS = 320, 2, 26, 110
 VIEW = (25.0, -60.0)  # elevation and azimuth in degrees (matplotlib's convention): from the front left, above
 LIGHT = np.array([0.4, -0.5, 0.75]) / np.linalg.norm([0.4, -0.5, 0.75])
 
@@ -88,15 +89,16 @@ def save_panels(panels: list[dict], path, columns: int = 4, legend: dict | None 
         draw.text((left + cell / 2, top + band * 0.6), panel.get("title", ""), fill="black", font=small, anchor="mm")
         picture = mesh_image(panel["vertices"], panel["faces"], panel["colours"], limits)
         image.paste(Image.fromarray(picture), (left, top + band))
-    if legend:
-        x, y = image.width / 2 - 55 * len(legend), image.height - band / 2
+    if legend:  # a swatch and its label every LEGEND_PIXELS, centred
+        x, y = (image.width - LEGEND_PIXELS * len(legend)) / 2, image.height - band / 2
         for label, colour in legend.items():
             draw.rectangle((x, y - 6, x + 12, y + 6), fill=colour)
             draw.text((x + 18, y), label, fill="black", font=small, anchor="lm")
-            x += 110
+            x += LEGEND_PIXELS
     return write_atomic(path, lambda tmp: image.save(tmp, format="png"))
 
 
+@functools.cache
 def _font(pixels: int):
     """matplotlib's own sans-serif typeface at `pixels` (it ships with matplotlib)."""
     from matplotlib import font_manager
