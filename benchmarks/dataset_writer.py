@@ -1,11 +1,18 @@
-"""What writing an episode costs in lerobot's writer: as the dataset grows, at lerobot's video file
-size limit and at slipdiff's (`lerobot_io.VIDEO_FILE_MB`); and what x264 spends on a camera's frames at
-its default preset and at slipdiff's (`lerobot_io.VIDEO_PRESET`). One run, the baselines beside.
+"""What writing an episode costs in lerobot's writer as the dataset grows: lerobot's own way (each
+episode's video appended to the camera's latest file, up to its limit, 200 MB), the same at 2 MB (slipdiff's
+way before stop 44), and slipdiff's (`lerobot_io`: a file an episode while writing, gathered into files of
+up to `lerobot_io.VIDEO_FILE_MB` when the dataset is finished, `slipdiff.video_files`); and what x264
+spends on a camera's frames at its default preset and at slipdiff's (`lerobot_io.VIDEO_PRESET`). One
+run, the baselines beside.
 
-lerobot appends each episode's video to the camera's latest MP4 file by copying that whole file, until
-the file reaches the limit; an episode then costs more to write the more episodes that file holds.
-Episodes: the mug's rollouts of 4 variants, cameras at 128 px, repeated. Writer figures are
-core-seconds an episode (CPU time of all threads), for each block of --block episodes of --episodes.
+lerobot appends an episode's video by copying the camera's whole latest file, so an episode costs more
+to write the more episodes that file holds; a file an episode left as it is ("file_per_episode") costs
+the reader instead: lerobot's decoder keeps every file it has read open. Episodes: the mug's rollouts of 4 variants, cameras at
+128 px, repeated. Writer figures are core-seconds an episode (CPU time of all threads), for each block
+of --block episodes of --episodes, and the core-seconds of finishing the dataset (lerobot's finalize,
+and slipdiff's gathering where it runs). Reading: a fresh process takes each episode's first frame
+through `LeRobotDataset` (both cameras decoded): the files it holds open after, its peak resident memory
+and the wall seconds a frame.
 The presets: one camera's 300 frames of each episode encoded as lerobot's encoder thread does it
 (PIL image, PyAV frame, lerobot's codec options, one thread), CPU milliseconds a frame, the best of
 --rounds alternating rounds, and the video's size.
@@ -18,6 +25,8 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import subprocess
+import sys
 import tempfile
 import time
 from fractions import Fraction
@@ -31,6 +40,7 @@ from slipdiff import lerobot_io
 from slipdiff.correspondence import points_in_world
 from slipdiff.pipeline import Config, Source, prepare_object
 from slipdiff.sim.validate import run_job
+from slipdiff.video_files import gather_videos
 
 
 def rollout_episodes(count: int) -> list[dict]:
@@ -46,9 +56,11 @@ def rollout_episodes(count: int) -> list[dict]:
     return episodes
 
 
-def block_costs(episodes: list[dict], total: int, block: int, file_mb: int, preset: str) -> dict:
-    """Write `total` episodes: core-seconds an episode for each block of `block`, the video files and MB."""
-    lerobot_io.VIDEO_FILE_MB, lerobot_io.VIDEO_PRESET = file_mb, preset
+def block_costs(episodes: list[dict], total: int, block: int, writing_mb: float, gather: bool, preset: str) -> dict:
+    """Write `total` episodes with video files of at most `writing_mb` while writing, gathered when
+    finished or not: core-seconds an episode for each block of `block`, of finishing, the files and MB."""
+    lerobot_io.WRITING_VIDEO_FILE_MB, lerobot_io.VIDEO_PRESET = writing_mb, preset
+    lerobot_io.gather_videos = gather_videos if gather else (lambda root, file_mb: None)
     costs = []
     with tempfile.TemporaryDirectory() as tmp:
         writer = lerobot_io.EpisodeWriter(Path(tmp) / "dataset", fps=20, image_size=128, repo_id="bench/writer")
@@ -57,10 +69,35 @@ def block_costs(episodes: list[dict], total: int, block: int, file_mb: int, pres
             for k in range(start, min(start + block, total)):
                 writer.add(episodes[k % len(episodes)])
             costs.append((cpu_seconds() - began) / (min(start + block, total) - start))
-        videos = list((writer.finish() / "videos").rglob("*.mp4"))
-        return {"video_file_mb": file_mb, "preset": preset, "core_seconds_per_episode_by_block": [round(c, 3) for c in costs],
-                "mean": round(float(np.mean(costs)), 3), "video_files": len(videos),
-                "video_mb": round(sum(v.stat().st_size for v in videos) / 1e6, 2)}
+        began = cpu_seconds()
+        root = writer.finish()
+        finish = cpu_seconds() - began
+        videos = list((root / "videos").rglob("*.mp4"))
+        reading = read_cost(root)
+        return {"writing_file_mb": writing_mb, "gathered": gather, "preset": preset,
+                "core_seconds_per_episode_by_block": [round(c, 3) for c in costs], "mean": round(float(np.mean(costs)), 3),
+                "finish_core_seconds": round(finish, 2), "with_finish": round(float(np.mean(costs)) + finish / total, 3),
+                "video_files": len(videos), "video_mb": round(sum(v.stat().st_size for v in videos) / 1e6, 2), "reading": reading}
+
+
+READER = """
+import json, os, resource, sys, time
+import slipdiff.lerobot_io as io
+LeRobotDataset = io.import_lerobot()
+ds = LeRobotDataset("bench/writer", root=sys.argv[1])
+starts = ds.meta.episodes["dataset_from_index"]
+began = time.perf_counter()
+for i in starts:
+    ds[int(i)]
+print(json.dumps({"open_files": len(os.listdir("/proc/self/fd")), "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
+                  "seconds_per_frame": round((time.perf_counter() - began) / len(starts), 4)}))
+"""
+
+
+def read_cost(root: Path) -> dict:
+    """What a fresh process reading each episode's first frame of the dataset at `root` holds after."""
+    out = subprocess.run([sys.executable, "-c", READER, str(root)], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def encode_cost(frames: np.ndarray, preset: str) -> tuple[float, int]:
@@ -96,12 +133,14 @@ def main():
     from lerobot.datasets.utils import DEFAULT_VIDEO_FILE_SIZE_IN_MB
 
     episodes = rollout_episodes(4)
-    ours, preset = lerobot_io.VIDEO_FILE_MB, lerobot_io.VIDEO_PRESET
-    growth = {name: block_costs(episodes, args.episodes, args.block, mb, preset)
-              for name, mb in (("lerobot", DEFAULT_VIDEO_FILE_SIZE_IN_MB), ("slipdiff", ours))}
+    preset = lerobot_io.VIDEO_PRESET
+    ways = {"lerobot": (DEFAULT_VIDEO_FILE_SIZE_IN_MB, False), "appends_2mb": (2, False),
+            "file_per_episode": (lerobot_io.WRITING_VIDEO_FILE_MB, False), "slipdiff": (lerobot_io.WRITING_VIDEO_FILE_MB, True)}
+    growth = {name: block_costs(episodes, args.episodes, args.block, mb, gather, preset) for name, (mb, gather) in ways.items()}
     for name, r in growth.items():
-        print(f"{name:>9} ({r['video_file_mb']} MB files, {r['video_files']} files): "
-              + " ".join(f"{c:.3f}" for c in r["core_seconds_per_episode_by_block"]), flush=True)
+        print(f"{name:>16} ({r['video_files']} files): " + " ".join(f"{c:.3f}" for c in r["core_seconds_per_episode_by_block"])
+              + f", finishing {r['finish_core_seconds']:.2f} s; {r['with_finish']:.3f} an episode with it; reading holds "
+              + f"{r['reading']['open_files']} files open, {r['reading']['peak_rss_mb']} MB", flush=True)
     frames = np.concatenate([ep["images"][c] for ep in episodes for c in sorted(ep["images"])])
     rounds = {p: [] for p in ("medium", preset)}
     for _ in range(args.rounds):
@@ -111,7 +150,7 @@ def main():
                for p, rs in rounds.items()}
     for p, r in presets.items():
         print(f"x264 {p:>9}: {r['ms_per_frame']:.3f} CPU ms a frame, {r['kb_per_camera_episode']:.1f} kB a camera's episode")
-    print(json.dumps({"episodes": args.episodes, "block": args.block, "image_size": 128, "file_limit": growth,
+    print(json.dumps({"episodes": args.episodes, "block": args.block, "image_size": 128, "writers": growth,
                       "x264_presets": presets}))
 
 

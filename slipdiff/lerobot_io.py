@@ -32,6 +32,7 @@ from .defaults import CAMERAS, IMAGE_FORMATS
 from .demo import PHASES, Demo, demo_from_trajectory
 from .errors import SlipdiffError
 from .sim.criteria import Phases
+from .video_files import gather_videos
 
 ROBOT_TYPE = "franka_panda"
 STATE_NAMES = [f"panda_joint{i}" for i in range(1, 8)] + ["panda_finger_joint1", "panda_finger_joint2"]
@@ -224,12 +225,12 @@ ENCODER_THREADS = 1
 # x264's "veryfast" preset instead of its default, "medium": less CPU time for videos of about the same
 # size (`benchmarks/dataset_writer.py`)
 VIDEO_PRESET = "veryfast"
-# Largest MP4 file of a camera, in MB. lerobot appends each episode's video to the camera's latest file
-# by copying that whole file (up to 200 MB by default), so an episode costs more to write the more the
-# dataset holds (about twice as much over the mug's episodes 126-150 as over its first 25). At 2 MB,
-# about 16 episodes a file at 128 pixels, it stays within this machine's run-to-run spread
-# (`benchmarks/dataset_writer.py`).
-VIDEO_FILE_MB = 2
+# lerobot appends each episode's video to the camera's latest MP4 file by copying that whole file, so an
+# episode costs more to write the more the file holds. While the dataset is written, each episode's
+# video has a file of its own (a limit below any episode's size: no copying); `finish` then joins them
+# into files of up to VIDEO_FILE_MB, lerobot's own default, each packet copied once (`video_files`).
+WRITING_VIDEO_FILE_MB = 1e-9
+VIDEO_FILE_MB = 200
 
 
 def episode_features(image_size: int, points: int, images: str = "video", cameras=CAMERAS) -> dict:
@@ -296,7 +297,7 @@ class EpisodeWriter:
                                          streaming_encoding=video, encoder_queue_maxsize=0,
                                          encoder_threads=ENCODER_THREADS)
         if video:
-            self._ds.meta.update_chunk_settings(video_files_size_in_mb=VIDEO_FILE_MB)
+            self._ds.meta.update_chunk_settings(video_files_size_in_mb=WRITING_VIDEO_FILE_MB)
 
     def add(self, ep: dict) -> None:
         """Append one episode (see the class notes)."""
@@ -324,6 +325,7 @@ class EpisodeWriter:
             return None
         self._ds.finalize()
         target = self._target
+        gather_videos(target, VIDEO_FILE_MB)
         (target / "meta" / "slipdiff_episodes.json").write_text(json.dumps(self.index, indent=1))
         meta = {"kind": "augmented", "format": FORMAT, "action": ACTION_CONVENTION, "fps": self.fps,
                 "cameras": [CAMERA_KEYS[c] for c in self.cameras],

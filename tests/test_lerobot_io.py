@@ -9,7 +9,7 @@ import torch
 from slipdiff.cli import main
 from slipdiff.errors import SlipdiffError
 from slipdiff.sim.criteria import CONTACT_TOLERANCE
-from slipdiff.lerobot_io import (IMAGE_KEY, check_video_decoding, import_lerobot, load_demo, pose_to_vector, save_demo,
+from slipdiff.lerobot_io import (IMAGE_KEY, WRIST_KEY, check_video_decoding, import_lerobot, load_demo, pose_to_vector, save_demo,
                                 vector_to_pose, write_episodes)
 
 
@@ -154,23 +154,43 @@ def test_a_datasets_camera_statistics_are_those_of_its_frames(tmp_path, images):
     assert np.allclose(np.ravel(stats["std"]), pixels.std(0), atol=1e-6)  # lerobot 0.4.4 alone: about 0.0005
 
 
-def test_videos_go_to_a_new_file_past_the_size_limit_and_every_frame_decodes(tmp_path, monkeypatch):
+def test_videos_are_gathered_into_files_up_to_the_limit_and_every_frame_decodes_as_written(tmp_path, monkeypatch):
+    """Each episode's video gets a file of its own while the dataset is written; `finish` joins them
+    into files of at most VIDEO_FILE_MB a camera, and every frame decodes to what the episode's own
+    file held (the same packets: equal, not merely close), at the right episode."""
     from torchcodec.decoders import VideoDecoder
 
     from slipdiff import lerobot_io
 
-    default = write_episodes(tmp_path / "default", _synthetic_episodes(count=1), fps=20, image_size=16, repo_id="t/t")
-    info = json.loads((default / "meta" / "info.json").read_text())
-    assert info["video_files_size_in_mb"] == lerobot_io.VIDEO_FILE_MB < 200  # lerobot's own: 200 MB
-    monkeypatch.setattr(lerobot_io, "VIDEO_FILE_MB", 1)
-    episodes = _synthetic_episodes(count=3, frames=150, size=128)  # noise: about 0.6 MB of video an episode
-    root = write_episodes(tmp_path / "small", episodes, fps=20, image_size=128, repo_id="t/t")
-    videos = sorted((root / "videos" / IMAGE_KEY).rglob("*.mp4"))
-    assert len(videos) >= 2 and sum(VideoDecoder(str(v)).metadata.num_frames for v in videos) == 450
-    ds = import_lerobot()("t/t", root=root)
-    last = ds[449][IMAGE_KEY].permute(1, 2, 0).numpy()
-    source = episodes[2]["images"]["front"][149].astype(np.float32) / 255
-    assert np.abs(last - source).mean() < np.abs(last - episodes[1]["images"]["front"][149] / 255).mean()
+    LeRobotDataset = import_lerobot()
+    options = dict(fps=20, image_size=128, repo_id="t/t")
+    episodes = _synthetic_episodes(count=4, frames=40, size=128)  # noise: about 0.16 MB of video an episode
+    monkeypatch.setattr(lerobot_io, "gather_videos", lambda root, file_mb: None)
+    apart = write_episodes(tmp_path / "apart", episodes, **options)
+    monkeypatch.undo()
+    one_file = write_episodes(tmp_path / "default", episodes, **options)
+    monkeypatch.setattr(lerobot_io, "VIDEO_FILE_MB", 0.4)
+    gathered = write_episodes(tmp_path / "gathered", episodes, **options)
+    count = {root: {key: sorted((root / "videos" / key).rglob("*.mp4")) for key in (IMAGE_KEY, WRIST_KEY)}
+             for root in (apart, one_file, gathered)}
+    assert [len(v) for v in count[apart].values()] == [4, 4]  # a file an episode while writing
+    assert [len(v) for v in count[one_file].values()] == [1, 1]
+    assert all(1 < len(v) < 4 for v in count[gathered].values())  # two or three episodes a file
+    assert json.loads((one_file / "meta" / "info.json").read_text())["video_files_size_in_mb"] == 200  # lerobot's own
+    assert not [p for p in gathered.rglob(".*")]  # nothing of the gathering left behind
+    for root in (one_file, gathered):
+        for key, videos in count[root].items():
+            assert sum(VideoDecoder(str(v)).metadata.num_frames for v in videos) == 160
+            assert all(v.stat().st_mode & 0o777 == 0o644 for v in videos)
+    reference = LeRobotDataset("t/t", root=apart)
+    for root in (one_file, gathered):
+        ds = LeRobotDataset("t/t", root=root)
+        for t in range(0, 160, 3):
+            for key in (IMAGE_KEY, WRIST_KEY):
+                assert torch.equal(ds[t][key], reference[t][key]), (root.name, t, key)
+    last = ds[159][IMAGE_KEY].permute(1, 2, 0).numpy()
+    source = episodes[3]["images"]["front"][39].astype(np.float32) / 255
+    assert np.abs(last - source).mean() < np.abs(last - episodes[2]["images"]["front"][39] / 255).mean()
 
 
 def test_saving_without_per_frame_task_lookups_or_table_hashing_writes_the_same_data(tmp_path, monkeypatch):
