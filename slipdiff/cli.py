@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-from .defaults import BACKENDS, CAMERAS, CATEGORIES, IMAGE_FORMATS, ITERATIONS, UP_AXES
+from .defaults import BACKENDS, CAMERAS, CATEGORIES, IMAGE_FORMATS, ITERATIONS, METRES_PER_UNIT, UP_AXES
 from .errors import SlipdiffError
 
 
@@ -59,6 +59,14 @@ def at_least(least: int):
             raise argparse.ArgumentTypeError(f"must be at least {least}, got {n}")
         return n
     return parse
+
+
+def _mesh_file_options(parser: argparse.ArgumentParser, mesh: str) -> None:
+    """--units, --size and --up: how the file `mesh` names is read."""
+    parser.add_argument("--units", choices=list(METRES_PER_UNIT), help=f"the length unit of {mesh} (default: inferred from its size)")
+    parser.add_argument("--size", type=_positive, metavar="METRES", help=f"instead of --units: the largest extent of {mesh} "
+                        "in metres (for a file drawn without a unit)")
+    parser.add_argument("--up", choices=UP_AXES, default="z", help=UP_HELP)
 
 
 def _positive(value: str, what: str = "a number") -> float:
@@ -120,10 +128,7 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("mesh", nargs="?", metavar="MESH_OR_NAME", help="a mesh file at real size or a built-in name")
     d.add_argument("--all", action="store_true", help="record (or check the cache of) every built-in object")
     d.add_argument("--out", help="write the demo as a LeRobot dataset to this new folder")
-    d.add_argument("--units", choices=["m", "cm", "mm"], help="the mesh file's length unit (default: inferred from its size)")
-    d.add_argument("--size", type=_positive, metavar="METRES", help="instead of --units: the mesh's largest extent in metres "
-                   "(for a file drawn without a unit)")
-    d.add_argument("--up", choices=UP_AXES, default="z", help=UP_HELP)
+    _mesh_file_options(d, "the mesh file")
     d.add_argument("--seed", type=int, default=0, help="seed of the grasp sampler (default 0)")
     d.set_defaults(run=_demo)
 
@@ -131,10 +136,7 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--objects", nargs="+", metavar="NAME", help="built-in objects (default: all of them)")
     g.add_argument("--mesh", action="append", metavar="PATH", help="a mesh file of your own (repeatable); needs --category")
     g.add_argument("--category", choices=CATEGORIES, help="the category of --mesh")
-    g.add_argument("--units", choices=["m", "cm", "mm"], help="the length unit of --mesh (default: inferred from its size)")
-    g.add_argument("--size", type=_positive, metavar="METRES", help="instead of --units: the largest extent of --mesh in metres "
-                   "(for a file drawn without a unit)")
-    g.add_argument("--up", choices=UP_AXES, default="z", help=UP_HELP)
+    _mesh_file_options(g, "--mesh")
     g.add_argument("--remesh", type=_remesh, default="auto", metavar="EDGE|auto|off", help=REMESH_HELP)
     g.add_argument("--variants", type=at_least(1), default=24, help="shape variants per object from its preset (default 24)")
     g.add_argument("--out", default="out", help="output folder (default: out); a resumed run needs the same options")

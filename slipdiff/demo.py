@@ -27,6 +27,7 @@ from .errors import SlipdiffError
 from .grasp import (REJECTIONS, TABLE_CLEARANCE, THIN_PART_CLEARANCE, Grasp, antipodal_grasps, half_turn,
                     lowest_hand_point, opening_for)
 from .ik import solve_path
+from .defaults import METRES_PER_UNIT
 from .mesh import Mesh
 from .robot import GRIP_SQUEEZE, MAX_OPENING, load_panda
 from .sim import ObjectModel, build_scene, convex_parts, replay
@@ -35,7 +36,6 @@ from .sim.replay import actions_from_targets, targets_from_actions
 from .sim.validate import gripping_frames
 from .sim.criteria import CONTACT_TOLERANCE, PHASE_NAMES, Phases, judge, phases_from_heights
 
-METRES_PER_UNIT = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 FPS = 20.0
 # a source demo's pads touch within this share of the contact tolerance of its planned contacts, so
 # that its variants, whose contacts move a little more, still meet it (else the best grasp that held)

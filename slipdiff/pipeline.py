@@ -33,7 +33,8 @@ from .atomic import write_json
 from .augment import augment, write_variants
 from .backends import open_backend, run_now
 from .correspondence import points_in_world, surface_samples
-from .demo import FPS, METRES_PER_UNIT, cached_demo, object_points, turned_to_rest
+from .defaults import METRES_PER_UNIT
+from .demo import FPS, cached_demo, object_points, turned_to_rest
 from .devices import resolve_device
 from .errors import SlipdiffError
 from .lerobot_io import IMAGE_FORMATS, EpisodeWriter, pose_to_vector
