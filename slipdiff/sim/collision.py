@@ -54,8 +54,10 @@ class PartEmbedding:
     variant through the correspondence is a gather (`carry`).
 
     Each part vertex is its closest point on the canonical surface (face, barycentric weights) plus an
-    offset along that face's normal; on a variant the same face and weights give the new point and
-    the variant's face normal carries the offset. MuJoCo takes each part's convex hull again.
+    offset in that face's frame (along its first edge, across it, along its normal: a vertex whose
+    closest point is on an edge or a corner lies off the normal); on a variant the same face and
+    weights give the new point and the variant's face frame carries the offset. MuJoCo takes each
+    part's convex hull again.
     """
 
     mesh_faces: np.ndarray  # (F, 3) of the canonical mesh, and so of every variant
@@ -63,13 +65,13 @@ class PartEmbedding:
     sizes: tuple  # each part's vertex count
     face: np.ndarray  # (P,) the closest face of every part vertex, all parts in a row
     bary: np.ndarray  # (P, 3) barycentric weights of the closest point on that face
-    offset: np.ndarray  # (P, 1) signed distance along the face's normal
+    offset: np.ndarray  # (P, 3) from the closest point, in the face's frame (`_face_frames`)
 
     def carry(self, variant: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """The parts (vertices, faces) on a variant (V, 3), vertex i of which corresponds to the
         canonical mesh's vertex i."""
         corners = variant[self.mesh_faces[self.face]]  # (P, 3, 3): only the faces the parts sit on
-        moved = (self.bary[:, :, None] * corners).sum(1) + self.offset * _unit_normals(corners)
+        moved = (self.bary[:, :, None] * corners).sum(1) + np.einsum("pk,pkj->pj", self.offset, _face_frames(corners))
         return list(zip(np.split(moved, np.cumsum(self.sizes)[:-1]), self.part_faces))
 
 
@@ -81,15 +83,18 @@ def embed_parts(parts: list[tuple[np.ndarray, np.ndarray]], canonical: np.ndarra
     points = np.concatenate([v for v, _ in parts])
     _, face, closest = igl.point_mesh_squared_distance(points, canonical, faces)  # one AABB tree for all
     corners = canonical[faces[face]]  # (P, 3, 3)
-    offset = ((points - closest) * _unit_normals(corners)).sum(1, keepdims=True)
+    offset = np.einsum("pj,pkj->pk", points - closest, _face_frames(corners))
     return PartEmbedding(faces, tuple(f for _, f in parts), tuple(len(v) for v, _ in parts), face,
                          _barycentric(closest, *corners.transpose(1, 0, 2)), offset)
 
 
-def _unit_normals(corners: np.ndarray) -> np.ndarray:
-    """(P, 3) unit normals of triangles given by their corners (P, 3, 3)."""
-    n = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-18)
+def _face_frames(corners: np.ndarray) -> np.ndarray:
+    """(P, 3, 3) orthonormal frames of triangles given by their corners (P, 3, 3): rows along the
+    first edge, across it in the triangle's plane, and along the unit normal."""
+    unit = lambda x: x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-18)  # noqa: E731
+    along = unit(corners[:, 1] - corners[:, 0])
+    normal = unit(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]))
+    return np.stack([along, np.cross(normal, along), normal], 1)
 
 
 def _barycentric(p, a, b, c) -> np.ndarray:
