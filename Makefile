@@ -45,8 +45,11 @@ setup: $(VENV)/.demos
 demo: setup
 	$(VENV)/bin/slipdiff generate --out $(OUT)
 
+# numpy's vector code held at AVX2 (tests/conftest.py says why and refuses a numpy loaded with AVX-512)
+NUMPY_FEATURES := SSSE3 SSE41 POPCNT SSE42 AVX F16C FMA3 AVX2
+
 test: setup
-	$(PY) -m pytest -q --durations=20
+	NPY_ENABLE_CPU_FEATURES="$(NUMPY_FEATURES)" $(PY) -m pytest -q --durations=20
 
 bench: setup
 	$(PY) benchmarks/fit.py

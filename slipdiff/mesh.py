@@ -153,8 +153,7 @@ def prepare(
     lo, hi = tm.bounds
     offset = (lo + hi) / 2.0
     scale = float((hi - lo).max())
-    vertices, faces = canonical_order(tm.vertices, tm.faces)
-    unit = trimesh.Trimesh((vertices - offset) / scale, faces, process=False)
+    unit = trimesh.Trimesh((tm.vertices - offset) / scale, tm.faces, process=False)
     if remesh == "auto":
         aspect = triangle_aspects(unit)
         remesh = AUTO_EDGE if np.median(aspect) > SLIVER_ASPECT or (aspect > SLIVER).mean() > SLIVER_SHARE else None
@@ -484,21 +483,6 @@ def _collapse_edges(vertices: np.ndarray, faces: np.ndarray, limit: int) -> np.n
     return index[kept.face_matrix()]
 
 
-def canonical_order(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
-    """The same mesh with its vertices in lexicographic order of their coordinates and its faces, each
-    started at its smallest vertex (the orientation kept), in lexicographic order. The repairs reach a
-    mesh's arrays through numpy's sorts, which order equal keys by the CPU's vector width (AVX-512 or
-    not), and the remeshing's result follows the order it is given: in this order the same input
-    gives the same mesh on every machine."""
-    v, f = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
-    order = np.lexsort(v.T[::-1])
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    f = rank[f]
-    f = np.take_along_axis(f, (f.argmin(axis=1)[:, None] + np.arange(3)) % 3, axis=1)
-    return v[order], f[np.lexsort(f.T[::-1])]
-
-
 def remesh(tm: trimesh.Trimesh, edge: float) -> trimesh.Trimesh:
     """Isotropic remeshing (MeshLab's explicit remeshing, pymeshlab) to `edge`, keeping creases sharper
     than 30 degrees; the vertices stay on the input surface, the triangles come out near equilateral."""
@@ -507,8 +491,7 @@ def remesh(tm: trimesh.Trimesh, edge: float) -> trimesh.Trimesh:
     if not edge > 0:
         raise MeshError(f"remesh edge length must be > 0, got {edge}")
     meshes = pymeshlab.MeshSet()
-    vertices, faces = canonical_order(tm.vertices, tm.faces)  # its result follows the input's order
-    meshes.add_mesh(pymeshlab.Mesh(vertices, faces.astype(np.int32)))
+    meshes.add_mesh(pymeshlab.Mesh(np.asarray(tm.vertices, dtype=np.float64), np.asarray(tm.faces, dtype=np.int32)))
     # every option given: one left to its default is read from uninitialised memory in this build, and
     # the result then depended on the path pymeshlab is installed at (the arm: 2,774 to 2,829 vertices)
     meshes.meshing_isotropic_explicit_remeshing(

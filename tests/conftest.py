@@ -1,10 +1,22 @@
-"""Shared fixtures: the real third-party meshes beside the checkout, and prepared built-ins."""
+"""Shared fixtures: the real third-party meshes beside the checkout, and prepared built-ins.
+
+The suite runs numpy's vector code at AVX2 at most (`make test` sets NPY_ENABLE_CPU_FEATURES; a
+numpy running its AVX-512 code is refused here): with AVX-512 numpy's sorts order equal keys
+otherwise, the mesh repairs hand MeshLab's remeshing the same faces in another order, and the
+remeshed meshes the tests were measured on come out otherwise (docs/method.md).
+"""
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import slipdiff.sim  # noqa: F401  (chooses MuJoCo's offscreen GL before any test imports mujoco)
+
+_numpy = np._core._multiarray_umath
+if any(_numpy.__cpu_features__[name] for name in _numpy.__cpu_dispatch__ if name.startswith("AVX512")):
+    raise RuntimeError("numpy runs its AVX-512 code, with which the remeshed meshes the tests were measured on come out "
+                       "otherwise: run the suite with `make test`, or set NPY_ENABLE_CPU_FEATURES as the Makefile does")
 
 SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
 

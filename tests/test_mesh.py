@@ -201,29 +201,6 @@ def test_the_remesh_gives_meshlab_every_option(monkeypatch):
     assert set(given) == defaults, defaults - set(given)
 
 
-def test_the_same_mesh_in_another_order_is_remeshed_and_prepared_the_same(shared_meshes):
-    """numpy's sorts order equal keys by the CPU's vector width, so the repairs hand the same faces on
-    in another order on a machine with AVX-512 (the anchor's 1050 faces: 1040 rows moved), and
-    MeshLab's remeshing follows the order it is given (7841 against 7832 vertices). Vertices and faces
-    are put in one order first: the same mesh, in any order and with its faces' corners turned,
-    comes out the same, bit for bit."""
-    from slipdiff.mesh import _load, canonical_order, remesh
-
-    tm, _ = _load(shared_meshes / "bracket_anchor.off")
-    v, f = np.asarray(tm.vertices), np.asarray(tm.faces)
-    rng = np.random.default_rng(0)
-    order = rng.permutation(len(v))
-    rank = np.argsort(order)
-    shuffled = np.roll(rank[f], 1, axis=1)[rng.permutation(len(f))]  # the corners turned, orientation kept
-    for a, b in zip(canonical_order(v, f), canonical_order(v[order], shuffled)):
-        assert np.array_equal(a, b)
-    assert (canonical_order(v, f)[1][:, 0] == canonical_order(v, f)[1].min(axis=1)).all()  # from its smallest corner
-    first, second = remesh(tm, 0.05), remesh(trimesh.Trimesh(v[order], shuffled, process=False), 0.05)
-    assert np.array_equal(first.vertices, second.vertices) and np.array_equal(first.faces, second.faces)
-    again = prepare((v[order], shuffled))
-    assert torch.equal(prepare(shared_meshes / "bracket_anchor.off").vertices, again.vertices)
-
-
 def test_auto_remesh_takes_cad_slivers_and_leaves_even_meshes_alone(shared_meshes):
     anchor = prepare(shared_meshes / "bracket_anchor.off")  # remesh="auto" is the default
     assert any("remeshed" in r and "aspect 12.0" in r for r in anchor.repairs)

@@ -88,17 +88,17 @@ def test_a_needle_face_of_a_cad_export_does_not_make_a_widened_gear_fold():
 
 
 def test_faces_already_inside_a_cad_export_are_not_counted_against_its_variants():
-    """SGI's fine gear has faces just inside another part as drawn (after the remesh): its own shape,
-    and an edit set that pushes nothing into the solid, count none; a fold is still found."""
+    """The differential's arm has 6 faces just inside another part as drawn (after the remesh): its own
+    shape, and an edit set that pushes nothing into the solid, count none; a fold is still found."""
     from slipdiff.quality import inside_faces, self_intersections
 
-    mesh, regions = _prepared("gear_fine_gear")
-    assert int(inside_faces(mesh, mesh.vertices).sum()) > 0 and self_intersections(mesh, mesh.vertices) == 0
-    mild = next(e for e in preset("gear", set(name_regions(mesh, regions, "gear"))) if e.name == "widen x1.06 teeth scaled")
+    mesh, regions = _prepared("bracket_arm")
+    assert int(inside_faces(mesh, mesh.vertices).sum()) == 6 and self_intersections(mesh, mesh.vertices) == 0
+    mild = next(e for e in preset("bracket", set(name_regions(mesh, regions, "bracket")))
+                if e.name == "base wider x0.95, holes kept")
     assert augment(mesh, [mild], regions=regions).variants[0].figures["self_intersections"] == 0
     squashed = mesh.vertices.clone()
-    left = squashed[:, 0] < 0
-    squashed[left, 0] += 0.3  # one half pushed into the other
+    squashed[:, 0] = squashed[:, 0].abs()  # one half folded onto the other
     assert self_intersections(mesh, squashed) > 100
 
 
