@@ -223,12 +223,20 @@ def load_builtin(name: str) -> Mesh:
     return copy.deepcopy(_generate(name))
 
 
+def numpy_features() -> bytes:
+    """The vector code numpy dispatches to on this machine (as NPY_ENABLE_CPU_FEATURES leaves it)."""
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+    return repr([name for name in __cpu_dispatch__ if __cpu_features__[name]]).encode()
+
+
 @lru_cache(maxsize=None)
 def _generate(name: str) -> Mesh:
     """The built-in `name`, kept on disk (`cache.cached`) by its name, the code that makes it (this
-    module and `mesh`) and the versions of the libraries that mesh it: the remeshed ones take 2-3 s."""
+    module and `mesh`), the versions of the libraries that mesh it and the vector code numpy runs
+    (its AVX-512 sorts make other remeshed meshes: docs/method.md): the remeshed ones take 2-3 s."""
     versions = repr([metadata.version(p) for p in ("manifold3d", "pymeshlab", "trimesh", "numpy")]).encode()
-    key = name.encode() + versions + code_digest(sys.modules[__name__], mesh_module)
+    key = name.encode() + versions + numpy_features() + code_digest(sys.modules[__name__], mesh_module)
     return cached("builtins", name, key, lambda: _build(name))
 
 

@@ -8,13 +8,12 @@ remeshed meshes the tests were measured on come out otherwise (docs/method.md).
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 import slipdiff.sim  # noqa: F401  (chooses MuJoCo's offscreen GL before any test imports mujoco)
+from slipdiff.objects import numpy_features
 
-_numpy = np._core._multiarray_umath
-if any(_numpy.__cpu_features__[name] for name in _numpy.__cpu_dispatch__ if name.startswith("AVX512")):
+if b"AVX512" in numpy_features():
     raise RuntimeError("numpy runs its AVX-512 code, with which the remeshed meshes the tests were measured on come out "
                        "otherwise: run the suite with `make test`, or set NPY_ENABLE_CPU_FEATURES as the Makefile does")
 
