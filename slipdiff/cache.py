@@ -25,6 +25,14 @@ def code_digest(*modules) -> bytes:
     return b"".join(Path(m.__file__).read_bytes() for m in modules)
 
 
+def numpy_features() -> bytes:
+    """The vector code numpy dispatches to on this machine (as NPY_ENABLE_CPU_FEATURES leaves it), for
+    a cache key where a result depends on it (numpy's AVX-512 sorts order equal keys otherwise)."""
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+    return repr([name for name in __cpu_dispatch__ if __cpu_features__[name]]).encode()
+
+
 def cached(folder: str, name: str, key: bytes, compute: Callable[[], T]) -> T:
     """compute(), kept on disk in the cache's `folder` (a pickle named `name` and a hash of `key`, which
     must hold all the result depends on: its inputs and, with `code_digest`, the code that computes

@@ -20,7 +20,7 @@ import torch
 import trimesh
 
 from . import mesh as mesh_module
-from .cache import cached, code_digest
+from .cache import cached, code_digest, numpy_features
 from .defaults import CATEGORIES
 from .errors import SlipdiffError
 from .mesh import Mesh, prepare, remesh
@@ -221,13 +221,6 @@ def load_builtin(name: str) -> Mesh:
     if name not in BUILTINS:
         raise SlipdiffError(f"no built-in object {name!r}; choose one of {', '.join(BUILTINS)}")
     return copy.deepcopy(_generate(name))
-
-
-def numpy_features() -> bytes:
-    """The vector code numpy dispatches to on this machine (as NPY_ENABLE_CPU_FEATURES leaves it)."""
-    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
-
-    return repr([name for name in __cpu_dispatch__ if __cpu_features__[name]]).encode()
 
 
 @lru_cache(maxsize=None)

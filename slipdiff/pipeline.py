@@ -213,8 +213,8 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
     the other rewrites its dataset from the finished episodes).
     backend: where the rollouts run (`slipdiff.backends`): "local", where workers > 1 runs them in
     worker processes (forked from a fork server; a script that calls this needs the usual
-    ``if __name__ == "__main__":`` guard), or "ray", on a local Ray cluster of `workers` CPUs or the cluster at `address`. Either
-    gives the same episodes; neither is part of the run's configuration. device: where the deformation
+    ``if __name__ == "__main__":`` guard), or "ray", on a local Ray cluster of `workers` CPUs or the
+    cluster at `address`. Either gives the same episodes; neither is part of the run's configuration. device: where the deformation
     and the IK run ("auto", "cpu", "cuda"; see `slipdiff.devices`), not part of the configuration either.
     """
     if variants < 1:

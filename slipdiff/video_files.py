@@ -34,8 +34,6 @@ def gather_videos(root, file_mb: float) -> None:
     and recording the limit as the dataset's `video_files_size_in_mb`, which lerobot appends under if
     the dataset is recorded into later. The dataset is changed in place: call it on a folder no one
     reads yet."""
-    from lerobot.datasets.video_utils import concatenate_video_files
-
     root = Path(root)
     info_path = root / "meta" / "info.json"
     info = json.loads(info_path.read_text())
@@ -47,7 +45,7 @@ def gather_videos(root, file_mb: float) -> None:
     rows = pa.concat_tables(tables)
     columns = {}
     for key in keys:
-        columns.update(_gather(root, key, rows, info, file_mb, concatenate_video_files))
+        columns.update(_gather(root, key, rows, info, file_mb))
     start = 0
     for path, table in zip(episode_files, tables):
         for name, values in columns.items():
@@ -59,8 +57,10 @@ def gather_videos(root, file_mb: float) -> None:
     info_path.write_text(json.dumps(info, indent=4))
 
 
-def _gather(root: Path, key: str, rows: pa.Table, info: dict, file_mb: float, concatenate) -> dict[str, list]:
+def _gather(root: Path, key: str, rows: pa.Table, info: dict, file_mb: float) -> dict[str, list]:
     """Join camera `key`'s files (the episodes `rows` in order) into new ones; the new metadata columns."""
+    from lerobot.datasets.video_utils import concatenate_video_files
+
     prefix = f"videos/{key}/"
     chunk, file, start, end = (rows.column(prefix + name).to_pylist()
                                for name in ("chunk_index", "file_index", "from_timestamp", "to_timestamp"))
@@ -89,7 +89,7 @@ def _gather(root: Path, key: str, rows: pa.Table, info: dict, file_mb: float, co
         if len(members) == 1:
             os.replace(path(*members[0]), target)
         else:
-            concatenate([path(*m) for m in members], target)
+            concatenate_video_files([path(*m) for m in members], target)
         offset = 0.0
         for member in members:
             placed[member] = (*new, offset)

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 import slipdiff.sim  # noqa: F401  (chooses MuJoCo's offscreen GL before any test imports mujoco)
-from slipdiff.objects import numpy_features
+from slipdiff.cache import numpy_features
 
 if b"AVX512" in numpy_features():
     raise RuntimeError("numpy runs its AVX-512 code, with which the remeshed meshes the tests were measured on come out "
