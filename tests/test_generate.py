@@ -208,19 +208,25 @@ def test_episodes_finished_by_an_earlier_run_take_their_place_in_variant_order(t
 
 def test_episodes_handed_to_the_writer_in_memory_make_the_dataset_their_work_files_make(tmp_path, monkeypatch):
     """The writer takes a finished episode's arrays as they were stored, and reads the work file back
-    once EPISODES_IN_MEMORY queued episodes hold theirs (0 here): both ways give the same dataset."""
-    import torch
-
-    from slipdiff import pipeline
-
-    read, episode = [], pipeline._episode
+    once EPISODES_IN_MEMORY queued episodes hold theirs (0 here): both ways hand the writer the same
+    episodes, and the datasets hold the same frames."""
+    read, written, episode, add = [], [], pipeline._episode, lerobot_io.EpisodeWriter.add
     monkeypatch.setattr(pipeline, "_episode", lambda arrays, *rest: read.append(type(arrays)) or episode(arrays, *rest))
+    monkeypatch.setattr(lerobot_io.EpisodeWriter, "add", lambda self, ep: written.append(ep) or add(self, ep))
     pipeline.generate([pipeline.Source("hex_nut")], tmp_path / "memory", variants=2, image_size=32, progress=False)
     assert read == [dict, dict]
-    read.clear()
     monkeypatch.setattr(pipeline, "EPISODES_IN_MEMORY", 0)
     pipeline.generate([pipeline.Source("hex_nut")], tmp_path / "files", variants=2, image_size=32, progress=False)
-    assert read == [PackedArrays] * 2
+    assert read[2:] == [PackedArrays] * 2
+    assert len(written) == 4
+    for memory, files in zip(written[:2], written[2:]):
+        assert memory.keys() == files.keys() and memory["images"].keys() == files["images"].keys() == {"front", "wrist"}
+        for key, value in memory.items():
+            if key == "images":
+                for camera, frames in value.items():
+                    assert np.array_equal(frames, files["images"][camera]), camera
+            else:
+                assert np.array_equal(value, files[key]) if isinstance(value, np.ndarray) else value == files[key], key
     LeRobotDataset = import_lerobot()
     memory, files = (LeRobotDataset("slipdiff/augmented", root=tmp_path / run / "dataset") for run in ("memory", "files"))
     assert memory.num_frames == files.num_frames == 600
@@ -228,7 +234,10 @@ def test_episodes_handed_to_the_writer_in_memory_make_the_dataset_their_work_fil
         a, b = memory[i], files[i]
         assert a.keys() == b.keys()
         for key, value in a.items():
-            assert torch.equal(value, b[key]) if isinstance(value, torch.Tensor) else value == b[key], key
+            if key in (IMAGE_KEY, WRIST_KEY):  # each decoded from its own encoding of the same frames
+                assert (value - b[key]).abs().max() <= 4 / 255, (key, i, float((value - b[key]).abs().max()))
+            else:
+                assert torch.equal(value, b[key]) if isinstance(value, torch.Tensor) else value == b[key], (key, i)
 
 
 def test_each_objects_report_frames_are_drawn_once_though_the_report_is_rewritten_after_every_object(tmp_path,
