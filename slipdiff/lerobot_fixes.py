@@ -10,6 +10,8 @@ each by replacing one lerobot name with a wrapper that keeps lerobot's behaviour
   (remembered), and each episode table's contents hashed for a `datasets` fingerprint (a random one);
 - its process-wide video decoder cache, which a forked DataLoader worker shared (issue #2488);
 - its log lines about the video backend, and FFmpeg's x264 statistics after every video;
+- its streaming video encoder's way from a frame to PyAV: through a PIL image and back to bytes
+  (`_frames_straight_to_pyav`);
 - and one choice where lerobot 0.4.4 offers none: x264's preset (`x264_preset`; it passes a preset to
   SVT-AV1 only).
 """
@@ -46,6 +48,7 @@ def apply() -> None:
     if not getattr(dataset._save_episode_data, "unhashed", False):
         dataset._save_episode_data = _unhashed_episode_tables(dataset._save_episode_data)
     _fork_safe_video_decoders()
+    _frames_straight_to_pyav()
 
 
 def image_stats_class(running_stats: type) -> type:
@@ -57,7 +60,8 @@ def image_stats_class(running_stats: type) -> type:
         counted by value, 256 bins a channel. lerobot's streaming video encoder feeds one frame at a time,
         and its 5000-bin histograms, re-binned whenever the range grows, cost 0.8 core-seconds for a
         camera's 300 frames; the value counts give the same figures (lerobot's histogram is filled from
-        them when the statistics are asked for) for a fraction of that."""
+        them when the statistics are asked for) for a fraction of that. OpenCV counts them (lerobot
+        needs it anyway): 0.03 against NumPy's 0.10 CPU ms for a 128-pixel frame's three channels."""
 
         exact_for_uint8 = True
 
@@ -70,8 +74,7 @@ def image_stats_class(running_stats: type) -> type:
             if batch.dtype == np.uint8 and self._count == 0:
                 flat = batch.reshape(-1, batch.shape[-1])
                 channels = flat.shape[1]
-                # a channel at a time: 3x faster than one count over values offset by channel
-                counts = np.stack([np.bincount(flat[:, c], minlength=256) for c in range(channels)])
+                counts = _value_counts(flat)
                 if self._value_counts is not None and self._value_counts.shape[0] != channels:
                     raise ValueError("The length of new vectors does not match the initialized vector length.")
                 self._value_counts = counts if self._value_counts is None else self._value_counts + counts
@@ -108,6 +111,16 @@ def image_stats_class(running_stats: type) -> type:
 
     ImageStats.__qualname__ = ImageStats.__name__
     return ImageStats
+
+
+def _value_counts(flat: np.ndarray) -> np.ndarray:
+    """(channels, 256) int64: how often each value occurs in each column of the uint8 array (N, channels)."""
+    import cv2
+
+    if len(flat) >= 2**24 or flat.shape[1] > 512:  # OpenCV's float32 bins count exactly to 2**24; 512 channels at most
+        return np.stack([np.bincount(flat[:, c], minlength=256) for c in range(flat.shape[1])])
+    pixels = np.ascontiguousarray(flat).reshape(-1, 1, flat.shape[1])
+    return np.stack([cv2.calcHist([pixels], [c], None, [256], [0, 256])[:, 0] for c in range(flat.shape[1])]).astype(np.int64)
 
 
 class _QuietVideoBackend(logging.Filter):
@@ -166,6 +179,50 @@ def _fork_safe_video_decoders() -> None:
 
     os.register_at_fork(after_in_child=forget)
     cache.forgotten_at_fork = True
+
+
+class _ArrayFrame:
+    """A camera frame (H, W, 3) uint8 where lerobot's encoder makes a PIL image of it."""
+
+    def __init__(self, array: np.ndarray):
+        self.array = array
+
+
+def _frames_straight_to_pyav() -> None:
+    """lerobot's streaming encoder thread turns each frame into a PIL image (`Image.fromarray`) and that
+    into a PyAV frame (`av.VideoFrame.from_image`, which copies the image's bytes out again). Here the
+    names it calls in lerobot's `video_utils` hand an RGB uint8 array straight to PyAV's
+    `VideoFrame.from_ndarray` instead: the same frame, bit for bit, for 0.12 against 0.17 CPU ms a
+    128-pixel frame. Anything else (lerobot's PNG path opens real images) goes to PIL and PyAV as before."""
+    import av
+    from lerobot.datasets import video_utils
+    from PIL import Image
+
+    if getattr(video_utils.Image, "passes_arrays", False):
+        return
+
+    def fromarray(array, *args, **kwargs):
+        rgb = (not args and not kwargs and isinstance(array, np.ndarray) and array.dtype == np.uint8
+               and array.ndim == 3 and array.shape[2] == 3)
+        return _ArrayFrame(array) if rgb else Image.fromarray(array, *args, **kwargs)
+
+    def from_image(image):
+        if isinstance(image, _ArrayFrame):
+            return av.VideoFrame.from_ndarray(image.array, format="rgb24")
+        return av.VideoFrame.from_image(image)
+
+    video_utils.av = _Module(av, VideoFrame=_Module(av.VideoFrame, from_image=from_image))
+    video_utils.Image = _Module(Image, fromarray=fromarray, passes_arrays=True)
+
+
+class _Module:
+    """A module as seen through a few replaced names: `names` first, the module's own otherwise."""
+
+    def __init__(self, module, **names):
+        self._module, self._names = module, names
+
+    def __getattr__(self, name):
+        return self._names[name] if name in self._names else getattr(self._module, name)
 
 
 def _embed_where_needed(embed):

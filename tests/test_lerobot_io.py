@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from slipdiff import lerobot_fixes
 from slipdiff.cli import main
 from slipdiff.errors import SlipdiffError
 from slipdiff.sim.criteria import CONTACT_TOLERANCE
@@ -118,6 +119,44 @@ def test_skipping_lerobots_empty_embedding_pass_writes_the_same_data(tmp_path, i
         return pq.read_table(path).to_pydict()
 
     assert table(tmp_path / "patched") == table(tmp_path / "lerobot")
+
+
+@pytest.mark.parametrize("images", ["video", "png"])
+def test_frames_handed_straight_to_pyav_make_the_videos_lerobots_pil_images_make(tmp_path, monkeypatch, images):
+    """The encoder thread's frames reach PyAV without a PIL image: the same MP4 bytes and statistics
+    as through lerobot's own names (PIL's Image and PyAV's module), for streamed frames and PNGs."""
+    import av
+    from lerobot.datasets import video_utils
+    from PIL import Image
+
+    episodes = _synthetic_episodes(frames=30, size=32)
+    options = dict(fps=20, image_size=32, repo_id="t/t", images=images)
+    import_lerobot()
+    assert video_utils.Image.passes_arrays and video_utils.Image.open is Image.open
+    made = []
+
+    class Counted(lerobot_fixes._ArrayFrame):
+        def __init__(self, array):
+            made.append(array.shape)
+            super().__init__(array)
+
+    monkeypatch.setattr(lerobot_fixes, "_ArrayFrame", Counted)
+    write_episodes(tmp_path / "patched", episodes, **options)
+    assert made == ([(32, 32, 3)] * 2 * 2 * 30 if images == "video" else [])  # every streamed frame, no PNG
+    monkeypatch.setattr(video_utils, "Image", Image)
+    monkeypatch.setattr(video_utils, "av", av)
+    monkeypatch.setattr(lerobot_fixes, "_frames_straight_to_pyav", lambda: None)  # not put back by the writer
+    write_episodes(tmp_path / "lerobot", episodes, **options)
+
+    def files(root):
+        root = root.resolve()
+        return {p.relative_to(root): p.read_bytes() for p in root.rglob("*") if p.suffix in (".mp4", ".png")}
+
+    patched, lerobots = files(tmp_path / "patched"), files(tmp_path / "lerobot")
+    assert patched.keys() == lerobots.keys() and (images == "png" or len(patched) == 2)
+    assert all(patched[k] == lerobots[k] for k in patched)
+    stats = [json.loads((tmp_path / run / "meta" / "stats.json").read_text()) for run in ("patched", "lerobot")]
+    assert stats[0] == stats[1]
 
 
 def test_image_statistics_by_value_counts_equal_lerobots_own_on_float_pixels():
