@@ -253,6 +253,31 @@ def test_each_objects_report_frames_are_drawn_once_though_the_report_is_rewritte
     assert "frames/hex_nut.png" in page and "frames/l_bracket.png" in page
 
 
+def test_a_jobs_renderer_has_room_for_the_geoms_its_cameras_draw_and_frames_as_mujocos_default_room(tmp_path, monkeypatch):
+    """run_job's renderer holds room for the model's own geoms only (MuJoCo's default room of 10000
+    costs half of making one): the frames come out as with MuJoCo's default, pixel for pixel."""
+    import mujoco
+
+    from slipdiff.sim import validate
+
+    config = pipeline.Config([{"name": "l_bracket"}], variants=1, image_size=32)
+    prepared = pipeline.prepare_object(pipeline.Source("l_bracket"), tmp_path, config)
+    job = prepared.todo[1][2]
+    rooms, renderer = [], mujoco.Renderer
+
+    def made(model, height, width, **room):
+        rooms.append(room.get("max_geom", 10000))
+        return renderer(model, height, width, **room)
+
+    monkeypatch.setattr(validate.mujoco, "Renderer", made)
+    _, sized = validate.run_job(job)
+    monkeypatch.setattr(validate.mujoco, "Renderer", lambda model, height, width, **room: renderer(model, height, width))
+    _, default = validate.run_job(job)
+    assert rooms[0] < 100
+    for camera in ("front", "wrist"):
+        assert np.array_equal(sized.images[camera], default.images[camera]), camera
+
+
 def test_the_canonical_rollout_renders_the_reports_moments_only_and_the_same_frames_as_a_full_render(tmp_path):
     """The canonical object's rollout is no episode: its cameras render the report's five moments,
     which come out as a render of every frame has them, on the same physics; its work file says which."""

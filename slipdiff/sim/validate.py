@@ -64,7 +64,10 @@ def run_job(job: Job) -> tuple[Verdict, Rollout | None]:
     if hit is not None:
         return Verdict(False, "collision", {"collision_link": hit.link, "collision_with": hit.other,
                                             "collision_frame": hit.frame, "collision_depth_m": hit.depth}), None
-    renderer = mujoco.Renderer(scene.model, job.image_size, job.image_size) if job.image_size else None
+    # room for the model's own geoms, all a camera draws (MuJoCo's default room, 10000, took 23 of the 46 ms
+    # it costs to make a renderer, once a job)
+    renderer = (mujoco.Renderer(scene.model, job.image_size, job.image_size, max_geom=scene.model.ngeom)
+                if job.image_size else None)
     try:
         rollout = replay(scene, job.q, job.fingers, fps=job.fps, renderer=renderer, cameras=job.cameras,
                          image_frames=job.image_frames)
