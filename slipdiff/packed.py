@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import io
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,16 +33,36 @@ def work_file(out, name: str, variant: int | None = None) -> Path:
     return Path(out) / "work" / name / (stem + SUFFIX)
 
 
+@dataclass(frozen=True)
+class Packed:
+    """An array packed as a member of a packed file is (`pack`): a worker packs what it sends the
+    driver, which writes it into the file as it is."""
+
+    data: bytes
+
+    def array(self) -> np.ndarray:
+        return np.lib.format.read_array(io.BytesIO(zstandard.ZstdDecompressor().decompress(self.data)), allow_pickle=False)
+
+
+def pack(value) -> Packed:
+    """`value` as a packed file's member holds it: NumPy's .npy bytes at zstd's level LEVEL."""
+    raw = io.BytesIO()
+    np.lib.format.write_array(raw, np.asanyarray(value), allow_pickle=False)
+    return Packed(zstandard.ZstdCompressor(level=LEVEL).compress(raw.getbuffer()))
+
+
+def unpacked(value):
+    """The array of a `Packed` value; any other value as it is."""
+    return value.array() if isinstance(value, Packed) else value
+
+
 def write_arrays(path, **arrays) -> Path:
-    """Pack `arrays` (name -> array) into the file `path`, atomically."""
-    compressor = zstandard.ZstdCompressor(level=LEVEL)
+    """Pack `arrays` (name -> array, or `Packed` as it is) into the file `path`, atomically."""
 
     def save(tmp: str) -> None:
         with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as archive:
             for name, value in arrays.items():
-                raw = io.BytesIO()
-                np.lib.format.write_array(raw, np.asanyarray(value), allow_pickle=False)
-                archive.writestr(name + MEMBER, compressor.compress(raw.getbuffer()))
+                archive.writestr(name + MEMBER, (value if isinstance(value, Packed) else pack(value)).data)
 
     return write_atomic(path, save)
 

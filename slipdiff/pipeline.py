@@ -40,13 +40,14 @@ from .errors import SlipdiffError
 from .lerobot_io import IMAGE_FORMATS, EpisodeWriter, pose_to_vector
 from .mesh import fewer_faces, turned_upright
 from .objects import builtin_names, load_object
-from .packed import read_arrays, work_file, write_arrays
+from .packed import pack, read_arrays, unpacked, work_file, write_arrays
 from .render import regions_picture
 from .report import rollout_frames, write_report
 from .sim import convex_parts, embed_parts
-from .sim.replay import actions_from_targets, targets_from_actions
+from .sim.criteria import Verdict
+from .sim.replay import Rollout, actions_from_targets, targets_from_actions
 from .sim.scene import CAMERA_FACES, CAMERAS, FAR_CAMERA_FACES, FAR_CAMERAS, FRICTION
-from .sim.validate import job_arrays, job_from_arrays, run_job, variant_job
+from .sim.validate import Job, job_arrays, job_from_arrays, run_job, variant_job
 from .transfer import STAGE2, check_collisions, solve_joints, transfer
 
 IMAGE_SIZE = 128
@@ -364,7 +365,7 @@ def _simulate_object(prepared: Prepared, out: Path, seconds: Counter, pool, stre
     if result.error is not None:
         return result
     # the rollouts go to the backend first, so that its workers run them while the driver draws
-    runs = pool.map(run_job, [job for _, _, job, _, _ in prepared.todo])
+    runs = pool.map(simulate, [job for _, _, job, _, _ in prepared.todo])
     t = time.perf_counter()
     aug = prepared.augmentation
     write_variants(aug, pictures / "variants" / result.name)
@@ -390,7 +391,7 @@ def _simulate_object(prepared: Prepared, out: Path, seconds: Counter, pool, stre
             write_arrays(path, record=np.array(json.dumps(records[b])))
             stream_through(b)
             continue
-        images = {f"images_{c}": v for c, v in rollout.images.items()}
+        images = {f"images_{c}": v for c, v in rollout.images.items()}  # packed by the worker (`simulate`)
         arrays = {"record": np.array(json.dumps(records[b])), "state": rollout.qpos,
                   "action": actions_from_targets(job.q, job.fingers), "object_pose": pose_to_vector(rollout.object_poses),
                   "object_points": points_in_world(points, prepared.faces, prepared.samples, rollout.object_poses),
@@ -411,6 +412,17 @@ def _simulate_object(prepared: Prepared, out: Path, seconds: Counter, pool, stre
     return result
 
 
+def simulate(job: Job) -> tuple[Verdict, Rollout | None]:
+    """`run_job` as the main job's backend runs it: the rollout's camera frames come back packed as its
+    work file stores them (`packed.Packed`), by the worker. Two 128-pixel cameras' frames are 29.5 MB
+    an episode raw and about 2.3 packed: raw, pickling them cost the worker about 65 CPU ms and
+    unpickling them the driver 40, and the driver packed them after (48 ms)."""
+    verdict, rollout = run_job(job)
+    if rollout is not None:
+        rollout.images = {camera: pack(frames) for camera, frames in rollout.images.items()}
+    return verdict, rollout
+
+
 def _task(name: str) -> str:
     return f"pick up the {name.replace('_', ' ')} and place it at the goal"
 
@@ -423,7 +435,7 @@ def _episode(arrays, config: Config, name: str) -> dict | None:
         return None
     return {"state": arrays["state"], "action": arrays["action"], "object_pose": arrays["object_pose"],
             "object_points": arrays["object_points"],
-            "images": {c: arrays[f"images_{c}"] for c in CAMERAS if f"images_{c}" in arrays},
+            "images": {c: unpacked(arrays[f"images_{c}"]) for c in CAMERAS if f"images_{c}" in arrays},
             "edit_set": str(arrays["edit_set"]), "task": str(arrays["task"]), "object": name,
             **{key: record[key] for key in ("variant", "success", "cause", "grasp", "figures")}}
 

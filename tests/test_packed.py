@@ -6,7 +6,7 @@ import pytest
 
 from slipdiff.atomic import write_npz
 from slipdiff.errors import SlipdiffError
-from slipdiff.packed import read_arrays, work_file, write_arrays
+from slipdiff.packed import Packed, pack, read_arrays, unpacked, work_file, write_arrays
 from slipdiff.pipeline import FORMAT, Source, generate
 
 
@@ -15,6 +15,31 @@ def _episode_like() -> dict:
     frames[:, 8:24, 8:24] = np.arange(20, dtype=np.uint8)[:, None, None, None]  # a rendered frame: flat areas
     return {"images_front": frames, "state": np.linspace(0, 1, 27).reshape(3, 9),
             "points": np.arange(12, dtype=np.float32).reshape(4, 3), "record": np.array('{"success": true}')}
+
+
+def test_an_array_packed_ahead_is_written_as_the_file_would_pack_it(tmp_path):
+    """A worker packs an episode's frames (`pack`); the driver writes them as they are: the same file."""
+    arrays = _episode_like()
+    frames = pack(arrays["images_front"])
+    assert isinstance(frames, Packed) and len(frames.data) < arrays["images_front"].nbytes / 20
+    assert np.array_equal(unpacked(frames), arrays["images_front"]) and unpacked(arrays["state"]) is arrays["state"]
+    ahead = write_arrays(tmp_path / "ahead.arrays", **{**arrays, "images_front": frames})
+    plain = write_arrays(tmp_path / "plain.arrays", **arrays)
+    with zipfile.ZipFile(ahead) as a, zipfile.ZipFile(plain) as b:
+        assert a.namelist() == b.namelist() and all(a.read(m) == b.read(m) for m in a.namelist())
+
+
+def test_the_main_jobs_rollouts_come_back_with_their_frames_packed(tmp_path):
+    from slipdiff.pipeline import Config, prepare_object, simulate
+    from slipdiff.sim.validate import run_job
+
+    prepared = prepare_object(Source("hex_nut"), tmp_path, Config([{"name": "hex_nut"}], variants=1, image_size=16))
+    job = prepared.todo[1][2]
+    (verdict, packed), (plain_verdict, plain) = simulate(job), run_job(job)
+    assert verdict == plain_verdict and np.array_equal(packed.qpos, plain.qpos)
+    assert packed.images.keys() == plain.images.keys() == {"front", "wrist"}
+    for camera, frames in packed.images.items():
+        assert isinstance(frames, Packed) and np.array_equal(frames.array(), plain.images[camera])
 
 
 def test_packed_arrays_read_back_as_written_and_are_smaller_than_an_npz(tmp_path):
