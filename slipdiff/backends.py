@@ -7,7 +7,9 @@ job prepares the next object that way: deformation, transfer and IK while the ro
 
 - `local`: the driver itself with one worker, else that many processes forked from a fork server
   that has imported what the tasks need once (WORKER_PRELOAD), each running torch in one thread, at a
-  lower priority than the driver (WORKER_NICENESS).
+  lower priority than the driver (WORKER_NICENESS). The fork server starts importing when the backend
+  is made (or earlier: `start_fork_server`), about 8 s, and `submit` returns at once meanwhile, so
+  that the driver can do work of its own as a worker would (`run_here`) while the workers start.
 - `ray`: one Ray task per job. With no address a local Ray cluster is started for the run, `workers`
   CPUs, no dashboard, no usage statistics, nothing reached outside the machine; with an address
   (HOST:PORT or "auto") the run joins that cluster. A task whose worker dies is retried by Ray
@@ -23,7 +25,7 @@ import pickle
 import socket
 import sys
 import tempfile
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 
 from .defaults import BACKENDS
 from .errors import SlipdiffError
@@ -50,16 +52,14 @@ class LocalBackend:
 
     def __init__(self, workers: int):
         self.workers = workers
-        self._pool = None
+        self._pool = self._sender = None
         if workers > 1:
-            if "forkserver" in multiprocessing.get_all_start_methods():
-                context = multiprocessing.get_context("forkserver")
-                context.set_forkserver_preload(list(WORKER_PRELOAD))
-            else:  # Windows: spawned workers, each importing what it needs
-                context = multiprocessing.get_context("spawn")
             # the driver's environment as it is now: the fork server's is the one it had when it started
-            self._pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_setup,
+            self._pool = ProcessPoolExecutor(workers, mp_context=start_fork_server(), initializer=_worker_setup,
                                              initargs=(dict(os.environ),))
+            # the pool's first call waits for the fork server's imports: calls are handed to the pool by
+            # a thread of their own, so that `submit` never waits
+            self._sender = ThreadPoolExecutor(1, thread_name_prefix="slipdiff-submit")
 
     def map(self, fn, jobs: list):
         return self._pool.map(fn, jobs) if self._pool is not None else map(fn, jobs)
@@ -67,16 +67,28 @@ class LocalBackend:
     def submit(self, fn, *args) -> Future:
         if self._pool is None:
             return run_now(fn, *args)
+        out = Future()
+        self._sender.submit(self._send, out, fn, args)
+        return out
+
+    def _send(self, out: Future, fn, args: tuple) -> None:
         # the result comes back as plain pickled bytes: torch sends tensors between processes through
         # shared memory otherwise, which the worker may reuse before the driver reads them
-        sent = self._pool.submit(_pickled, fn, *args)
-        out = Future()
+        try:
+            sent = self._pool.submit(_pickled, fn, *args)
+        except BaseException as exc:  # a pool that broke or was shut down
+            out.set_exception(exc)
+            return
         sent.add_done_callback(lambda f: out.set_exception(f.exception()) if f.exception() else
                                out.set_result(pickle.loads(f.result())))
-        return out
+
+    def run_here(self, fn, *args) -> Future:
+        """`fn(*args)` run in the driver now, as a worker would run it (with workers: torch on one thread)."""
+        return run_now(fn, *args) if self._pool is None else run_now(_on_one_thread, fn, *args)
 
     def shutdown(self) -> None:
         if self._pool is not None:
+            self._sender.shutdown()
             self._pool.shutdown()
 
 
@@ -127,8 +139,40 @@ class RayBackend:
     def submit(self, fn, *args) -> Future:
         return self._task(fn).remote(*args).future()
 
+    def run_here(self, fn, *args) -> Future:
+        """`fn(*args)` run in the driver now, as a Ray worker would run it (torch on one thread)."""
+        return run_now(_on_one_thread, fn, *args)
+
     def shutdown(self) -> None:
         self._ray.shutdown()
+
+
+def start_fork_server():
+    """The local workers' multiprocessing context, its fork server started now: it imports
+    WORKER_PRELOAD (about 8 core-seconds) while the caller goes on (the CLI calls this before its own
+    imports of the same modules). Where there is no fork server (Windows), spawned workers, each
+    importing what it needs."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    from multiprocessing import forkserver
+
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(list(WORKER_PRELOAD))
+    forkserver.ensure_running()
+    return context
+
+
+def _on_one_thread(fn, *args):
+    """`fn(*args)` with torch on one thread, as the workers run it (`_worker_setup`): the same numbers
+    (a reduction split over other threads may round otherwise)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return fn(*args)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _worker_setup(environment: dict) -> None:

@@ -294,6 +294,10 @@ def _watched() -> bool:
 
 
 def _generate(args) -> int:
+    if args.backend == "local" and args.workers > 1:  # the workers' imports beside the driver's, next
+        from .backends import start_fork_server
+
+        start_fork_server()
     from .objects import builtin_names
     from .pipeline import Source, generate
 

@@ -248,12 +248,15 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
     stream = DatasetStream(out, config, images)
     try:
         # objects are prepared on the backend PREPARED_AHEAD objects ahead of the rollouts, so that no
-        # worker waits for the first (on the device, by the driver itself, where the device is a GPU)
-        prepare = pool.submit if device.type == "cpu" else run_now
-        ahead = deque(prepare(prepare_object, s, out, config, str(device)) for s in sources[:PREPARED_AHEAD])
+        # worker waits for the next; the first by the driver itself, as a worker would, while the
+        # workers start (a local worker's imports take about 8 s) and prepare the next (on the
+        # device, all by the driver, where the device is a GPU)
+        prepare, first = (pool.submit, pool.run_here) if device.type == "cpu" else (run_now, run_now)
+        ahead = deque(prepare(prepare_object, s, out, config, str(device)) for s in sources[1:PREPARED_AHEAD + 1])
+        ahead.appendleft(first(prepare_object, sources[0], out, config, str(device)))
         for k in tqdm(range(len(sources)), desc="objects", disable=not progress):
             prepared = ahead.popleft().result()
-            if k + PREPARED_AHEAD < len(sources):
+            if k and k + PREPARED_AHEAD < len(sources):  # the first's next went ahead with it
                 ahead.append(prepare(prepare_object, sources[k + PREPARED_AHEAD], out, config, str(device)))
             results.append(_simulate_object(prepared, out, seconds, pool, stream, progress))
             last = k == len(sources) - 1

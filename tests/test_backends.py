@@ -117,6 +117,81 @@ def test_local_workers_see_the_drivers_environment_as_it_is_when_the_backend_is_
         second.shutdown()
 
 
+
+_GATED_SUBMIT = """
+import os, sys
+from slipdiff import backends
+backends.WORKER_PRELOAD = ("gate",) + backends.WORKER_PRELOAD
+backend = backends.LocalBackend(2)
+pid = backend.submit(os.getpid)
+print("returned", pid.done(), flush=True)
+open(sys.argv[1], "w").close()  # the fork server's imports go on
+print("ran in a worker", pid.result() != os.getpid(), flush=True)
+backend.shutdown()
+"""
+_GATE = """
+import os, time
+deadline = time.monotonic() + 30
+while not os.path.exists(os.environ["GATE"]) and time.monotonic() < deadline:
+    time.sleep(0.05)
+if not os.path.exists(os.environ["GATE"]):
+    open(os.environ["GATE"] + ".timed-out", "w").close()
+"""
+
+
+def test_a_call_submitted_while_the_fork_server_still_imports_returns_at_once_and_runs_in_a_worker(tmp_path):
+    """The fork server imports WORKER_PRELOAD for seconds (here: until a gate file appears, which the
+    driver writes only once `submit` has returned), so that the driver can work meanwhile."""
+    (tmp_path / "gate.py").write_text(_GATE)
+    gate = tmp_path / "open"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]), "GATE": str(gate)}
+    proc = subprocess.run([sys.executable, "-c", _GATED_SUBMIT, str(gate)], capture_output=True, text=True, env=env,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.splitlines() == ["returned False", "ran in a worker True"]
+    assert not (tmp_path / "open.timed-out").exists()  # the fork server did wait for the gate
+
+
+def test_work_run_here_runs_as_a_worker_would_and_the_drivers_torch_keeps_its_threads():
+    import torch
+
+    from slipdiff.backends import LocalBackend
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(3)
+    try:
+        alone = LocalBackend(1)  # the driver does all the work: all of its threads
+        assert alone.run_here(_torch_threads, None).result() == 3
+        backend = LocalBackend(2)
+        try:
+            assert backend.run_here(_torch_threads, None).result() == 1 == backend.submit(_torch_threads, None).result()
+        finally:
+            backend.shutdown()
+        assert torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(threads)
+
+
+def test_the_driver_prepares_the_first_object_while_the_workers_prepare_the_next_each_object_once(tmp_path, monkeypatch):
+    from slipdiff import backends, pipeline
+
+    calls = []
+    for way, method in (("worker", "submit"), ("driver", "run_here")):
+        original = getattr(backends.LocalBackend, method)
+
+        def recorded(self, fn, *args, _way=way, _original=original):
+            if fn is pipeline.prepare_object:
+                calls.append((_way, args[0].name))
+            return _original(self, fn, *args)
+
+        monkeypatch.setattr(backends.LocalBackend, method, recorded)
+    names = ["hex_nut", "hex_screw", "l_bracket", "spur_gear"]
+    summary = generate([Source(n) for n in names], tmp_path / "run", variants=1, workers=2, image_size=0, progress=False)
+    assert list(summary["objects"]) == names
+    assert calls[:3] == [("worker", names[1]), ("worker", names[2]), ("driver", names[0])]
+    assert sorted(name for _, name in calls) == sorted(names)  # each once
+
+
 def _torch_threads(_) -> int:
     import torch
 
