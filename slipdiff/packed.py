@@ -86,8 +86,7 @@ class PackedArrays:
         if name not in self.files:
             raise KeyError(f"{name} is not in {self.path}")
         try:
-            data = zstandard.ZstdDecompressor().decompress(self._archive.read(name + MEMBER))
-            return np.lib.format.read_array(io.BytesIO(data), allow_pickle=False)
+            return Packed(self._archive.read(name + MEMBER)).array()
         except (zipfile.BadZipFile, zstandard.ZstdError, ValueError) as exc:
             raise SlipdiffError(f"{name} in {self.path} is corrupt ({exc}); remove the file to have it made again") from None
 
