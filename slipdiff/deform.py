@@ -30,6 +30,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
+from . import fused
 from .defaults import ITERATIONS
 from .errors import SlipdiffError
 from .fit import algebraic_sphere, tangent_basis
@@ -168,7 +169,7 @@ class SlippageSolver:
         # torch.compile fuses the elementwise local step, the covariance assembly and the convergence
         # check (the solver runs about 2x faster on CPU after a one-off compile of seconds); off so
         # short runs start at once
-        self._local = torch.compile(_local_step, dynamic=False) if compile else _local_step
+        self._local = torch.compile(_local_step, dynamic=False) if compile else _local_step_fused_where_it_applies
         self._assemble = torch.compile(_assemble_covariance, dynamic=False) if compile else _assemble_covariance
         self._moves = torch.compile(_moves, dynamic=False) if compile else _moves
         self._compact = not compile
@@ -681,6 +682,11 @@ def _local_step(M: torch.Tensor, q: torch.Tensor, spread: torch.Tensor, spoke: t
     columns = torch.stack([torch.stack([r[i][d] for i in range(3)], dim=-1) for d in range(3)])
     b0 = 0.5 * torch.stack([sum(r[i][k] * spoke[:, k, None] for k in range(3)) for i in range(3)], dim=-1)
     return torch.stack([w, x, y, z]), columns, b0
+
+
+def _local_step_fused_where_it_applies(M, q, spread, spoke, steps: int, similarity: bool):
+    """`_local_step`, through `fused` where it applies (a CPU, float64, no gradient recorded)."""
+    return (fused.local_step if fused.applies(M, q) else _local_step)(M, q, spread, spoke, steps, similarity)
 
 
 def _moves(x_new: torch.Tensor, x: torch.Tensor, rest: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -354,8 +354,9 @@ def _record(mesh: Mesh, fps: float, layout: Layout, attempts: int, seed: int, cl
                   f"({', '.join(f'{k}: {v}' for k, v in causes.items())})", "simulation", rejected["too_low"] > 0 or lifted)
 
 
-# Bump when recording changes, so cached demos are recorded again (9: levelled closing on drafted sides).
-DEMO_FORMAT = 9
+# Bump when recording changes, so cached demos are recorded again (9: levelled closing on drafted sides;
+# 10: rolled out on the table's plane, `sim.scene`).
+DEMO_FORMAT = 10
 
 
 def cached_demo(mesh: Mesh, *, fps: float = FPS, layout: Layout = Layout(), seed: int = 0) -> Demo:

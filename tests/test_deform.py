@@ -300,3 +300,56 @@ def test_section_handles_decide_the_primitive_so_shrunk_tooth_flanks_do_not_bulg
     monkeypatch.setattr(deform, "HANDLE_FIT_WEIGHT", 1.0)
     unweighted = augment(mesh, shrink, category="gear", handles="sections", regions=regions).variants[0].figures
     assert unweighted["slippage_residual"] > 0.05 and unweighted["edit_error"] > 0.005
+
+
+@pytest.mark.parametrize("similarity", [False, True])
+def test_the_fused_local_step_is_torchs_to_rounding(similarity):
+    """`fused.local_step` gives what `deform._local_step` gives (rotations, local transforms' columns,
+    their spoke terms) to within rounding, zero matrices and reflections among them, and stands in for
+    it only on a CPU in float64 with no gradient recorded."""
+    from slipdiff import fused
+    from slipdiff.deform import _local_step
+
+    g = torch.Generator().manual_seed(3)
+    n, B = 400, 3
+    M = torch.randn(3, 3, n, B, generator=g, dtype=torch.float64)
+    M[:, :, :4] = 0.0
+    M[:, 0, 4:8] *= -1  # reflections: the rotation nearest them
+    q = torch.randn(4, n, B, generator=g, dtype=torch.float64)
+    q /= q.norm(dim=0, keepdim=True)
+    spread = 3 * torch.rand(n, 1, generator=g, dtype=torch.float64)
+    spoke = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    for steps in (0, 1, 3):
+        for mine, theirs in zip(fused.local_step(M, q, spread, spoke, steps, similarity),
+                                _local_step(M, q, spread, spoke, steps, similarity)):
+            assert mine.shape == theirs.shape
+            assert torch.allclose(mine, theirs, rtol=0, atol=1e-13), (steps, float((mine - theirs).abs().max()))
+        # the steps turn the rotations, so a step too few or too many is far from it
+        fewer = _local_step(M, q, spread, spoke, max(steps - 1, 0), similarity)[0]
+        assert steps == 0 or float((fused.local_step(M, q, spread, spoke, steps, similarity)[0] - fewer).abs().max()) > 1e-3
+    assert fused.applies(M, q) and not fused.applies(M.float(), q.float())
+    recorded = M.clone().requires_grad_()
+    assert not fused.applies(recorded, q)
+    with torch.no_grad():
+        assert fused.applies(recorded, q)
+
+
+def test_the_solver_reaches_the_same_shape_with_the_fused_local_step(nut, monkeypatch):
+    """With the fused local step (the default on a CPU) and with torch's, the solver's variants agree to
+    well within its tolerance."""
+    from slipdiff import fused
+
+    mesh = nut[0]
+    c = _bore(nut, 1.15)
+    solver = SlippageSolver(mesh.vertices, mesh.faces, c.constraints)
+    calls = []
+    local_step = fused.local_step
+    monkeypatch.setattr(fused, "local_step", lambda *args: calls.append(1) or local_step(*args))
+    with_fused = solver.solve(c.targets)
+    assert calls  # the fused step ran
+    monkeypatch.setattr(fused, "applies", lambda M, q: False)
+    count = len(calls)
+    with_torch = solver.solve(c.targets)
+    assert len(calls) == count
+    assert bool(with_fused.converged.all()) and bool(with_torch.converged.all())
+    assert float((with_fused.vertices - with_torch.vertices).abs().max()) < 1e-5

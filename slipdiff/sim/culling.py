@@ -31,42 +31,47 @@ class FrustumCulling:
 
     def __init__(self, model: mujoco.MjModel, cameras, width: int, height: int):
         self.model = model
+        self.groups = model.geom_group.copy()  # every geom's own group, put back after each update
         # those a camera draws that have a finite bounding sphere (MuJoCo's is 0 for a plane)
-        self.geoms = np.flatnonzero((model.geom_group <= 2) & (model.geom_rbound > 0))
-        self.radius = model.geom_rbound[self.geoms] + MARGIN
+        self.tested = (model.geom_group <= 2) & (model.geom_rbound > 0)
+        self.radius = model.geom_rbound + MARGIN
         # the far cameras draw the object's far surface, where the scene has one, in place of its surface
         near, far = (mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in ("object_surface", "object_surface_far"))
         self.swaps = {camera: (near, far) for camera in cameras if camera in FAR_CAMERAS and min(near, far) >= 0}
+        self.option, self.perturb = mujoco.MjvOption(), mujoco.MjvPerturb()
         self.views = {}
         for camera in cameras:
             k = model.camera(camera).id
             half = np.radians(model.cam_fovy[k]) / 2  # MuJoCo's fovy is vertical
             half_width = np.arctan(np.tan(half) * width / height)
-            self.views[camera] = (k, np.cos(half_width), np.sin(half_width), np.cos(half), np.sin(half))
+            # a point p of the camera's frame (x right, y up, looking along -z) is beyond a side of the
+            # view by p @ planes: behind the camera, right, left, above, below
+            cx, sx, cy, sy = np.cos(half_width), np.sin(half_width), np.cos(half), np.sin(half)
+            planes = np.array([[0, cx, -cx, 0, 0], [0, 0, 0, cy, -cy], [1, sx, sx, sy, sy]], np.float64)
+            view = mujoco.MjvCamera()
+            view.type, view.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, k
+            self.views[camera] = (k, planes, view)
 
     def outside(self, data: mujoco.MjData, camera: str) -> np.ndarray:
         """The geoms wholly outside `camera`'s view in the state `data` (ids)."""
-        k, cos_x, sin_x, cos_y, sin_y = self.views[camera]
-        # the geoms' centres in the camera's frame: x right, y up, looking along -z
-        local = (data.geom_xpos[self.geoms] - data.cam_xpos[k]) @ data.cam_xmat[k].reshape(3, 3)
-        x, y, z = local.T
-        depth, r = -z, self.radius
-        outside = (z > r) | (np.abs(x) * cos_x - depth * sin_x > r) | (np.abs(y) * cos_y - depth * sin_y > r)
-        return self.geoms[outside]
+        k, planes, _ = self.views[camera]
+        to_view = data.cam_xmat[k].reshape(3, 3) @ planes  # world offsets from the camera -> beyond each side
+        beyond = ((data.geom_xpos - data.cam_xpos[k]) @ to_view).max(axis=1)
+        return np.flatnonzero((beyond > self.radius) & self.tested)
 
     def update_scene(self, renderer: mujoco.Renderer, data: mujoco.MjData, camera: str) -> None:
         """`renderer.update_scene(data, camera)` without the geoms outside the camera's view, and with
         the object's far surface in place of its surface for a far camera."""
-        hidden, shown = self.outside(data, camera), []
+        groups = self.groups.copy()
+        groups[self.outside(data, camera)] = HIDDEN_GROUP
         if camera in self.swaps:
             near, far = self.swaps[camera]
-            shown = [far] if near not in hidden else []  # the far surface where the surface is in view
-            hidden = np.union1d(hidden, [near])
-        changed = np.concatenate([hidden, shown]).astype(np.int64)
-        groups = self.model.geom_group[changed].copy()
-        self.model.geom_group[hidden] = HIDDEN_GROUP
-        self.model.geom_group[shown] = 0
+            if groups[near] != HIDDEN_GROUP:  # the far surface where the surface is in view
+                groups[far] = 0
+            groups[near] = HIDDEN_GROUP
+        self.model.geom_group[:] = groups
         try:
-            renderer.update_scene(data, camera=camera)
+            mujoco.mjv_updateScene(self.model, data, self.option, self.perturb, self.views[camera][2],
+                                   mujoco.mjtCatBit.mjCAT_ALL, renderer.scene)
         finally:
-            self.model.geom_group[changed] = groups
+            self.model.geom_group[:] = self.groups

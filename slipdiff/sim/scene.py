@@ -5,7 +5,11 @@ fingers and the object (`finger_friction`), 0.8 between the object and the table
 0.01 so a pinch resists spinning. MuJoCo takes the larger friction of a contact's two geoms unless one
 has the higher `priority`; the robot's geoms have the highest and the table the next, so each of
 these numbers is what runs (and the judge's friction cones use the same finger friction).
-The table top is the plane z = 0 of the robot's base frame.
+The table top is the plane z = 0 of the robot's base frame. What touches it is a MuJoCo plane there
+(`table`); the cameras see a 2 cm thick board under it (`table_board`, touching nothing). A plane's
+contacts with a convex part are MuJoCo's cheapest (its vertices below the plane), where a box's go
+through the general convex-convex search: the rollouts' physics took about a quarter less CPU time,
+and the objects ended where they did on the box to within 0.6 mm (a scratch measurement).
 
 Cameras: `front` looks at the workspace from in front of the robot, framed on the table between the
 start and the goal and the height of the lift; `wrist` rides on the hand and looks along the
@@ -44,6 +48,7 @@ CAMERA_FACES, FAR_CAMERA_FACES = 4000, 2000
 FAR_CAMERAS = ("front",)
 FAR_GROUP = 4  # the far cameras' surface, which no camera draws unless `culling` puts it in view
 ROBOT_PRIORITY, TABLE_PRIORITY = 2, 1
+TABLE_CENTRE, TABLE_HALF_SIZE = [0.55, 0.0], [0.45, 0.6]  # m: the table top's middle and half its size
 # The front camera: 0.75 m from the middle of the workspace (the start and goal at y = -+0.15, the lift
 # above them), 20 degrees down, a 38 degree field of view (about 52 cm across there).
 FRONT_TARGET = np.array([0.5, 0.0, 0.15])
@@ -119,9 +124,10 @@ def build_scene(obj: ObjectModel, start_pose: np.ndarray, *, image_size: int = 1
         geom.solref = CONTACT_SOLREF
         geom.priority = ROBOT_PRIORITY
     world = spec.worldbody
-    world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.45, 0.6, 0.02], pos=[0.55, 0.0, -0.02],
-                   rgba=[0.55, 0.45, 0.35, 1], friction=[TABLE_FRICTION, TORSIONAL_FRICTION, 0.0001],
-                   priority=TABLE_PRIORITY)
+    world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_PLANE, size=TABLE_HALF_SIZE + [0.01], pos=[*TABLE_CENTRE, 0.0],
+                   friction=[TABLE_FRICTION, TORSIONAL_FRICTION, 0.0001], priority=TABLE_PRIORITY, group=COLLISION_GROUP)
+    world.add_geom(name="table_board", type=mujoco.mjtGeom.mjGEOM_BOX, size=TABLE_HALF_SIZE + [0.02],
+                   pos=[*TABLE_CENTRE, -0.02], rgba=[0.55, 0.45, 0.35, 1], contype=0, conaffinity=0)
     world.add_light(pos=[0.5, 0.0, 1.5], dir=[0, 0, -1])
     front = FRONT_TARGET + FRONT_DISTANCE * np.array([np.cos(FRONT_ELEVATION), 0.0, np.sin(FRONT_ELEVATION)])
     world.add_camera(name="front", pos=front, xyaxes=look_at(front, FRONT_TARGET, np.array([0.0, 0.0, 1.0])),
