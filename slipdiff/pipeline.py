@@ -252,12 +252,14 @@ def generate(sources: list[Source] | None = None, out="out", *, variants: int = 
         # workers start (a local worker's imports take about 8 s) and prepare the next (on the
         # device, all by the driver, where the device is a GPU)
         prepare, first = (pool.submit, pool.run_here) if device.type == "cpu" else (run_now, run_now)
-        ahead = deque(prepare(prepare_object, s, out, config, str(device)) for s in sources[1:PREPARED_AHEAD + 1])
+        waiting = deque(sources[1:])
+        ahead = deque(prepare(prepare_object, waiting.popleft(), out, config, str(device))
+                      for _ in range(min(PREPARED_AHEAD, len(waiting))))
         ahead.appendleft(first(prepare_object, sources[0], out, config, str(device)))
         for k in tqdm(range(len(sources)), desc="objects", disable=not progress):
             prepared = ahead.popleft().result()
-            if k and k + PREPARED_AHEAD < len(sources):  # the first's next went ahead with it
-                ahead.append(prepare(prepare_object, sources[k + PREPARED_AHEAD], out, config, str(device)))
+            if waiting and len(ahead) < PREPARED_AHEAD:
+                ahead.append(prepare(prepare_object, waiting.popleft(), out, config, str(device)))
             results.append(_simulate_object(prepared, out, seconds, pool, stream, progress))
             last = k == len(sources) - 1
             stream.add(results[-1], last)
