@@ -5,7 +5,7 @@ view, farthest first, each filled with its colour shaded by its normal (Pillow, 
 panel's size, then scaled down: smooth edges), and the panels are put together with their titles in
 Pillow too. matplotlib's 3D axes did the same a path object a triangle: the 25 panels of a built-in's
 variants took about 3.4 core-seconds, in every object of every run (docs/benchmarks.md, stop 43).
-matplotlib draws the filmstrips and charts.
+Pillow draws the filmstrips of rendered frames too; matplotlib draws the charts.
 """
 
 from __future__ import annotations
@@ -27,6 +27,8 @@ KIND_COLOURS = {"plane": "#4c72b0", "cylinder": "#dd8452", "sphere": "#55a868", 
 # A panel is PANEL_PIXELS wide: more triangles than this draw no differently, only slower
 PICTURE_FACES = 4000
 PANEL_PIXELS, SUPERSAMPLE, TITLE_PIXELS, LEGEND_PIXELS = 320, 2, 26, 110
+# A filmstrip's frames are shown this wide, this far apart, after a label column of this width
+FRAME_PIXELS, FRAME_GAP, LABEL_PIXELS, LABEL_CHARACTERS = 192, 6, 170, 22
 VIEW = (25.0, -60.0)  # elevation and azimuth in degrees (matplotlib's convention): from the front left, above
 LIGHT = np.array([0.4, -0.5, 0.75]) / np.linalg.norm([0.4, -0.5, 0.75])
 
@@ -126,21 +128,26 @@ def regions_picture(mesh, regions, path, title: str | None = None) -> Path:
 
 
 def filmstrip(rows: list[tuple[str, np.ndarray]], path, titles: list[str] | None = None) -> Path:
-    """A grid of rendered frames: one row per (label, frames (K, H, W, 3)) pair, K frames each."""
+    """A grid of rendered frames, written atomically: one row per (label, frames (K, H, W, 3)) pair,
+    its label on the left, K frames each, shown FRAME_PIXELS wide, `titles` above the columns.
+    Drawn in Pillow: matplotlib's axes took about 1.5 core-seconds for a built-in's six rows."""
     cols = max(len(frames) for _, frames in rows)
-    fig, axes = plt.subplots(len(rows), cols, figsize=(2.2 * cols, 2.3 * len(rows)), squeeze=False)
+    cell, gap, band = FRAME_PIXELS, FRAME_GAP, TITLE_PIXELS
+    left = LABEL_PIXELS + gap
+    top = band if titles else gap
+    image = Image.new("RGB", (left + cols * (cell + gap), top + len(rows) * (cell + gap)), "white")
+    draw = ImageDraw.Draw(image)
+    font = _font(13)
+    for c, title in enumerate((titles or [])[:cols]):
+        draw.text((left + c * (cell + gap) + cell / 2, band / 2), title, fill="black", font=font, anchor="mm")
     for r, (label, frames) in enumerate(rows):
-        for c in range(cols):
-            ax = axes[r, c]
-            ax.set_axis_off()
-            if c < len(frames):
-                ax.imshow(frames[c])
-            if titles and r == 0 and c < len(titles):
-                ax.set_title(titles[c], fontsize=9)
-        axes[r, 0].text(-0.05, 0.5, textwrap.fill(label, 18, replace_whitespace=False), transform=axes[r, 0].transAxes,
-                        ha="right", va="center", fontsize=8)
-    fig.subplots_adjust(left=0.2, wspace=0.03, hspace=0.08)
-    return _save(fig, path)
+        y = top + r * (cell + gap)
+        text = "\n".join(textwrap.fill(line, LABEL_CHARACTERS) for line in label.split("\n"))
+        draw.multiline_text((LABEL_PIXELS, y + cell / 2), text, fill="black", font=font, anchor="rm", align="right")
+        for c, frame in enumerate(frames):
+            shown = Image.fromarray(np.ascontiguousarray(frame, np.uint8)).resize((cell, cell), Image.BILINEAR)
+            image.paste(shown, (left + c * (cell + gap), y))
+    return write_atomic(path, lambda tmp: image.save(tmp, format="png"))
 
 
 def bar_chart(values: dict, spread: dict, path, title: str = "", ylabel: str = "success rate") -> Path:

@@ -36,6 +36,19 @@ def test_an_arm_link_in_the_table_is_named(nut_scene):
     assert (hit.frame, hit.link, hit.other) == (200, "panda_link5", "table") and hit.depth > 0.01
 
 
+def test_the_check_leaves_the_scene_touching_as_it_did(nut_scene):
+    """While it runs the object and the table do not touch each other; after it, even one that found a
+    collision, they do again (the rollout that follows needs the nut on the table)."""
+    _, demo, _, scene = nut_scene
+    q, fingers = demo.targets
+    before = scene.model.geom_contype.copy()
+    q = q.copy()
+    q[200] = ELBOW_DOWN
+    assert robot_collision(scene, q, fingers, demo.object_poses, gripping_frames(demo.phase)) is not None
+    np.testing.assert_array_equal(scene.model.geom_contype, before)
+    assert before[scene.model.geom("table").id] and all(before[g] for g in scene.object_geoms)
+
+
 def test_the_palm_in_the_object_collides_while_the_gripping_fingers_do_not(nut_scene):
     _, demo, _, scene = nut_scene
     q, fingers = demo.targets

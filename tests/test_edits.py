@@ -535,6 +535,29 @@ def test_a_face_of_no_area_has_no_side_to_turn_or_push_inside():
     assert inverted_faces(mesh, flipped) > 0
 
 
+@pytest.mark.parametrize("name", ["mug", "hex_nut"])
+def test_inside_faces_agree_with_exact_winding_numbers_on_a_part_pushed_through_itself(name):
+    """The fast winding numbers at quality.WINDING_ACCURACY find the same faces inside the solid as
+    libigl's exact ones: none on the built-in, and each one where half of it is pushed through the
+    other half."""
+    import igl
+
+    from slipdiff.quality import inside_faces
+
+    mesh = load_builtin(name)
+    v = mesh.vertices.clone()
+    extent = v.max(0).values - v.min(0).values
+    pushed = v[:, 0] > v[:, 0].mean() + 0.2 * extent[0]
+    v[pushed, 0] -= 0.5 * extent[0]
+    for shape in (mesh.vertices, v):
+        faces = mesh.faces.numpy()
+        n = np.cross(shape.numpy()[faces[:, 1]] - shape.numpy()[faces[:, 0]], shape.numpy()[faces[:, 2]] - shape.numpy()[faces[:, 0]])
+        probes = shape.numpy()[faces].mean(1) + 1e-4 * float(extent.max()) * n / np.linalg.norm(n, axis=1, keepdims=True)
+        exact = np.abs(igl.winding_number(shape.numpy(), faces, probes)) > 0.5
+        np.testing.assert_array_equal(inside_faces(mesh, shape), exact)
+    assert exact.sum() > 50
+
+
 def test_cli_refuses_an_edit_that_changes_nothing(tmp_path, capsys):
     code = main(["augment", "hex_nut", "--edit", "radial:bore:1.0", "--out", str(tmp_path / "v")])
     err = capsys.readouterr().err

@@ -50,3 +50,23 @@ def test_panels_make_one_picture_with_a_panel_in_every_cell(tmp_path):
     assert all(b > 0.05 for b in blue[:5]) and blue[5] == 0  # five panels, the sixth cell empty
     assert blue[4] > blue[0]  # the larger squares look larger
     assert not list(tmp_path.glob(".*"))  # written atomically: no temporary file left
+
+
+def test_a_filmstrip_shows_every_frame_in_its_cell_under_its_column_title(tmp_path):
+    from slipdiff.render import FRAME_GAP, FRAME_PIXELS, LABEL_PIXELS, filmstrip
+
+    colours = [(200, 30, 30), (30, 200, 30), (30, 30, 200)]
+    rows = [(f"row {r}\n(front)", np.stack([np.full((16, 16, 3), colours[(r + c) % 3], np.uint8) for c in range(3 - r)]))
+            for r in range(2)]
+    path = filmstrip(rows, tmp_path / "f.png", titles=["a", "b", "c"])
+    image = np.asarray(Image.open(path).convert("RGB")).astype(int)
+    step = FRAME_PIXELS + FRAME_GAP
+    assert image.shape == (TITLE_PIXELS + 2 * step, LABEL_PIXELS + FRAME_GAP + 3 * step, 3)
+    for r, (_, frames) in enumerate(rows):
+        for c in range(3):
+            y, x = TITLE_PIXELS + r * step + FRAME_PIXELS // 2, LABEL_PIXELS + FRAME_GAP + c * step + FRAME_PIXELS // 2
+            expected = colours[(r + c) % 3] if c < len(frames) else (255, 255, 255)  # the second row has two frames
+            assert np.abs(image[y, x] - expected).max() <= 1, (r, c)
+    labels, titles = image[TITLE_PIXELS:, :LABEL_PIXELS], image[:TITLE_PIXELS, LABEL_PIXELS:]
+    assert (labels < 128).any() and (titles < 128).any()  # the labels and the titles are written
+    assert not list(tmp_path.glob(".*"))  # written atomically: no temporary file left
