@@ -7,7 +7,8 @@ each by replacing one lerobot name with a wrapper that keeps lerobot's behaviour
   `meta/stats.json` came out about 1000 times too small (lerobot issue #3682, fixed by PR #3697);
 - its per-row image-embedding pass, which returns tables without images unchanged (skipped for them);
 - the costs of saving an episode that buy nothing here: a task's index looked up once per frame
-  (remembered), and each episode table's contents hashed for a `datasets` fingerprint (a random one);
+  (remembered), each episode table's contents hashed for a `datasets` fingerprint (a random one),
+  and its array columns converted to Arrow frame by frame (each at once);
 - its process-wide video decoder cache, which a forked DataLoader worker shared (issue #2488);
 - its log lines about the video backend, and FFmpeg's x264 statistics after every video;
 - its streaming video encoder's way from a frame to PyAV: through a PIL image and back to bytes
@@ -267,7 +268,8 @@ def _unhashed_episode_tables(save_episode_data):
     """lerobot's `_save_episode_data`, whose episode table gets a random `datasets` fingerprint, as
     `datasets` gives a table it cannot hash, instead of one hashed from its contents (about 0.04
     core-seconds a 300-frame episode): the fingerprint names cached transforms of the table, and this
-    one is written to parquet and dropped. Only the thread saving an episode is affected."""
+    one is written to parquet and dropped. Only the thread saving an episode is affected. Its array
+    columns come to `datasets` as Arrow arrays already (`_arrow_columns`)."""
     from datasets import arrow_dataset, fingerprint
 
     hashed = getattr(arrow_dataset.generate_fingerprint, "original", arrow_dataset.generate_fingerprint)
@@ -278,12 +280,32 @@ def _unhashed_episode_tables(save_episode_data):
     generate_fingerprint.original = hashed
     arrow_dataset.generate_fingerprint = generate_fingerprint
 
-    def save(self, *args, **kwargs):
+    def save(self, episode_buffer, *args, **kwargs):
         _UNHASHED.saving = True
         try:
-            return save_episode_data(self, *args, **kwargs)
+            return save_episode_data(self, _arrow_columns(episode_buffer, self.hf_features), *args, **kwargs)
         finally:
             _UNHASHED.saving = False
 
     save.unhashed, save.original = True, save_episode_data
     return save
+
+
+def _arrow_columns(buffer: dict, features) -> dict:
+    """`buffer` with each numeric (T, ...) array of a `datasets` list-of-values or Array2D-5D feature
+    made an Arrow array in one conversion of the whole array: `datasets` converts such a column frame
+    by frame otherwise (about 0.03 core-seconds a 300-frame episode with 256 object points). The table
+    it makes of them is the same."""
+    import pyarrow as pa
+    from datasets.features import features as hf
+
+    out = dict(buffer)
+    for key, feature in features.items():
+        value = buffer.get(key)
+        if not (isinstance(value, np.ndarray) and value.ndim >= 2 and value.dtype.kind in "fiu"):
+            continue
+        if isinstance(feature, hf._ArrayXD):
+            out[key] = pa.ExtensionArray.from_storage(feature(), hf.numpy_to_pyarrow_listarray(value))
+        elif isinstance(feature, hf.List) and isinstance(feature.feature, hf.Value):
+            out[key] = hf.numpy_to_pyarrow_listarray(value)
+    return out

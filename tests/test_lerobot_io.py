@@ -10,8 +10,8 @@ from slipdiff import lerobot_fixes
 from slipdiff.cli import main
 from slipdiff.errors import SlipdiffError
 from slipdiff.sim.criteria import CONTACT_TOLERANCE
-from slipdiff.lerobot_io import (IMAGE_KEY, WRIST_KEY, check_video_decoding, import_lerobot, load_demo, pose_to_vector, save_demo,
-                                vector_to_pose, write_episodes)
+from slipdiff.lerobot_io import (IMAGE_KEY, POINTS_KEY, WRIST_KEY, check_video_decoding, import_lerobot, load_demo, pose_to_vector,
+                                save_demo, vector_to_pose, write_episodes)
 
 
 def test_pose_vectors_round_trip():
@@ -233,9 +233,10 @@ def test_videos_are_gathered_into_files_up_to_the_limit_and_every_frame_decodes_
 
 
 def test_saving_without_per_frame_task_lookups_or_table_hashing_writes_the_same_data(tmp_path, monkeypatch):
-    """lerobot's episode saving with its task indices remembered and its episode tables unhashed writes
-    what lerobot's own writes, tasks included (three episodes of two tasks); a table made outside the
-    saving still gets datasets' fingerprint of its contents."""
+    """lerobot's episode saving with its task indices remembered, its episode tables unhashed and their
+    array columns made Arrow arrays whole writes what lerobot's own writes, tasks included (three
+    episodes of two tasks), in the same parquet schema; a table made outside the saving still gets
+    datasets' fingerprint of its contents."""
     import datasets
     import pyarrow.parquet as pq
     from datasets import arrow_dataset, fingerprint
@@ -257,13 +258,16 @@ def test_saving_without_per_frame_task_lookups_or_table_hashing_writes_the_same_
     monkeypatch.setattr(metadata, "get_task_index", metadata.get_task_index.original)
     monkeypatch.setattr(dataset, "_save_episode_data", dataset._save_episode_data.original)
     monkeypatch.setattr(arrow_dataset, "generate_fingerprint", arrow_dataset.generate_fingerprint.original)
+    monkeypatch.setattr(lerobot_fixes, "apply", lambda: None)  # the writer would put them back
     own = write_episodes(tmp_path / "own", episodes, **options)
+    assert not hasattr(dataset._save_episode_data, "unhashed")
 
-    def data(root):
+    def table(root):
         (path,) = sorted((root / "data").rglob("*.parquet"))
-        return pq.read_table(path).to_pydict()
+        return pq.read_table(path)
 
-    assert data(fixed) == data(own)
-    assert sorted(set(data(fixed)["task_index"])) == [0, 1]
+    assert table(fixed).to_pydict() == table(own).to_pydict() and table(fixed).schema == table(own).schema
+    assert "extension<" in str(table(fixed).schema.field(POINTS_KEY).type)  # an Array2D column among them
+    assert sorted(set(table(fixed).to_pydict()["task_index"])) == [0, 1]
     frames = import_lerobot()("t/t", root=fixed)
     assert [frames[i]["task"] for i in (0, 12, 24)] == ["pick the nut", "pick the gear", "pick the nut"]
