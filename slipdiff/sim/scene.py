@@ -42,9 +42,10 @@ COLLISION_GROUP = 3
 # Triangles of the object's surface the cameras draw (`mesh.fewer_faces`): at 128 pixels the wrist
 # camera's close view of a mug's rim shows no more, and Mesa's software renderer pays per triangle.
 # The far cameras (the front one, 0.75 m away: a mug there is about 20 pixels wide) draw it through
-# FAR_CAMERA_FACES instead (`culling`): 0.3 % of the front camera's pixels of a mug's rollout come out
-# more than 8 levels apart, and a front frame took 0.71 ms against 0.85 (scratch measurements)
-CAMERA_FACES, FAR_CAMERA_FACES = 4000, 2000
+# FAR_CAMERA_FACES instead (`culling`): 0.38 % of the front camera's pixels of a mug's path come out
+# more than 8 levels apart from those of its CAMERA_FACES (0.32 % at 2000 triangles), and a front
+# frame took 0.95 ms against 1.05 at 2000 and 1.36 at 4000 (scratch measurements)
+CAMERA_FACES, FAR_CAMERA_FACES = 4000, 1000
 FAR_CAMERAS = ("front",)
 FAR_GROUP = 4  # the far cameras' surface, which no camera draws unless `culling` puts it in view
 ROBOT_PRIORITY, TABLE_PRIORITY = 2, 1
