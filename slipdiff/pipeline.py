@@ -538,6 +538,9 @@ def replay_episode(out, episode: int = 0) -> dict:
     root = out / "dataset"
     index_path = root / "meta" / "slipdiff_episodes.json"
     if not index_path.is_file():
+        if (out / "meta" / index_path.name).is_file():  # the dataset's own folder, given for the run's
+            raise SlipdiffError(f"{out} is the run's dataset; replay takes the run's folder, the --out of "
+                                f"slipdiff generate: {out.parent}")
         raise SlipdiffError(f"{root} is not a dataset written by slipdiff generate (no {index_path.name})")
     index = json.loads(index_path.read_text())
     if not 0 <= episode < len(index):

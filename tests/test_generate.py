@@ -119,6 +119,8 @@ def test_actions_are_the_next_targets_and_replay_open_loop_to_the_same_verdict(s
     assert replayed["object_path_drift_m"] < 0.01
     assert main(["replay", str(run), "--episode", "1"]) == 0
     assert "replayed open loop validated" in capsys.readouterr().out
+    assert main(["replay", str(run / "dataset")]) == 2  # the dataset's folder, not the run's
+    assert f"is the run's dataset; replay takes the run's folder, the --out of slipdiff generate: {run}" in capsys.readouterr().err
 
 
 def test_plain_lerobot_and_torchvision_import_and_iterate_the_dataset_in_two_workers(small_run):
