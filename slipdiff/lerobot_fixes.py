@@ -304,7 +304,7 @@ def _arrow_columns(buffer: dict, features) -> dict:
         value = buffer.get(key)
         if not (isinstance(value, np.ndarray) and value.ndim >= 2 and value.dtype.kind in "fiu"):
             continue
-        if isinstance(feature, hf._ArrayXD):
+        if isinstance(feature, (hf.Array2D, hf.Array3D, hf.Array4D, hf.Array5D)):
             out[key] = pa.ExtensionArray.from_storage(feature(), hf.numpy_to_pyarrow_listarray(value))
         elif isinstance(feature, hf.List) and isinstance(feature.feature, hf.Value):
             out[key] = hf.numpy_to_pyarrow_listarray(value)
