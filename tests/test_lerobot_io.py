@@ -183,6 +183,17 @@ def test_image_statistics_by_value_counts_equal_lerobots_own_on_float_pixels():
     assert np.isclose(int_batch.get_statistics()["std"][0], np.std([0, 200, 250]))
 
 
+def test_value_counts_count_every_value_of_every_channel():
+    rng = np.random.default_rng(2)
+    frame = np.full((37, 29, 3), 90, np.uint8)  # mostly one value, as a camera's background; 1073 pixels, not a multiple of 4
+    frame[5:20, 3:9] = rng.integers(0, 256, (15, 6, 3), dtype=np.uint8)
+    frame[-1, -1] = [0, 255, 7]
+    for flat in (frame.reshape(-1, 3), frame[:, ::2].reshape(-1, 3), frame.reshape(-1, 3)[:, ::2]):  # a copy, a column view
+        want = np.stack([np.bincount(flat[:, c], minlength=256) for c in range(flat.shape[1])])
+        got = lerobot_fixes._value_counts(flat)
+        assert got.dtype == np.int64 and got.shape == want.shape and (got == want).all()
+
+
 @pytest.mark.parametrize("images", ["video", "png"])
 def test_a_datasets_camera_statistics_are_those_of_its_frames(tmp_path, images):
     episodes = _synthetic_episodes()  # 12 frames: lerobot's PNG path samples every one of them
