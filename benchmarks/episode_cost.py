@@ -10,8 +10,9 @@ user can size a cluster and see where the time goes:
 - simulate: the whole-robot collision check and the MuJoCo rollout without cameras;
 - cameras: what rendering the front and wrist cameras at every frame adds (and, as the baselines,
   what it adds with every geom drawn: `cameras_without_culling`, the frustum culling of
-  `slipdiff.sim.culling` turned off; and with the front camera drawing the object's whole camera
-  surface, not its far one: `cameras_without_far_surface`);
+  `slipdiff.sim.culling` turned off; with the front camera drawing the object's whole camera
+  surface, not its far one: `cameras_without_far_surface`; and with the robot drawn through its
+  collision meshes, not their lighter twins of `slipdiff.sim.scene`: `cameras_without_robot_twins`);
 - store: the object's surface samples placed frame by frame and the resumable work file of a finished
   episode (`slipdiff.packed`, zstd), as the main job keeps it (and, as the baseline, the same arrays
   in an .npz deflated at zlib's fastest level, the work files before stop 40: `store_zlib_npz`);
@@ -44,14 +45,14 @@ from slipdiff.correspondence import points_in_world
 from slipdiff.lerobot_io import EpisodeWriter, pose_to_vector
 from slipdiff.packed import write_arrays
 from slipdiff.pipeline import Config, Source, prepare_object
-from slipdiff.sim import culling
+from slipdiff.sim import culling, scene
 from slipdiff.sim.replay import actions_from_targets
 from slipdiff.sim.scene import CAMERAS
 from slipdiff.sim.validate import run_job
 
 
 # printed beside, not in the total
-BASELINES = ("cameras_without_culling", "cameras_without_far_surface", "store_zlib_npz", "write_png", "cameras_front_only", "write_video_front_only")
+BASELINES = ("cameras_without_culling", "cameras_without_far_surface", "cameras_without_robot_twins", "store_zlib_npz", "write_png", "cameras_front_only", "write_video_front_only")
 FRONT = ("front",)
 
 
@@ -83,14 +84,19 @@ def episode_of(job, object_points: np.ndarray, rollout) -> dict:
             "success": True, "object": "mug", "variant": 0}
 
 
-def without_culling(fn, *args):
-    """fn(*args) with every geom drawn in every camera's frame (the culling's baseline)."""
-    outside = culling.FrustumCulling.outside
-    culling.FrustumCulling.outside = lambda self, data, camera: np.zeros(0, np.int64)
+def patched(owner, name: str, value, fn, *args):
+    """fn(*args) with owner.name set to value (a baseline's way), put back after."""
+    kept = getattr(owner, name)
+    setattr(owner, name, value)
     try:
         return fn(*args)
     finally:
-        culling.FrustumCulling.outside = outside
+        setattr(owner, name, kept)
+
+
+# the baselines: every geom drawn in every camera's frame (no culling); the robot's collision meshes drawn
+UNCULLED = (culling.FrustumCulling, "outside", lambda self, data, camera: np.zeros(0, np.int64))
+UNTWINNED = (scene, "_camera_twins", lambda spec: None)
 
 
 def writer_cost(episodes: list[dict], image_size: int, images: str, cameras=CAMERAS) -> float:
@@ -118,7 +124,7 @@ def main():
         prepare_object(Source("mug"), Path(tmp), config)  # warm: the demo and the convex parts in their caches
         prepared, prepare = timed(prepare_object, Source("mug"), Path(tmp), config)
     jobs = [(job, points) for b, _, job, points, _ in prepared.todo if b > 0]  # the variants, not the canonical
-    simulate, cameras, unculled, near, front, store, zlib_store, episodes = [], [], [], [], [], [], [], []
+    simulate, cameras, unculled, near, untwinned, front, store, zlib_store, episodes = ([] for _ in range(9))
     for job, points in jobs:
         (_, rollout), plain = timed(run_job, dataclasses.replace(job, image_size=0))
         simulate.append(plain)
@@ -126,8 +132,9 @@ def main():
             seen_job = dataclasses.replace(job, image_size=args.image_size)
             (_, rollout), seen = timed(run_job, seen_job)
             cameras.append(seen - plain)
-            unculled.append(timed(without_culling, run_job, seen_job)[1] - plain)
+            unculled.append(timed(patched, *UNCULLED, run_job, seen_job)[1] - plain)
             near.append(timed(run_job, dataclasses.replace(seen_job, far_surface=None))[1] - plain)
+            untwinned.append(timed(patched, *UNTWINNED, run_job, seen_job)[1] - plain)
             front.append(timed(run_job, dataclasses.replace(seen_job, cameras=FRONT))[1] - plain)
         if rollout is not None:
             object_points, placing = timed(points_in_world, points, prepared.faces, prepared.samples, rollout.object_poses)
@@ -144,6 +151,7 @@ def main():
                "cameras": float(np.mean(cameras)) if cameras else 0.0,
                "cameras_without_culling": float(np.mean(unculled)) if unculled else 0.0,
                "cameras_without_far_surface": float(np.mean(near)) if near else 0.0,
+               "cameras_without_robot_twins": float(np.mean(untwinned)) if untwinned else 0.0,
                "store": float(np.mean(store)), "store_zlib_npz": float(np.mean(zlib_store)),
                "write_video": writer_cost(episodes, args.image_size, "video"),
                "write_png": writer_cost(episodes, args.image_size, "png"),

@@ -142,3 +142,53 @@ def test_a_far_camera_draws_the_objects_far_surface_and_the_others_its_surface(n
     apart = np.abs(render("front").astype(int) - render("front", False)).max(-1) > 8
     assert 0 < apart.mean() < 0.01, apart.mean()  # the nut's surface at a third of its triangles, 0.75 m away
     renderer.close()
+
+
+def test_the_cameras_draw_the_robot_through_lighter_twins_that_leave_the_physics_alone(nut_demo, monkeypatch):
+    """Each robot link is drawn through a twin of its collision mesh with about half the triangles, in
+    the same place (the robot's pixels in both cameras' frames are nearly those of the collision meshes
+    drawn), massless and touching nothing: a rollout is the same, bit for bit, without the twins."""
+    from slipdiff.sim import scene as scene_module
+    from slipdiff.sim.scene import COLLISION_GROUP, ROBOT_CAMERA_SHARE
+
+    mesh, demo = nut_demo
+    points, faces = object_points(mesh), mesh.faces.numpy()
+    parts = convex_parts(points, faces)
+    q, fingers = demo.targets
+
+    def rollout():
+        scene = build_scene(ObjectModel(parts), demo.start_pose, image_size=128)
+        return scene, replay(scene, q, fingers, fps=demo.fps)
+
+    def robot_pixels(scene, rollout, t, camera):
+        m, d = scene.model, scene.data
+        d.qpos[scene.arm_qpos], d.qpos[scene.finger_qpos] = rollout.qpos[t, :7], rollout.qpos[t, 7:]
+        mujoco.mj_forward(m, d)
+        renderer = mujoco.Renderer(m, 128, 128)
+        renderer.enable_segmentation_rendering()
+        renderer.update_scene(d, camera=camera)
+        ids = renderer.render()[..., 0]
+        renderer.close()
+        robot = [g for g in range(m.ngeom) if m.body(m.geom_bodyid[g]).name.startswith("panda")]
+        return np.isin(ids, robot)
+
+    twinned, with_twins = rollout()
+    monkeypatch.setattr(scene_module, "_camera_twins", lambda spec: None)
+    plain, without = rollout()
+    assert np.array_equal(with_twins.qpos, without.qpos) and np.array_equal(with_twins.object_poses, without.object_poses)
+    m = twinned.model
+    assert np.array_equal(m.body_mass, plain.model.body_mass)
+    robot = [g for g in range(m.ngeom) if m.body(m.geom_bodyid[g]).name.startswith("panda")]
+    collision = [g for g in robot if m.geom_group[g] == COLLISION_GROUP]
+    twins = [g for g in robot if m.geom_group[g] == 0]
+    assert len(collision) == len(twins) == sum(plain.model.body(plain.model.geom_bodyid[g]).name.startswith("panda")
+                                               for g in range(plain.model.ngeom))
+    assert not m.geom_contype[twins].any() and not m.geom_conaffinity[twins].any()
+    assert [m.geom_bodyid[g] for g in collision] == [m.geom_bodyid[g] for g in twins]
+    drawn = m.mesh_facenum[m.geom_dataid[twins]].sum()
+    assert drawn <= 1.05 * ROBOT_CAMERA_SHARE * m.mesh_facenum[m.geom_dataid[collision]].sum(), drawn
+    p = demo.phases
+    for t in (0, p.closed, (p.lifted + p.lowered) // 2):
+        for camera in CAMERAS:
+            a, b = robot_pixels(twinned, with_twins, t, camera), robot_pixels(plain, without, t, camera)
+            assert (a & b).sum() >= 0.95 * (a | b).sum() > 0, (t, camera, (a & b).sum() / (a | b).sum())

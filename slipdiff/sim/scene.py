@@ -13,11 +13,13 @@ and the objects ended where they did on the box to within 0.6 mm (a scratch meas
 
 Cameras: `front` looks at the workspace from in front of the robot, framed on the table between the
 start and the goal and the height of the lift; `wrist` rides on the hand and looks along the
-approach between the fingers, as a wrist camera on a Franka hand does.
+approach between the fingers, as a wrist camera on a Franka hand does. They draw the robot through
+lighter twins of its collision meshes (ROBOT_CAMERA_SHARE), which touch nothing: the physics is the same.
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import mujoco
@@ -48,6 +50,15 @@ COLLISION_GROUP = 3
 CAMERA_FACES, FAR_CAMERA_FACES = 4000, 1000
 FAR_CAMERAS = ("front",)
 FAR_GROUP = 4  # the far cameras' surface, which no camera draws unless `culling` puts it in view
+# The cameras draw the robot's links through twins of their collision meshes that touch nothing and weigh
+# nothing (the physics keeps the meshes themselves, in COLLISION_GROUP): the corners welded, so that
+# MuJoCo shades them smooth where faces meet at small angles, and at ROBOT_CAMERA_SHARE of their
+# triangles (`mesh.fewer_faces`, at least ROBOT_CAMERA_MIN_FACES). The Panda's OBJ files give each
+# triangle corners of its own, and Mesa's software renderer pays per corner and per triangle: a front
+# frame of a mug's path took 0.77 against 1.04 ms, a wrist frame 1.06 against 1.10; at a third of the
+# triangles the hand's top showed facets (scratch measurements, `benchmarks/episode_cost.py` prints the
+# cameras' cost with and without the twins)
+ROBOT_CAMERA_SHARE, ROBOT_CAMERA_MIN_FACES = 0.5, 100
 ROBOT_PRIORITY, TABLE_PRIORITY = 2, 1
 TABLE_CENTRE, TABLE_HALF_SIZE = [0.55, 0.0], [0.45, 0.6]  # m: the table top's middle and half its size
 # The front camera: 0.75 m from the middle of the workspace (the start and goal at y = -+0.15, the lift
@@ -124,6 +135,7 @@ def build_scene(obj: ObjectModel, start_pose: np.ndarray, *, image_size: int = 1
         geom.condim = 4
         geom.solref = CONTACT_SOLREF
         geom.priority = ROBOT_PRIORITY
+    _camera_twins(spec)  # after the robot's own geoms are set: the twins touch nothing
     world = spec.worldbody
     world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_PLANE, size=TABLE_HALF_SIZE + [0.01], pos=[*TABLE_CENTRE, 0.0],
                    friction=[TABLE_FRICTION, TORSIONAL_FRICTION, 0.0001], priority=TABLE_PRIORITY, group=COLLISION_GROUP)
@@ -161,6 +173,37 @@ def build_scene(obj: ObjectModel, start_pose: np.ndarray, *, image_size: int = 1
                  np.array([model.joint(n).qposadr[0] for n in FINGER_JOINTS]),
                  int(model.joint("object_free").qposadr[0]), body_id, geoms("object"),
                  (geoms("panda_leftfinger"), geoms("panda_rightfinger")), model.site("tcp").id)
+
+
+def _camera_twins(spec) -> None:
+    """Give every robot link a twin of its collision mesh for the cameras (see ROBOT_CAMERA_SHARE) and
+    put the collision meshes out of the cameras' sight."""
+    twins = {}  # mesh name -> its twin's (the fingers share one)
+    for body in spec.bodies:
+        for geom in list(body.geoms):
+            if geom.meshname not in twins:
+                mesh = spec.mesh(geom.meshname)
+                vertices, faces = _camera_mesh(mesh.file)
+                twins[geom.meshname] = spec.add_mesh(name=f"{geom.meshname}_camera", uservert=vertices.ravel().tolist(),
+                                                     userface=faces.ravel().tolist(), scale=mesh.scale).name
+            body.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=twins[geom.meshname], pos=geom.pos, quat=geom.quat,
+                          rgba=geom.rgba, material=geom.material, density=0.0, contype=0, conaffinity=0, group=geom.group)
+            geom.group = COLLISION_GROUP
+
+
+@functools.cache
+def _camera_mesh(path: str) -> tuple[np.ndarray, np.ndarray]:
+    """The robot mesh file `path` welded and through fewer triangles (see ROBOT_CAMERA_SHARE)."""
+    import trimesh
+
+    from ..mesh import fewer_faces
+
+    welded = trimesh.load(path, force="mesh")
+    welded.merge_vertices()  # the file's corners differ in their normals only
+    vertices, faces = np.asarray(welded.vertices, np.float64), np.asarray(welded.faces, np.int64)
+    limit = max(ROBOT_CAMERA_MIN_FACES, int(ROBOT_CAMERA_SHARE * len(faces)))
+    kept, index = np.unique(fewer_faces(vertices, faces, limit), return_inverse=True)
+    return vertices[kept], index.reshape(-1, 3).astype(np.int32)
 
 
 def _quat(R: np.ndarray) -> np.ndarray:
