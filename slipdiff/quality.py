@@ -148,6 +148,13 @@ DEGENERATE = 1e-8  # a face whose height is below this share of its longest edge
 # 1), no probe on the other side of 0.5, in 38 % less CPU time (58 against 94 ms a built-in's variant,
 # a scratch measurement)
 WINDING_ACCURACY = 1.5
+# A first pass at FIRST_PASS_ACCURACY settles every probe it puts clearly on one side (winding number
+# below or above the UNSURE band); only the probes in the band are evaluated again at WINDING_ACCURACY.
+# At 1 the first pass came out at most 0.26 from the exact numbers (mug, nut, gear and bracket, each
+# also with half of it pushed through the other half), well inside the band's margin of 0.35, and left
+# 0-633 of their 2-20 thousand probes unsure; at 0.7 it was 1.1 off. A mug's variant: 20 ms for the
+# tree and 34 ms for the first pass against 73 for the probes at WINDING_ACCURACY (CPU, scratch)
+FIRST_PASS_ACCURACY, UNSURE = 1.0, (0.15, 0.85)
 
 
 def _degenerate(faces: torch.Tensor, v: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
@@ -181,16 +188,20 @@ def inside_faces(mesh: Mesh, v: torch.Tensor) -> np.ndarray:
     (its probe would go wherever the rounding points its normal).
 
     The winding numbers are libigl's fast ones at WINDING_ACCURACY instead of its default, 2: about
-    0 or 1 at every probe, they need no more (see the constant)."""
+    0 or 1 at every probe, they need no more; most probes are settled by a cheaper first pass (see
+    FIRST_PASS_ACCURACY)."""
     import igl
 
     n = face_area_vectors(mesh.faces, v)
     scale = float((v.max(0).values - v.min(0).values).max())
-    probes = v[mesh.faces].mean(dim=1) + 1e-4 * scale * n / n.norm(dim=1, keepdim=True).clamp_min(1e-30)
+    probes = np.ascontiguousarray((v[mesh.faces].mean(dim=1) + 1e-4 * scale * n / n.norm(dim=1, keepdim=True).clamp_min(1e-30)).numpy())
     tree = igl.FastWindingNumberBVH()
     tree.init(np.ascontiguousarray(v.numpy()), np.ascontiguousarray(mesh.faces.numpy()))
-    w = tree.winding_number(np.ascontiguousarray(probes.numpy()), WINDING_ACCURACY)
-    return (np.abs(w) > 0.5) & ~_degenerate(mesh.faces, v, n).numpy()
+    w = np.abs(tree.winding_number(probes, FIRST_PASS_ACCURACY))
+    unsure = np.flatnonzero((w > UNSURE[0]) & (w < UNSURE[1]))
+    if len(unsure):
+        w[unsure] = np.abs(tree.winding_number(np.ascontiguousarray(probes[unsure]), WINDING_ACCURACY))
+    return (w > 0.5) & ~_degenerate(mesh.faces, v, n).numpy()
 
 
 def triangle_quality(faces: torch.Tensor, v: torch.Tensor) -> float:
