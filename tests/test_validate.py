@@ -85,3 +85,30 @@ def test_parts_follow_a_rigid_motion_and_a_stretch_of_the_shape():
     original = np.concatenate([v for v, _ in embedding.carry(canonical)])
     extent = np.ptp(carried, 0) / np.ptp(original, 0)
     np.testing.assert_allclose(extent, stretch, atol=0.02)
+
+
+def test_a_rollout_records_each_pads_contacts_with_the_object(nut_demo):
+    """What a rollout records per finger is MuJoCo's contacts between that pad and the object: their
+    mean point, and their summed normal turned to point into the finger (read here from the contact
+    arrays one by one); nothing before the hand reaches the nut."""
+    from slipdiff.sim import ObjectModel, build_scene
+    from slipdiff.sim.replay import _finger_contacts, _geom_roles, replay
+
+    mesh, demo = nut_demo
+    points, faces = object_points(mesh), mesh.faces.numpy()
+    scene = build_scene(ObjectModel(convex_parts(points, faces)), demo.start_pose)
+    q, fingers = demo.targets
+    held = demo.phases.lifted + 1
+    rollout = replay(scene, q[:held], fingers[:held], fps=demo.fps)  # the scene is left at the lifted frame
+    assert not rollout.touching[0].any() and np.isnan(rollout.contact_points[0]).all()
+    touching, at, normal = _finger_contacts(scene, _geom_roles(scene))
+    assert np.array_equal(touching, rollout.touching[-1]) and np.array_equal(at, rollout.contact_points[-1])
+    contacts, ncon = scene.data.contact, scene.data.ncon
+    for k, pad in enumerate(scene.finger_geoms):
+        sides = [(i, 1.0 if contacts.geom2[i] in pad else -1.0) for i in range(ncon)
+                 if {int(contacts.geom1[i]), int(contacts.geom2[i])} & pad
+                 and {int(contacts.geom1[i]), int(contacts.geom2[i])} & scene.object_geoms]
+        assert touching[k] and sides
+        np.testing.assert_allclose(at[k], np.mean([contacts.pos[i] for i, _ in sides], axis=0), atol=1e-12)
+        summed = np.sum([s * contacts.frame[i, :3] for i, s in sides], axis=0)
+        np.testing.assert_allclose(normal[k], summed / np.linalg.norm(summed), atol=1e-12)

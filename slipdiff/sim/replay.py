@@ -13,9 +13,11 @@ positions, and which finger pads touch the object (and where).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import mujoco
+import numba
 import numpy as np
 
 from .culling import FrustumCulling
@@ -49,21 +51,37 @@ def _set_initial(scene: Scene, q0: np.ndarray, opening0: float) -> None:
 def _finger_contacts(scene: Scene, role: np.ndarray):
     """Per finger: whether a pad touches the object, the mean contact point and the mean contact
     normal (pointing into the finger), from MuJoCo's contact arrays; role: `_geom_roles`."""
-    contacts = scene.data.contact
-    role1, role2 = role[contacts.geom1], role[contacts.geom2]
     touching = np.zeros(2, bool)
     points = np.full((2, 3), np.nan)
     normals = np.full((2, 3), np.nan)
-    for k in range(2):
-        finger2 = role2 == k
-        pairs = ((role1 == k) & (role2 == OBJECT)) | (finger2 & (role1 == OBJECT))
-        if pairs.any():
-            sign = np.where(finger2[pairs], 1.0, -1.0)[:, None]  # the frame's normal points from geom1 to geom2
-            touching[k] = True
-            points[k] = contacts.pos[pairs].mean(0)
-            n = (sign * contacts.frame[pairs, :3]).sum(0)
-            normals[k] = n / max(np.linalg.norm(n), 1e-12)
+    if scene.data.ncon:
+        contacts = scene.data.contact
+        _finger_contacts_loop(contacts.geom1, contacts.geom2, contacts.pos, contacts.frame, role, touching, points, normals)
     return touching, points, normals
+
+
+# one loop over the contacts (numba), compiled on import for MuJoCo's contact fields (strided views of
+# its contact structs): 18 against 88 us a frame for the NumPy steps it replaced (scratch)
+@numba.njit("void(int32[:], int32[:], float64[:, :], float64[:, :], int64[::1], boolean[::1], float64[:, ::1], float64[:, ::1])",
+            cache=True, nogil=True)
+def _finger_contacts_loop(geom1, geom2, pos, frame, role, touching, points, normals):
+    for k in range(2):
+        count = 0
+        point, normal = np.zeros(3), np.zeros(3)
+        for i in range(len(geom1)):
+            role1, role2 = role[geom1[i]], role[geom2[i]]
+            if (role1 == k and role2 == OBJECT) or (role2 == k and role1 == OBJECT):
+                sign = 1.0 if role2 == k else -1.0  # the frame's normal points from geom1 to geom2
+                count += 1
+                for j in range(3):
+                    point[j] += pos[i, j]
+                    normal[j] += sign * frame[i, j]
+        if count:
+            touching[k] = True
+            length = max(math.sqrt(normal[0] ** 2 + normal[1] ** 2 + normal[2] ** 2), 1e-12)
+            for j in range(3):
+                points[k, j] = point[j] / count
+                normals[k, j] = normal[j] / length
 
 
 def _geom_roles(scene: Scene) -> np.ndarray:
