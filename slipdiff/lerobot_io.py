@@ -303,21 +303,18 @@ class EpisodeWriter:
         """Append one episode (see the class notes)."""
         if self._ds is None:
             self._create(ep["object_points"].shape[1])
-        ds = self._ds
-        for t in range(len(ep["state"])):
-            ds.add_frame({"observation.state": ep["state"][t].astype(np.float32),
-                          "action": ep["action"][t].astype(np.float32),
-                          "observation.object_pose": ep["object_pose"][t].astype(np.float32),
-                          POINTS_KEY: ep["object_points"][t],
-                          **{CAMERA_KEYS[c]: ep["images"][c][t] for c in self.cameras},
-                          "variant.edit_set": ep["edit_set"],
-                          "episode.success": np.array([bool(ep["success"])]), "task": ep["task"]})
+        T = len(ep["state"])
+        columns = {"observation.state": ep["state"].astype(np.float32), "action": ep["action"].astype(np.float32),
+                   "observation.object_pose": ep["object_pose"].astype(np.float32), POINTS_KEY: ep["object_points"],
+                   "variant.edit_set": [ep["edit_set"]] * T, "episode.success": np.full((T, 1), bool(ep["success"]))}
+        frames = {CAMERA_KEYS[c]: ep["images"][c] for c in self.cameras}
         self.index.append({"episode_index": len(self.index), "object": ep["object"], "variant": int(ep["variant"]),
                            "success": bool(ep["success"]), "cause": ep.get("cause"), "grasp": ep.get("grasp"),
                            "figures": ep.get("figures", {}), "edit_set": json.loads(ep["edit_set"])})
         with warnings.catch_warnings():  # lerobot's statistics convert the bool flag to uint8 and say so
             warnings.simplefilter("ignore", RuntimeWarning)
-            ds.save_episode()
+            save = _save_streamed if self.images == "video" and frames else _save_frame_by_frame
+            save(self._ds, columns, frames, ep["task"])
 
     def finish(self) -> Path | None:
         """Close the dataset and swap it in at `root`; None (and `root` as it was) without episodes."""
@@ -342,6 +339,33 @@ class EpisodeWriter:
         if previous is not None and previous != target.resolve():
             shutil.rmtree(previous.parent, ignore_errors=True)
         return root
+
+
+def _save_frame_by_frame(ds, columns: dict, frames: dict, task: str) -> None:
+    """Save an episode into lerobot's dataset `ds` through `add_frame`: `columns` ((T, ...) arrays or
+    lists, a row a frame) and the camera `frames` ((T, H, W, 3) each) a frame at a time."""
+    for t in range(len(columns["observation.state"])):
+        ds.add_frame({**{key: value[t] for key, value in columns.items()},
+                      **{key: images[t] for key, images in frames.items()}, "task": task})
+    ds.save_episode()
+
+
+def _save_streamed(ds, columns: dict, frames: dict, task: str) -> None:
+    """`_save_frame_by_frame` for video cameras with lerobot's streaming encoder: the columns go to
+    `save_episode(episode_data=...)` whole, and only the frames go one by one, to the encoder. The
+    same dataset without `add_frame`'s per-frame checks and dictionaries: the writer alone took a
+    median 0.344 against 0.363 core-s a 300-frame episode of two cameras (five interleaved runs each,
+    scratch)."""
+    T = len(columns["observation.state"])
+    encoder = ds._streaming_encoder
+    encoder.start_episode(video_keys=list(ds.meta.video_keys), temp_dir=ds.root)
+    for t in range(T):
+        for key, images in frames.items():
+            encoder.feed_frame(key, images[t])
+    buffer = ds.create_episode_buffer()
+    buffer.update(columns, size=T, task=[task] * T, frame_index=list(range(T)), timestamp=[t / ds.fps for t in range(T)],
+                  **{key: [None] * T for key in frames})  # lerobot's placeholders for streamed frames
+    ds.save_episode(episode_data=buffer)
 
 
 def write_episodes(root, episodes: list[dict], **options) -> Path | None:

@@ -282,3 +282,32 @@ def test_saving_without_per_frame_task_lookups_or_table_hashing_writes_the_same_
     assert sorted(set(table(fixed).to_pydict()["task_index"])) == [0, 1]
     frames = import_lerobot()("t/t", root=fixed)
     assert [frames[i]["task"] for i in (0, 12, 24)] == ["pick the nut", "pick the gear", "pick the nut"]
+
+
+def test_video_episodes_saved_whole_write_what_lerobots_add_frame_writes(tmp_path, monkeypatch):
+    """A video dataset whose episodes go to lerobot's `save_episode` whole, the frames straight to its
+    streaming encoder, has the same tables, statistics, metadata and MP4 bytes as one written frame by
+    frame through `add_frame` (two episodes of two tasks, both cameras), and loads the same."""
+    import pyarrow.parquet as pq
+
+    from slipdiff import lerobot_io
+
+    episodes = _synthetic_episodes(count=2, frames=30, size=32)
+    episodes[1]["task"], episodes[1]["success"] = "place it", False
+    options = dict(fps=20, image_size=32, repo_id="t/t", images="video")
+    saved_whole = []
+    streamed = lerobot_io._save_streamed
+    monkeypatch.setattr(lerobot_io, "_save_streamed", lambda *args: saved_whole.append(1) or streamed(*args))
+    whole = write_episodes(tmp_path / "whole", episodes, **options).resolve()
+    assert len(saved_whole) == 2
+    monkeypatch.setattr(lerobot_io, "_save_streamed", lerobot_io._save_frame_by_frame)
+    by_frame = write_episodes(tmp_path / "by_frame", episodes, **options).resolve()
+    files = [sorted(p for p in root.rglob("*") if p.suffix in (".mp4", ".parquet", ".json")) for root in (whole, by_frame)]
+    assert [p.relative_to(whole) for p in files[0]] == [p.relative_to(by_frame) for p in files[1]]
+    assert {p.suffix for p in files[0]} == {".mp4", ".parquet", ".json"}
+    for a, b in zip(*files):
+        assert pq.read_table(a).equals(pq.read_table(b)) if a.suffix == ".parquet" else a.read_bytes() == b.read_bytes(), a.name
+    ds = [import_lerobot()("t/t", root=root) for root in (whole, by_frame)]
+    for t in (0, 29, 30, 59):
+        assert all(torch.equal(ds[0][t][k], ds[1][t][k]) for k in ds[0][t] if isinstance(ds[0][t][k], torch.Tensor))
+        assert ds[0][t]["task"] == ds[1][t]["task"]
