@@ -60,7 +60,8 @@ REBUILD_SECONDS = float(os.environ.get("SLIPDIFF_REBUILD_SECONDS", 600))
 # zstd (`packed`), not .npz; 5: the front camera sees the object through fewer triangles
 # (`sim.scene.FAR_CAMERA_FACES`); 6: the table top touches as a MuJoCo plane (`sim.scene`), not a box;
 # 7: the front camera sees the object through 1000 triangles, not 2000; 8: the cameras see the robot
-# through lighter twins of its collision meshes (`sim.scene.ROBOT_CAMERA_SHARE`)
+# through lighter twins of its collision meshes (`sim.scene.ROBOT_CAMERA_SHARE`) and no longer see the
+# TCP's site
 FORMAT = 8
 POINTS = 256  # surface points of the object per frame in observation.object_points
 PREPARED_AHEAD = 2  # objects whose deformation, transfer and IK run ahead of the rollouts

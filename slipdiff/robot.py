@@ -193,5 +193,7 @@ def panda_spec():
         act.ctrllimited = True
         act.forcerange = [-FINGER_FORCE, FINGER_FORCE]
         act.forcelimited = True
-    spec.body(TCP_LINK).add_site(name="tcp", size=[0.005, 0, 0])
+    # the TCP is a frame to read, not a thing to see: in site group 3, which cameras do not draw (they
+    # draw 0-2 by default; before run format 8 the wrist camera saw it as a grey bead between the fingers)
+    spec.body(TCP_LINK).add_site(name="tcp", size=[0.005, 0, 0], group=3)
     return spec

@@ -192,3 +192,29 @@ def test_the_cameras_draw_the_robot_through_lighter_twins_that_leave_the_physics
         for camera in CAMERAS:
             a, b = robot_pixels(twinned, with_twins, t, camera), robot_pixels(plain, without, t, camera)
             assert (a & b).sum() >= 0.95 * (a | b).sum() > 0, (t, camera, (a & b).sum() / (a | b).sum())
+
+
+def test_the_cameras_see_no_site_of_the_robot(nut_demo):
+    """The TCP site is a frame for the kinematics: no camera frame shows it, in the main job's
+    rendering (`culling`) or in MuJoCo's default one, even where it is in view (the wrist camera looks
+    between the fingers, where it sits)."""
+    from slipdiff.sim.culling import FrustumCulling
+
+    mesh, demo = nut_demo
+    points, faces = object_points(mesh), mesh.faces.numpy()
+    scene = build_scene(ObjectModel(convex_parts(points, faces)), demo.start_pose, image_size=128)
+    m, d = scene.model, scene.data
+    q, fingers = demo.targets
+    t = demo.phases.closed - 30  # above the nut, the fingers open
+    d.qpos[scene.arm_qpos], d.qpos[scene.finger_qpos] = q[t], fingers[t]
+    mujoco.mj_forward(m, d)
+    renderer, culling = mujoco.Renderer(m, 128, 128), FrustumCulling(m, CAMERAS, 128, 128)
+    renderer.enable_segmentation_rendering()
+    for camera in CAMERAS:
+        for update in (lambda: culling.update_scene(renderer, d, camera), lambda: renderer.update_scene(d, camera=camera)):
+            update()
+            assert mujoco.mjtObj.mjOBJ_SITE not in renderer.render()[..., 1], camera
+    m.site_group[scene.tcp_site] = 0  # where it was drawn: the wrist camera sees it
+    renderer.update_scene(d, camera="wrist")
+    assert (renderer.render()[..., 1] == mujoco.mjtObj.mjOBJ_SITE).sum() > 10
+    renderer.close()
