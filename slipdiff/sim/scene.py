@@ -202,8 +202,13 @@ def _camera_mesh(path: str) -> tuple[np.ndarray, np.ndarray]:
     welded.merge_vertices()  # the file's corners differ in their normals only
     vertices, faces = np.asarray(welded.vertices, np.float64), np.asarray(welded.faces, np.int64)
     limit = max(ROBOT_CAMERA_MIN_FACES, int(ROBOT_CAMERA_SHARE * len(faces)))
-    kept, index = np.unique(fewer_faces(vertices, faces, limit), return_inverse=True)
-    return vertices[kept], index.reshape(-1, 3).astype(np.int32)
+    return surface_of(vertices, fewer_faces(vertices, faces, limit))
+
+
+def surface_of(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (vertices, faces) of `faces` over `points`, with only the vertices they use."""
+    kept, index = np.unique(faces, return_inverse=True)
+    return points[kept], index.reshape(-1, 3)
 
 
 def _quat(R: np.ndarray) -> np.ndarray:

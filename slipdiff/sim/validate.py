@@ -19,7 +19,7 @@ from .clearance import robot_collision
 from .collision import PartEmbedding
 from .criteria import PHASE_NAMES, Phases, Verdict, judge
 from .replay import Rollout, replay
-from .scene import CAMERAS, FRICTION, ObjectModel, build_scene
+from .scene import CAMERAS, FRICTION, ObjectModel, build_scene, surface_of
 
 GRIPPING_PHASES = ("close", "lift", "carry", "lower", "release")
 
@@ -86,20 +86,14 @@ def variant_job(demo, parts: PartEmbedding, variant: np.ndarray, transfer, b: in
     `mesh.fewer_faces`) they see the variant's surface through them, the far cameras through
     `far_faces` where given."""
     seen = image_size and surface_faces is not None
-    surface = _surface(variant, surface_faces) if seen else None
-    far_surface = _surface(variant, far_faces) if seen and far_faces is not None else None
+    surface = surface_of(variant, surface_faces) if seen else None
+    far_surface = surface_of(variant, far_faces) if seen and far_faces is not None else None
     return Job(demo.fps, demo.phase, demo.phases, parts.carry(variant),
                transfer.start[b].detach().numpy(),
                transfer.goal[b].detach().numpy(), transfer.contacts[b].detach().numpy(),
                transfer.joints.q[b].detach().numpy(), transfer.fingers[b].detach().numpy(),
                (variant.min(0) + variant.max(0)) / 2, transfer.object_poses[b].detach().numpy(), image_size, friction,
                cameras, surface, far_surface)
-
-
-def _surface(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The (vertices, faces) of `faces` over `points`, with only the vertices they use."""
-    kept, index = np.unique(faces, return_inverse=True)
-    return points[kept], index.reshape(-1, 3)
 
 
 def demo_carries_over(demo, job: Job) -> bool:
